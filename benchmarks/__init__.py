@@ -1,0 +1,1 @@
+"""ppobr's benchmark suite (``python -m benchmarks ...``)."""

@@ -1,0 +1,489 @@
+"""Clipping-threshold schedules: the ``EpsilonSchedule`` protocol, PPO-BR and its baselines.
+
+Everything here is plain Python (numpy/torch only touched lazily by the element-wise form), so
+any trainer — ours, Stable-Baselines3's, TRL's — can drive its clip range with it.
+
+A schedule is updated once per PPO iteration, after the rollout and before the update epochs,
+with a :class:`TrainingSignals`; the threshold it returns stays fixed for that iteration.
+Its state (``state_dict``) is JSON-able numbers, so checkpoints resume it exactly.
+
+PPO-BR (Eq. 6 of the paper)::
+
+    eps_t = eps0 * (1 + lambda1 * tanh(phi(H_t)) - lambda2 * tanh(rho_t)),  clipped to
+            [eps_min, eps_max]  (default: Lemma 1's [eps0 (1 - lambda2), eps0 (1 + lambda1)])
+
+where ``rho_t`` is the contraction signal. The paper contradicts itself about it:
+
+* ``contraction="plateau"`` (default) — the behaviour the prose and Fig. 2 describe: the trust
+  region contracts *as reward progress stalls*. ``rho_t = 1 - psi(dR_t)``.
+* ``contraction="progress"`` — Eq. 6 taken literally with the suggested
+  ``psi(x) = 1 - exp(-x / tau)``: it contracts *while reward rises fast* and relaxes at a
+  plateau. ``rho_t = psi(dR_t)``.
+
+Before ``window`` iterations of reward history exist, ``rho_t = 0`` in both modes (no
+evidence, no contraction). Note that ``tanh`` of a value in ``[0, 1]`` is at most
+``tanh(1) ~ 0.762``, so with the literal formula the threshold spans
+``[eps0 (1 - 0.762 lambda2), eps0 (1 + 0.762 lambda1)]`` inside Lemma 1's bounds.
+See :mod:`ppobr.signals` for phi, psi, tau and how returns are scaled.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any, ClassVar, Protocol, runtime_checkable
+
+from ppobr.signals import (
+    NonFiniteSignalError,
+    RewardTracker,
+    check_finite,
+    normalized_entropy,
+    reward_progress,
+)
+
+__all__ = [
+    "TrainingSignals",
+    "EpsilonSchedule",
+    "ConstantSchedule",
+    "PPOBRSchedule",
+    "EntropyOnlySchedule",
+    "RewardOnlySchedule",
+    "LinearAnnealSchedule",
+    "NonFiniteSignalError",
+    "SCHEDULES",
+    "make_schedule",
+    "parse_schedule",
+    "as_schedule",
+    "schedule_from_state",
+    "ppobr_threshold",
+]
+
+
+@dataclass(frozen=True)
+class TrainingSignals:
+    """What a trainer knows after collecting a rollout, before its update epochs."""
+
+    iteration: int
+    """PPO iteration index, starting at 0."""
+    progress: float
+    """Fraction of the training budget already used, in [0, 1]."""
+    entropy: float
+    """Mean policy entropy over the rollout's states (nats; per token for language models)."""
+    max_entropy: float | None = None
+    """log(number of actions) for discrete policies; None for Gaussian policies."""
+    action_dims: int = 1
+    """Action dimension of a Gaussian policy (normalises its entropy per dimension)."""
+    episode_returns: tuple[float, ...] = ()
+    """Undiscounted returns of the episodes that ended during this rollout."""
+    approx_kl: float | None = None
+    """Optional diagnostic from the previous update."""
+    clip_fraction: float | None = None
+    """Optional diagnostic from the previous update."""
+
+
+@runtime_checkable
+class EpsilonSchedule(Protocol):
+    """Turns training signals into the clipping threshold of the next PPO update."""
+
+    @property
+    def value(self) -> float:
+        """The current threshold (the one the last ``update`` returned)."""
+        ...
+
+    def update(self, signals: TrainingSignals) -> float:
+        """Advance one PPO iteration and return the new threshold."""
+        ...
+
+    def state_dict(self) -> dict[str, Any]:
+        """JSON-able state (plain numbers, lists and strings only)."""
+        ...
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore what ``state_dict`` returned."""
+        ...
+
+
+def _require(cond: bool, field_name: str, value: Any, allowed: str) -> None:
+    if not cond:
+        raise ValueError(f"{field_name}={value!r} is invalid: {field_name} must be {allowed}")
+
+
+class _Schedule:
+    """Shared plumbing: a registry name, params for reconstruction, and the current value."""
+
+    name: ClassVar[str] = ""
+
+    def __init__(self) -> None:
+        self._value = 0.0
+
+    @property
+    def value(self) -> float:
+        return self._value
+
+    def params(self) -> dict[str, Any]:
+        raise NotImplementedError
+
+    def _dynamic_state(self) -> dict[str, Any]:
+        return {}
+
+    def _load_dynamic_state(self, state: dict[str, Any]) -> None:
+        pass
+
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "type": self.name,
+            "params": self.params(),
+            "value": self._value,
+            **self._dynamic_state(),
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        if state.get("type") != self.name:
+            raise ValueError(
+                f"cannot load a {state.get('type')!r} schedule state into a {self.name!r} schedule"
+            )
+        if state.get("params") != self.params():
+            raise ValueError(
+                f"schedule state was saved with params {state.get('params')} but this "
+                f"{self.name!r} schedule has {self.params()}"
+            )
+        self._value = float(state["value"])
+        self._load_dynamic_state(state)
+
+    def __repr__(self) -> str:
+        args = ", ".join(f"{k}={v!r}" for k, v in self.params().items())
+        return f"{type(self).__name__}({args})"
+
+
+class ConstantSchedule(_Schedule):
+    """Plain PPO: the threshold never changes."""
+
+    name = "constant"
+
+    def __init__(self, epsilon: float = 0.2) -> None:
+        super().__init__()
+        _require(math.isfinite(epsilon) and epsilon > 0, "epsilon", epsilon, "a finite number > 0")
+        self.epsilon = float(epsilon)
+        self._value = self.epsilon
+
+    def params(self) -> dict[str, Any]:
+        return {"epsilon": self.epsilon}
+
+    def update(self, signals: TrainingSignals) -> float:
+        return self._value
+
+
+class LinearAnnealSchedule(_Schedule):
+    """Annealed PPO: epsilon decays linearly with training progress from ``eps0`` to ``eps_end``.
+
+    The default ``eps_end=0`` is the PPO paper's Atari rule (``eps = 0.1 * alpha``, alpha 1 -> 0).
+    """
+
+    name = "anneal"
+
+    def __init__(self, eps0: float = 0.2, eps_end: float = 0.0) -> None:
+        super().__init__()
+        _require(math.isfinite(eps0) and eps0 > 0, "eps0", eps0, "a finite number > 0")
+        _require(0 <= eps_end <= eps0, "eps_end", eps_end, f"in [0, eps0={eps0}]")
+        self.eps0 = float(eps0)
+        self.eps_end = float(eps_end)
+        self._value = self.eps0
+
+    def params(self) -> dict[str, Any]:
+        return {"eps0": self.eps0, "eps_end": self.eps_end}
+
+    def update(self, signals: TrainingSignals) -> float:
+        p = min(1.0, max(0.0, check_finite("progress", signals.progress)))
+        self._value = self.eps0 + (self.eps_end - self.eps0) * p
+        return self._value
+
+
+def ppobr_threshold(
+    phi: Any,
+    rho: Any,
+    *,
+    eps0: float,
+    lambda1: float,
+    lambda2: float,
+    eps_min: float,
+    eps_max: float,
+) -> Any:
+    """Eq. 6, element-wise: works on floats, numpy arrays and torch tensors alike."""
+    if isinstance(phi, (int, float)) and isinstance(rho, (int, float)):
+        eps = eps0 * (1.0 + lambda1 * math.tanh(phi) - lambda2 * math.tanh(rho))
+        return min(eps_max, max(eps_min, eps))
+    lead = rho if isinstance(phi, (int, float)) else phi
+    if type(lead).__module__.startswith("torch"):
+        import torch
+
+        def tanh(x: Any) -> Any:
+            return math.tanh(x) if isinstance(x, (int, float)) else torch.tanh(x)
+
+        eps = eps0 * (1.0 + lambda1 * tanh(phi) - lambda2 * tanh(rho))
+        return torch.as_tensor(eps).clamp(eps_min, eps_max)
+    import numpy as np
+
+    eps = eps0 * (1.0 + lambda1 * np.tanh(phi) - lambda2 * np.tanh(rho))
+    return np.clip(eps, eps_min, eps_max)
+
+
+class PPOBRSchedule(_Schedule):
+    """PPO-BR's dual-signal threshold (Eq. 6) with Lemma 1's bounds as defaults.
+
+    Args:
+        eps0: base threshold.
+        lambda1: weight of entropy-driven expansion (paper: 0.5; 0.7 for LunarLander).
+        lambda2: weight of reward-guided contraction (paper: 0.3).
+        window: k, the reward-smoothing window in PPO iterations (paper: 10).
+        eps_min / eps_max: hard bounds; default ``eps0 (1 - lambda2)`` and ``eps0 (1 + lambda1)``.
+        contraction: ``"plateau"`` (contract as progress stalls, the described behaviour) or
+            ``"progress"`` (Eq. 6 literally: contract while returns rise).
+        temperature: tau of ``psi(x) = 1 - exp(-x / tau)`` on the range-normalised change
+            ``x``; 0.05 means a rise of 5% of the observed return range over ``window``
+            iterations counts as ~63% of full progress.
+        return_scale_floor: smallest return range used to normalise ``dR`` (avoids 0/0 on
+            constant returns).
+    """
+
+    name = "ppobr"
+    contraction_modes: ClassVar[tuple[str, ...]] = ("plateau", "progress")
+
+    def __init__(
+        self,
+        eps0: float = 0.2,
+        lambda1: float = 0.5,
+        lambda2: float = 0.3,
+        window: int = 10,
+        eps_min: float | None = None,
+        eps_max: float | None = None,
+        contraction: str = "plateau",
+        temperature: float = 0.05,
+        return_scale_floor: float = 1e-8,
+    ) -> None:
+        super().__init__()
+        _require(math.isfinite(eps0) and eps0 > 0, "eps0", eps0, "a finite number > 0")
+        _require(math.isfinite(lambda1) and lambda1 >= 0, "lambda1", lambda1, "a finite number >= 0")
+        _require(math.isfinite(lambda2) and 0 <= lambda2 < 1, "lambda2", lambda2,
+                 "in [0, 1) (lambda2 >= 1 lets the threshold reach 0)")
+        _require(isinstance(window, int) and not isinstance(window, bool) and window >= 1,
+                 "window", window, "an integer >= 1")
+        _require(contraction in self.contraction_modes, "contraction", contraction,
+                 f"one of {self.contraction_modes}")
+        _require(math.isfinite(temperature) and temperature > 0, "temperature", temperature,
+                 "a finite number > 0")
+        _require(math.isfinite(return_scale_floor) and return_scale_floor > 0,
+                 "return_scale_floor", return_scale_floor, "a finite number > 0")
+        lo = eps0 * (1 - lambda2) if eps_min is None else eps_min
+        hi = eps0 * (1 + lambda1) if eps_max is None else eps_max
+        _require(math.isfinite(lo) and lo > 0, "eps_min", eps_min, "a finite number > 0")
+        _require(math.isfinite(hi) and hi >= lo, "eps_max", eps_max,
+                 f"a finite number >= eps_min={lo}")
+        self.eps0 = float(eps0)
+        self.lambda1 = float(lambda1)
+        self.lambda2 = float(lambda2)
+        self.window = window
+        self._eps_min_arg = eps_min
+        self._eps_max_arg = eps_max
+        self.eps_min = float(lo)
+        self.eps_max = float(hi)
+        self.contraction = contraction
+        self.temperature = float(temperature)
+        self.return_scale_floor = float(return_scale_floor)
+        self.rewards = RewardTracker(window, return_scale_floor)
+        self.reference_entropy: float | None = None
+        self.phi = 0.0
+        self.rho = 0.0
+        self._value = min(self.eps_max, max(self.eps_min, self.eps0))
+
+    def params(self) -> dict[str, Any]:
+        return {
+            "eps0": self.eps0,
+            "lambda1": self.lambda1,
+            "lambda2": self.lambda2,
+            "window": self.window,
+            "eps_min": self._eps_min_arg,
+            "eps_max": self._eps_max_arg,
+            "contraction": self.contraction,
+            "temperature": self.temperature,
+            "return_scale_floor": self.return_scale_floor,
+        }
+
+    def contraction_signal(self) -> float:
+        """rho_t: 0 until ``window`` iterations of history exist, then psi or 1 - psi."""
+        x = self.rewards.relative_change()
+        if x is None:
+            return 0.0
+        psi = reward_progress(x, self.temperature)
+        return psi if self.contraction == "progress" else 1.0 - psi
+
+    def update(self, signals: TrainingSignals) -> float:
+        h = check_finite("entropy", signals.entropy)
+        if signals.max_entropy is not None:
+            check_finite("max_entropy", signals.max_entropy)
+        elif self.reference_entropy is None:
+            self.reference_entropy = h
+        self.rewards.push(signals.episode_returns)
+        self.phi = normalized_entropy(
+            h,
+            max_entropy=signals.max_entropy,
+            reference_entropy=self.reference_entropy,
+            action_dims=signals.action_dims,
+        )
+        self.rho = self.contraction_signal()
+        self._value = ppobr_threshold(self.phi, self.rho, **self._formula())
+        return self._value
+
+    def _formula(self) -> dict[str, float]:
+        return {
+            "eps0": self.eps0,
+            "lambda1": self.lambda1,
+            "lambda2": self.lambda2,
+            "eps_min": self.eps_min,
+            "eps_max": self.eps_max,
+        }
+
+    def elementwise(self, entropy: Any, max_entropy: float | None = None, action_dims: int = 1) -> Any:
+        """Per-token (or per-state) thresholds for a tensor/array of entropies.
+
+        Each element gets its own phi from its own entropy (normalised as in ``update``), and
+        shares the schedule's current reward term rho_t. The result lies in
+        ``[eps_min, eps_max]`` and has the shape of ``entropy``.
+        """
+        mod = type(entropy).__module__
+        if max_entropy is not None:
+            phi = entropy / max_entropy if max_entropy > 0 else entropy * 0.0
+            phi = phi.clamp(0.0, 1.0) if mod.startswith("torch") else _np().clip(phi, 0.0, 1.0)
+        else:
+            ref = self.reference_entropy
+            if ref is None:
+                phi = entropy * 0.0 + 1.0
+            elif mod.startswith("torch"):
+                phi = ((entropy - ref) / max(1, action_dims)).clamp(max=0.0).exp()
+            else:
+                np = _np()
+                phi = np.exp(np.minimum((entropy - ref) / max(1, action_dims), 0.0))
+        return ppobr_threshold(phi, self.rho, **self._formula())
+
+    def _dynamic_state(self) -> dict[str, Any]:
+        return {
+            "rewards": self.rewards.state_dict(),
+            "reference_entropy": self.reference_entropy,
+            "phi": self.phi,
+            "rho": self.rho,
+        }
+
+    def _load_dynamic_state(self, state: dict[str, Any]) -> None:
+        self.rewards.load_state_dict(state["rewards"])
+        ref = state["reference_entropy"]
+        self.reference_entropy = None if ref is None else float(ref)
+        self.phi = float(state["phi"])
+        self.rho = float(state["rho"])
+
+
+def _np() -> Any:
+    import numpy
+
+    return numpy
+
+
+class EntropyOnlySchedule(PPOBRSchedule):
+    """Ablation: PPO-BR without reward-guided contraction (lambda2 = 0)."""
+
+    name = "entropy"
+
+    def __init__(self, eps0: float = 0.2, lambda1: float = 0.5, **kwargs: Any) -> None:
+        if kwargs.get("lambda2", 0.0) != 0.0:
+            raise ValueError("lambda2 is fixed at 0 for the entropy-only schedule; use 'ppobr'")
+        kwargs.pop("lambda2", None)
+        super().__init__(eps0=eps0, lambda1=lambda1, lambda2=0.0, **kwargs)
+
+
+class RewardOnlySchedule(PPOBRSchedule):
+    """Ablation: PPO-BR without entropy-driven expansion (lambda1 = 0)."""
+
+    name = "reward"
+
+    def __init__(self, eps0: float = 0.2, lambda2: float = 0.3, **kwargs: Any) -> None:
+        if kwargs.get("lambda1", 0.0) != 0.0:
+            raise ValueError("lambda1 is fixed at 0 for the reward-only schedule; use 'ppobr'")
+        kwargs.pop("lambda1", None)
+        super().__init__(eps0=eps0, lambda1=0.0, lambda2=lambda2, **kwargs)
+
+
+SCHEDULES: dict[str, type[_Schedule]] = {
+    "ppobr": PPOBRSchedule,
+    "constant": ConstantSchedule,
+    "entropy": EntropyOnlySchedule,
+    "reward": RewardOnlySchedule,
+    "anneal": LinearAnnealSchedule,
+}
+
+
+def make_schedule(name: str, **params: Any) -> EpsilonSchedule:
+    """Build a schedule by registry name (``ppobr|constant|entropy|reward|anneal``)."""
+    if name not in SCHEDULES:
+        raise ValueError(f"unknown schedule {name!r}; choose one of {sorted(SCHEDULES)}")
+    cls = SCHEDULES[name]
+    try:
+        return cls(**params)  # type: ignore[return-value]
+    except TypeError as exc:
+        raise ValueError(f"bad parameters for schedule {name!r}: {exc}") from None
+
+
+def _parse_value(text: str) -> Any:
+    low = text.strip().lower()
+    if low in ("none", "null"):
+        return None
+    for conv in (int, float):
+        try:
+            return conv(text)
+        except ValueError:
+            pass
+    return text.strip()
+
+
+def parse_schedule(spec: str, **defaults: Any) -> EpsilonSchedule:
+    """Parse ``"name"`` or ``"name:key=value,key=value"``, e.g. ``"ppobr:lambda1=0.7"``.
+
+    ``defaults`` (e.g. ``eps0`` from a trainer config) apply unless the spec overrides them.
+    A bare number (``"0.2"``) means a constant schedule.
+    """
+    spec = spec.strip()
+    try:
+        return ConstantSchedule(float(spec))
+    except ValueError:
+        pass
+    name, _, rest = spec.partition(":")
+    params = dict(defaults)
+    if rest:
+        for item in rest.split(","):
+            key, eq, val = item.partition("=")
+            if not eq or not key.strip():
+                raise ValueError(f"bad schedule parameter {item!r} in {spec!r}; expected key=value")
+            params[key.strip()] = _parse_value(val)
+    name = name.strip()
+    if name == "constant" and "eps0" in params:
+        eps0 = params.pop("eps0")
+        params.setdefault("epsilon", eps0)
+    return make_schedule(name, **params)
+
+
+def as_schedule(epsilon: float | EpsilonSchedule) -> EpsilonSchedule:
+    """A float means a constant schedule (PPO); a schedule is returned as it is."""
+    if isinstance(epsilon, bool):
+        raise TypeError("clip threshold must be a float or an EpsilonSchedule, got a bool")
+    if isinstance(epsilon, (int, float)):
+        return ConstantSchedule(float(epsilon))
+    if isinstance(epsilon, EpsilonSchedule):
+        return epsilon
+    raise TypeError(
+        f"clip threshold must be a float or an EpsilonSchedule (value, update, state_dict, "
+        f"load_state_dict), got {type(epsilon).__name__}"
+    )
+
+
+def schedule_from_state(state: dict[str, Any]) -> EpsilonSchedule:
+    """Rebuild a registry schedule from its ``state_dict()`` (type + params + dynamic state)."""
+    sched = make_schedule(state["type"], **state["params"])
+    sched.load_state_dict(state)
+    return sched

@@ -1,0 +1,121 @@
+"""The two behavioural signals PPO-BR reads: normalised entropy (phi) and reward progress (psi).
+
+Pure Python, no torch: these are scalars computed once per PPO iteration. The element-wise
+entropy normaliser used for per-token thresholds lives in :mod:`ppobr.schedules`.
+
+Choices the paper leaves open, and what ppobr does
+--------------------------------------------------
+phi (entropy -> [0, 1])
+    * Discrete actions (the trainer passes ``max_entropy = log(n_actions)``, or ``log(vocab)``
+      for language models): ``phi = H / H_max``. A uniform policy gives 1, a deterministic one 0.
+    * Continuous actions (Gaussian policies, ``max_entropy`` is ``None``): a Gaussian's entropy
+      is unbounded below and depends on the action dimension, so a ratio is meaningless.
+      ppobr uses ``phi = min(1, exp((H - H_ref) / d))`` where ``d`` is the action dimension and
+      ``H_ref`` the entropy first observed (the initial policy). Because
+      ``H = sum(log sigma_i) + const``, this is the geometric-mean standard deviation relative to
+      the initial one: 1 at the start, shrinking towards 0 as the policy sharpens, whatever the
+      dimension. ``H_ref`` is part of the schedule state, so resume keeps it.
+
+psi (reward progress -> [0, 1])
+    ``R_t`` is the mean return of the episodes that ended during iteration ``t`` (iterations
+    where none ended repeat the previous value). ``dR_t = R_t - R_{t-k}`` with ``k = window``.
+    To make one temperature work on CartPole (returns 10..500) and Humanoid (100..6000) the
+    change is divided by the range of per-iteration mean returns seen so far
+    (``max - min``, floored at ``return_scale_floor``), giving a dimensionless ``x`` in
+    ``[-1, 1]``. Then ``psi(x) = 1 - exp(-max(x, 0) / tau)`` (the paper's suggested form);
+    falling returns count as no progress, as Lemma 1 assumes ``dR >= 0``.
+
+Before ``window`` iterations of history exist, there is no evidence either way, so the reward
+term is neutral (no contraction) in both contraction modes; see :class:`PPOBRSchedule`.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from collections.abc import Iterable, Sequence
+from typing import Any
+
+
+class NonFiniteSignalError(ValueError):
+    """A training signal (entropy, a return) was NaN or infinite."""
+
+
+def check_finite(name: str, value: float) -> float:
+    """Return ``value`` as float, or raise :class:`NonFiniteSignalError` naming the signal."""
+    v = float(value)
+    if not math.isfinite(v):
+        raise NonFiniteSignalError(
+            f"training signal {name!r} is not finite ({v}); the policy or the environment "
+            "produced NaN/inf, so no clipping threshold can be computed from it"
+        )
+    return v
+
+
+def normalized_entropy(
+    entropy: float,
+    *,
+    max_entropy: float | None,
+    reference_entropy: float | None,
+    action_dims: int = 1,
+) -> float:
+    """phi(H) in [0, 1]; see the module docstring for the two cases."""
+    if max_entropy is not None:
+        if max_entropy <= 0:
+            return 0.0  # a one-action space is always deterministic
+        return min(1.0, max(0.0, entropy / max_entropy))
+    if reference_entropy is None:
+        return 1.0
+    d = max(1, int(action_dims))
+    z = (entropy - reference_entropy) / d
+    return 1.0 if z >= 0 else math.exp(z)
+
+
+def reward_progress(x: float, temperature: float) -> float:
+    """psi(x) = 1 - exp(-x / tau) for x > 0, else 0. Maps relative progress to [0, 1)."""
+    if x <= 0:
+        return 0.0
+    return 1.0 - math.exp(-x / temperature)
+
+
+class RewardTracker:
+    """Keeps the per-iteration mean returns PPO-BR needs for ``dR_t = R_t - R_{t-k}``.
+
+    State is plain numbers (JSON-able). ``relative_change()`` is ``None`` until ``window + 1``
+    points of history exist.
+    """
+
+    def __init__(self, window: int, return_scale_floor: float = 1e-8) -> None:
+        self.window = int(window)
+        self.return_scale_floor = float(return_scale_floor)
+        self.history: deque[float] = deque(maxlen=self.window + 1)
+        self.low: float | None = None
+        self.high: float | None = None
+
+    def push(self, returns: Iterable[float]) -> None:
+        vals = [check_finite("episode_return", r) for r in returns]
+        if vals:
+            mean = sum(vals) / len(vals)
+        elif self.history:
+            mean = self.history[-1]
+        else:
+            return  # nothing has finished yet: no history to extend
+        self.history.append(mean)
+        self.low = mean if self.low is None else min(self.low, mean)
+        self.high = mean if self.high is None else max(self.high, mean)
+
+    def relative_change(self) -> float | None:
+        if len(self.history) < self.window + 1:
+            return None
+        assert self.low is not None and self.high is not None
+        scale = max(self.high - self.low, self.return_scale_floor)
+        return (self.history[-1] - self.history[0]) / scale
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"history": list(self.history), "low": self.low, "high": self.high}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        hist: Sequence[float] = state["history"]
+        self.history = deque((float(h) for h in hist), maxlen=self.window + 1)
+        self.low = None if state["low"] is None else float(state["low"])
+        self.high = None if state["high"] is None else float(state["high"])
