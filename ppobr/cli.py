@@ -1,0 +1,121 @@
+"""The ``ppobr`` command.
+
+    ppobr train        [--env CartPole-v1 --schedule ppobr ...]   single-agent PPO (Gymnasium)
+    ppobr train-marl   --env mpe2.simple_spread_v3 ...            multi-agent PPO (PettingZoo)
+    ppobr evaluate     RUN_DIR [--episodes 10] [--video DIR]      mean +- std return as JSON
+    ppobr plot         RUN_DIR [RUN_DIR ...] -o out.png           return and epsilon vs steps
+    ppobr bench        ...                                        the benchmark suite
+
+Bad input (unknown env, bad config, corrupt checkpoint, ...) prints one ``error:`` line and
+exits with status 2; ``PPOBR_DEBUG=1`` shows the traceback instead.
+"""
+
+from __future__ import annotations
+
+import importlib
+import json
+import os
+import sys
+from collections.abc import Callable, Sequence
+
+USAGE = __doc__.split("\n\n")[1]
+
+# subcommand -> "module:function"; each function takes argv (without the subcommand).
+COMMANDS: dict[str, str] = {
+    "train": "ppobr.ppo.cli:train_main",
+    "train-marl": "ppobr.marl.cli:train_main",
+    "evaluate": "ppobr.cli:evaluate_main",
+    "plot": "ppobr.plot:main",
+    "bench": "benchmarks.__main__:main",
+}
+
+# run kind (config.json "kind") -> "module:function(run_dir, episodes, video, seed) -> dict"
+EVALUATORS: dict[str, str] = {
+    "ppo": "ppobr.ppo.evaluate:evaluate_run",
+    "marl": "ppobr.marl.evaluate:evaluate_run",
+}
+
+
+class UsageError(ValueError):
+    """Bad command-line input."""
+
+
+def _resolve(target: str) -> Callable:
+    mod, _, fn = target.partition(":")
+    return getattr(importlib.import_module(mod), fn)
+
+
+def user_errors() -> tuple[type[BaseException], ...]:
+    """Exception types that mean bad input, not a bug: shown as one line, exit 2."""
+    from ppobr.checkpoint import CheckpointError
+
+    errs: list[type[BaseException]] = [ValueError, FileNotFoundError, CheckpointError,
+                                       ImportError, NotADirectoryError]
+    try:
+        from gymnasium.error import Error as GymError
+
+        errs.append(GymError)
+    except ImportError:  # pragma: no cover
+        pass
+    return tuple(errs)
+
+
+def evaluate_main(argv: Sequence[str]) -> int:
+    import argparse
+
+    p = argparse.ArgumentParser(prog="ppobr evaluate", description="Evaluate a trained run.")
+    p.add_argument("run_dir")
+    p.add_argument("--episodes", type=int, default=10)
+    p.add_argument("--video", default=None, help="directory to write episode videos to")
+    p.add_argument("--seed", type=int, default=10_000)
+    p.add_argument("--deterministic", action=argparse.BooleanOptionalAction, default=True,
+                   help="act with the distribution's mode (default) or sample")
+    args = p.parse_args(list(argv))
+    if args.episodes < 1:
+        raise UsageError(f"--episodes={args.episodes} must be >= 1")
+    from ppobr.runlog import RunDir
+
+    kind = RunDir(args.run_dir).read_config().get("kind", "ppo")
+    if kind not in EVALUATORS:
+        raise UsageError(f"{args.run_dir}: unknown run kind {kind!r}")
+    result = _resolve(EVALUATORS[kind])(args.run_dir, episodes=args.episodes, video=args.video,
+                                        seed=args.seed, deterministic=args.deterministic)
+    print(json.dumps(result))
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help"):
+        print("usage: ppobr COMMAND ...\n\n" + USAGE)
+        return 0 if argv else 2
+    cmd, rest = argv[0], argv[1:]
+    if cmd in ("--version", "version"):
+        from ppobr import __version__
+
+        print(__version__)
+        return 0
+    if cmd not in COMMANDS:
+        import difflib
+
+        close = difflib.get_close_matches(cmd, COMMANDS, n=1)
+        hint = f" (did you mean {close[0]!r}?)" if close else ""
+        print(f"error: unknown command {cmd!r}{hint}; choose one of {', '.join(COMMANDS)}",
+              file=sys.stderr)
+        return 2
+    try:
+        rc = _resolve(COMMANDS[cmd])(rest)
+    except KeyboardInterrupt:
+        print("interrupted; the last checkpoint is kept (continue with --resume)", file=sys.stderr)
+        return 130
+    except user_errors() as exc:
+        if os.environ.get("PPOBR_DEBUG"):
+            raise
+        msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        print(f"error: {msg}", file=sys.stderr)
+        return 2
+    return int(rc or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
