@@ -83,11 +83,19 @@ def numpy_rng_from_json(text: str) -> np.random.Generator:
     return np.random.Generator(bitgen)
 
 
+def _jsonable(obj: Any) -> Any:
+    if isinstance(obj, dict):
+        return {k: _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    return obj
+
+
 def rng_state() -> dict[str, Any]:
     """Global RNG states of torch, numpy and Python's ``random``."""
     return {
         "torch": torch.get_rng_state(),
-        "numpy": json.dumps(np.random.get_state(legacy=False)),
+        "numpy": json.dumps(_jsonable(np.random.get_state(legacy=False))),
         "python": json.dumps(random.getstate()),
     }
 
@@ -95,6 +103,7 @@ def rng_state() -> dict[str, Any]:
 def set_rng_state(state: dict[str, Any]) -> None:
     torch.set_rng_state(state["torch"])
     np_state = json.loads(state["numpy"])
+    np_state["state"]["key"] = np.asarray(np_state["state"]["key"], dtype=np.uint32)
     np.random.set_state(np_state)
     py = json.loads(state["python"])
     random.setstate((py[0], tuple(py[1]), py[2]))

@@ -20,7 +20,7 @@ where ``rho_t`` is the contraction signal. The paper contradicts itself about it
   ``psi(x) = 1 - exp(-x / tau)``: it contracts *while reward rises fast* and relaxes at a
   plateau. ``rho_t = psi(dR_t)``.
 
-Before ``window`` iterations of reward history exist, ``rho_t = 0`` in both modes (no
+Before ``2 * window`` iterations of reward history exist, ``rho_t = 0`` in both modes (no
 evidence, no contraction). Note that ``tanh`` of a value in ``[0, 1]`` is at most
 ``tanh(1) ~ 0.762``, so with the literal formula the threshold spans
 ``[eps0 (1 - 0.762 lambda2), eps0 (1 + 0.762 lambda1)]`` inside Lemma 1's bounds.
@@ -234,7 +234,8 @@ class PPOBRSchedule(_Schedule):
         eps0: base threshold.
         lambda1: weight of entropy-driven expansion (paper: 0.5; 0.7 for LunarLander).
         lambda2: weight of reward-guided contraction (paper: 0.3).
-        window: k, the reward-smoothing window in PPO iterations (paper: 10).
+        window: k, the reward-smoothing window in PPO iterations (paper: 10); the change
+            compares the mean of the last k iterations' returns with the k before.
         eps_min / eps_max: hard bounds; default ``eps0 (1 - lambda2)`` and ``eps0 (1 + lambda1)``.
         contraction: ``"plateau"`` (contract as progress stalls, the described behaviour) or
             ``"progress"`` (Eq. 6 literally: contract while returns rise).
@@ -309,7 +310,7 @@ class PPOBRSchedule(_Schedule):
         }
 
     def contraction_signal(self) -> float:
-        """rho_t: 0 until ``window`` iterations of history exist, then psi or 1 - psi."""
+        """rho_t: 0 until ``2 * window`` iterations of history exist, then psi or 1 - psi."""
         x = self.rewards.relative_change()
         if x is None:
             return 0.0

@@ -17,15 +17,18 @@ phi (entropy -> [0, 1])
       dimension. ``H_ref`` is part of the schedule state, so resume keeps it.
 
 psi (reward progress -> [0, 1])
-    ``R_t`` is the mean return of the episodes that ended during iteration ``t`` (iterations
-    where none ended repeat the previous value). ``dR_t = R_t - R_{t-k}`` with ``k = window``.
+    ``r_t`` is the mean return of the episodes that ended during iteration ``t`` (iterations
+    where none ended repeat the previous value). The paper asks for a *smoothed* change over a
+    window of ``k``: ppobr smooths with a moving average, ``R_t = mean(r_{t-k+1} .. r_t)``, and
+    takes ``dR_t = R_t - R_{t-k}`` (the last ``k`` iterations against the ``k`` before them),
+    because per-iteration means are too noisy to difference directly.
     To make one temperature work on CartPole (returns 10..500) and Humanoid (100..6000) the
     change is divided by the range of per-iteration mean returns seen so far
     (``max - min``, floored at ``return_scale_floor``), giving a dimensionless ``x`` in
     ``[-1, 1]``. Then ``psi(x) = 1 - exp(-max(x, 0) / tau)`` (the paper's suggested form);
     falling returns count as no progress, as Lemma 1 assumes ``dR >= 0``.
 
-Before ``window`` iterations of history exist, there is no evidence either way, so the reward
+Before ``2 * window`` iterations of history exist, there is no evidence either way, so the reward
 term is neutral (no contraction) in both contraction modes; see :class:`PPOBRSchedule`.
 """
 
@@ -81,14 +84,14 @@ def reward_progress(x: float, temperature: float) -> float:
 class RewardTracker:
     """Keeps the per-iteration mean returns PPO-BR needs for ``dR_t = R_t - R_{t-k}``.
 
-    State is plain numbers (JSON-able). ``relative_change()`` is ``None`` until ``window + 1``
+    State is plain numbers (JSON-able). ``relative_change()`` is ``None`` until ``2 * window``
     points of history exist.
     """
 
     def __init__(self, window: int, return_scale_floor: float = 1e-8) -> None:
         self.window = int(window)
         self.return_scale_floor = float(return_scale_floor)
-        self.history: deque[float] = deque(maxlen=self.window + 1)
+        self.history: deque[float] = deque(maxlen=2 * self.window)
         self.low: float | None = None
         self.high: float | None = None
 
@@ -105,17 +108,19 @@ class RewardTracker:
         self.high = mean if self.high is None else max(self.high, mean)
 
     def relative_change(self) -> float | None:
-        if len(self.history) < self.window + 1:
+        k = self.window
+        if len(self.history) < 2 * k:
             return None
         assert self.low is not None and self.high is not None
         scale = max(self.high - self.low, self.return_scale_floor)
-        return (self.history[-1] - self.history[0]) / scale
+        hist = list(self.history)
+        return (sum(hist[k:]) - sum(hist[:k])) / k / scale
 
     def state_dict(self) -> dict[str, Any]:
         return {"history": list(self.history), "low": self.low, "high": self.high}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         hist: Sequence[float] = state["history"]
-        self.history = deque((float(h) for h in hist), maxlen=self.window + 1)
+        self.history = deque((float(h) for h in hist), maxlen=2 * self.window)
         self.low = None if state["low"] is None else float(state["low"])
         self.high = None if state["high"] is None else float(state["high"])

@@ -42,9 +42,12 @@ def test_import_without_torch():
 def test_eq6_before_history_is_entropy_only():
     s = PPOBRSchedule(window=3)
     h = 0.5 * math.log(2)  # phi = 0.5
-    eps = s.update(sig(h=h, rets=[10.0]))
-    assert eps == pytest.approx(0.2 * (1 + 0.5 * math.tanh(0.5)))
-    assert s.rho == 0.0
+    for i, r in enumerate([10.0, 10.0, 10.0, 10.0, 10.0]):  # 5 < 2 * window points
+        eps = s.update(sig(i=i, h=h, rets=[r]))
+        assert eps == pytest.approx(0.2 * (1 + 0.5 * math.tanh(0.5)))
+        assert s.rho == 0.0
+    s.update(sig(i=5, h=h, rets=[10.0]))
+    assert s.rho == 1.0  # six flat points: a plateau
 
 
 def _feed(s, returns, h):
@@ -55,11 +58,12 @@ def _feed(s, returns, h):
 
 @pytest.mark.parametrize("mode", ["plateau", "progress"])
 def test_eq6_hand_computed_with_history(mode):
-    # window 2: history [0, 10, 20]; range 20; x = (20 - 0) / 20 = 1; psi = 1 - exp(-1/0.5)
+    # window 2: history [0, 10, 20, 30]; smoothed R: mean(20, 30) - mean(0, 10) = 20;
+    # range 30; x = 2/3; psi = 1 - exp(-(2/3) / 0.5)
     s = PPOBRSchedule(window=2, temperature=0.5, contraction=mode)
     h = 0.25 * math.log(2)  # phi = 0.25
-    eps = _feed(s, [0.0, 10.0, 20.0], h)
-    psi = 1 - math.exp(-1 / 0.5)
+    eps = _feed(s, [0.0, 10.0, 20.0, 30.0], h)
+    psi = 1 - math.exp(-(2 / 3) / 0.5)
     rho = psi if mode == "progress" else 1 - psi
     expected = 0.2 * (1 + 0.5 * math.tanh(0.25) - 0.3 * math.tanh(rho))
     assert s.rho == pytest.approx(rho)
@@ -67,15 +71,15 @@ def test_eq6_hand_computed_with_history(mode):
 
 
 def test_modes_disagree_at_plateau_and_during_progress():
-    flat = [5.0, 5.0, 5.0, 5.0, 20.0, 20.0, 20.0, 20.0]  # rise, then a long plateau
+    flat = [5.0] * 4 + [20.0] * 8  # rise, then a long plateau
     plateau, progress = PPOBRSchedule(window=3), PPOBRSchedule(window=3, contraction="progress")
     _feed(plateau, flat, 0.1)
     _feed(progress, flat, 0.1)
-    # Last 3 iterations flat: plateau contracts fully, progress not at all.
+    # Last 2 x 3 iterations flat: plateau contracts fully, progress not at all.
     assert plateau.rho == pytest.approx(1.0)
     assert progress.rho == pytest.approx(0.0)
     assert plateau.value < progress.value
-    rising = [0.0, 10.0, 20.0, 30.0, 40.0]
+    rising = [10.0 * i for i in range(8)]
     plateau, progress = PPOBRSchedule(window=3), PPOBRSchedule(window=3, contraction="progress")
     _feed(plateau, rising, 0.1)
     _feed(progress, rising, 0.1)

@@ -1,0 +1,202 @@
+"""Actors and critics over a fixed agent axis, shared (with an agent id) or one per agent.
+
+Every tensor carries the agent axis second to last: ``[..., A, features]``. A shared network
+sees the observation zero-padded to the largest agent's size plus a one-hot agent id, and its
+outputs are padded the same way (invalid action logits are masked out, unused action
+dimensions are left out of log-probabilities and entropies), so agents with different spaces
+can share parameters. Separate networks see exactly their own agent's sizes.
+
+The action distributions are written out by hand instead of through ``torch.distributions``:
+on the small batches of a rollout step its argument validation costs more than the maths.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import torch
+from torch import nn
+
+from ppobr.marl.envs import EnvSpec
+from ppobr.normalize import RunningMeanStd
+
+__all__ = ["MultiAgentMLP", "ActorCritic", "ValueNorm"]
+
+_LOG_2PI = math.log(2.0 * math.pi)
+_MASKED_LOGIT = -1e8
+
+
+def _mlp(inp: int, out: int, hidden: int, out_gain: float) -> nn.Sequential:
+    layers = [nn.Linear(inp, hidden), nn.Tanh(), nn.Linear(hidden, hidden), nn.Tanh(),
+              nn.Linear(hidden, out)]
+    for layer, gain in zip(layers[::2], (math.sqrt(2), math.sqrt(2), out_gain)):
+        # orthogonal init with a small output gain: the PPO reference implementations' choice,
+        # which starts the policy near-uniform and the value near zero
+        nn.init.orthogonal_(layer.weight, gain)
+        nn.init.zeros_(layer.bias)
+    return nn.Sequential(*layers)
+
+
+class MultiAgentMLP(nn.Module):
+    """``[..., A, max(in_dims)] -> [..., A, max(out_dims)]``, shared or one MLP per agent."""
+
+    def __init__(self, in_dims: Sequence[int], out_dims: Sequence[int], hidden: int,
+                 share: bool, out_gain: float) -> None:
+        super().__init__()
+        self.in_dims, self.out_dims = tuple(in_dims), tuple(out_dims)
+        self.num_agents = len(in_dims)
+        self.share = share
+        self.out_max = max(out_dims)
+        if share:
+            # the agent id lets one network still behave differently per agent
+            id_dims = self.num_agents if self.num_agents > 1 else 0
+            self.net = _mlp(max(in_dims) + id_dims, self.out_max, hidden, out_gain)
+            self.register_buffer("agent_ids", torch.eye(self.num_agents)[:, :id_dims].clone())
+        else:
+            self.nets = nn.ModuleList(_mlp(i, o, hidden, out_gain) for i, o in zip(in_dims, out_dims))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if self.share:
+            if self.agent_ids.shape[1]:
+                ids = self.agent_ids.expand(*x.shape[:-2], *self.agent_ids.shape)
+                x = torch.cat([x, ids], dim=-1)
+            return self.net(x)
+        outs = []
+        for i, net in enumerate(self.nets):
+            y = net(x[..., i, : self.in_dims[i]])
+            if y.shape[-1] < self.out_max:
+                y = nn.functional.pad(y, (0, self.out_max - y.shape[-1]))
+            outs.append(y)
+        return torch.stack(outs, dim=-2)
+
+
+class ActorCritic(nn.Module):
+    """The policy of every agent and its critic; see the module docstring for shapes."""
+
+    def __init__(self, spec: EnvSpec, *, centralized: bool, share: bool, hidden: int = 64) -> None:
+        super().__init__()
+        self.spec = spec
+        self.discrete = spec.discrete
+        self.centralized = centralized
+        A = spec.num_agents
+        self.actor = MultiAgentMLP(spec.obs_dims, spec.action_dims, hidden, share, out_gain=0.01)
+        critic_in = [spec.critic_state_dim] * A if centralized else list(spec.obs_dims)
+        self.critic = MultiAgentMLP(critic_in, [1] * A, hidden, share, out_gain=1.0)
+        valid = torch.zeros(A, spec.max_action_dim, dtype=torch.bool)
+        for i, n in enumerate(spec.action_dims):
+            valid[i, :n] = True
+        self.register_buffer("action_valid", valid)
+        if not self.discrete:
+            # state-independent log-std, one row per agent (also when the mean network is
+            # shared): each agent's exploration, and so its entropy signal, can evolve apart
+            self.log_std = nn.Parameter(torch.zeros(A, spec.max_action_dim))
+            lo = torch.zeros(A, spec.max_action_dim)
+            hi = torch.zeros(A, spec.max_action_dim)
+            for i, n in enumerate(spec.action_dims):
+                lo[i, :n] = torch.tensor(spec.action_low[i])
+                hi[i, :n] = torch.tensor(spec.action_high[i])
+            self.register_buffer("action_low", lo)
+            self.register_buffer("action_high", hi)
+
+    # ------------------------------------------------------------------ pieces
+    def critic_input(self, obs: torch.Tensor, state: torch.Tensor | None) -> torch.Tensor:
+        """[..., A, in]: the agent's own observation (IPPO) or the global state (MAPPO)."""
+        if not self.centralized:
+            return obs
+        assert state is not None, "a centralised critic needs the global state"
+        return state.unsqueeze(-2).expand(*state.shape[:-1], self.spec.num_agents, state.shape[-1])
+
+    def value(self, critic_in: torch.Tensor) -> torch.Tensor:
+        return self.critic(critic_in).squeeze(-1)
+
+    def _logits(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.actor(obs).masked_fill(~self.action_valid, _MASKED_LOGIT)
+
+    def _log_prob_entropy(self, out: torch.Tensor, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        if self.discrete:
+            logp_all = torch.log_softmax(out, dim=-1)
+            logp = logp_all.gather(-1, actions.long().unsqueeze(-1)).squeeze(-1)
+            ent = -(logp_all.exp() * logp_all).sum(-1)
+            return logp, ent
+        mask = self.action_valid.to(out.dtype)
+        log_std = self.log_std.expand_as(out)
+        z = (actions - out) * torch.exp(-log_std)
+        logp = ((-0.5 * z * z - log_std - 0.5 * _LOG_2PI) * mask).sum(-1)
+        ent = ((0.5 + 0.5 * _LOG_2PI + log_std) * mask).sum(-1)
+        return logp, ent
+
+    # ------------------------------------------------------------------ public
+    def act(self, obs: torch.Tensor, deterministic: bool = False) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Sample (or take the mode of) every agent's action: ``(action, log_prob, entropy)``."""
+        if self.discrete:
+            logits = self._logits(obs)
+            if deterministic:
+                action = logits.argmax(-1)
+            else:
+                probs = torch.softmax(logits, dim=-1)
+                flat = probs.reshape(-1, probs.shape[-1])
+                action = torch.multinomial(flat, 1).reshape(probs.shape[:-1])
+            logp, ent = self._log_prob_entropy(logits, action)
+            return action, logp, ent
+        mean = self.actor(obs)
+        if deterministic:
+            action = mean
+        else:
+            action = mean + torch.exp(self.log_std) * torch.randn_like(mean)
+        action = action * self.action_valid.to(mean.dtype)
+        logp, ent = self._log_prob_entropy(mean, action)
+        return action, logp, ent
+
+    def evaluate_actions(self, obs: torch.Tensor, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        out = self._logits(obs) if self.discrete else self.actor(obs)
+        return self._log_prob_entropy(out, actions)
+
+
+class ValueNorm:
+    """Running mean/std of the returns each critic is trained on (MAPPO's value normalisation).
+
+    A shared critic has one statistic for all agents; separate critics have one each, since
+    agents' returns can live on different scales.
+    """
+
+    def __init__(self, num_agents: int, shared: bool, enabled: bool = True) -> None:
+        self.enabled = enabled
+        self.groups = [0] * num_agents if shared else list(range(num_agents))
+        self.stats = [RunningMeanStd(()) for _ in range(max(self.groups) + 1)]
+
+    def _mean_std(self) -> tuple[torch.Tensor, torch.Tensor]:
+        mean = torch.tensor([self.stats[g].mean for g in self.groups], dtype=torch.float32)
+        var = torch.tensor([self.stats[g].var for g in self.groups], dtype=torch.float32)
+        return mean, torch.sqrt(var + 1e-8)
+
+    def update(self, returns: torch.Tensor, alive: torch.Tensor) -> None:
+        """``returns``/``alive``: [..., A]; only alive entries count."""
+        if not self.enabled:
+            return
+        ret, live = returns.double().numpy(), alive.numpy()
+        for g, stat in enumerate(self.stats):
+            cols = [i for i, gi in enumerate(self.groups) if gi == g]
+            vals = ret[..., cols][live[..., cols]]
+            if vals.size:
+                stat.update(vals.reshape(-1))
+
+    def normalize(self, x: torch.Tensor) -> torch.Tensor:
+        if not self.enabled:
+            return x
+        mean, std = self._mean_std()
+        return (x - mean) / std
+
+    def denormalize(self, x: torch.Tensor) -> torch.Tensor:
+        if not self.enabled:
+            return x
+        mean, std = self._mean_std()
+        return x * std + mean
+
+    def state_dict(self) -> dict:
+        return {"enabled": self.enabled, "groups": list(self.groups),
+                "stats": [s.state_dict() for s in self.stats]}
+
+    def load_state_dict(self, state: dict) -> None:
+        for s, st in zip(self.stats, state["stats"]):
+            s.load_state_dict(st)

@@ -1,0 +1,8 @@
+"""Single-agent PPO / PPO-BR on Gymnasium environments."""
+
+from ppobr.ppo.config import PPOConfig, PRESETS
+from ppobr.ppo.evaluate import Policy, load_policy
+from ppobr.ppo.trainer import PPOTrainer, RunExistsError, TrainingDivergedError
+
+__all__ = ["PPOConfig", "PRESETS", "PPOTrainer", "Policy", "load_policy", "RunExistsError",
+           "TrainingDivergedError"]

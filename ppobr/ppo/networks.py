@@ -1,0 +1,224 @@
+"""Actor-critic networks and their action distributions.
+
+* :class:`MLPActorCritic` — separate actor and critic MLPs (tanh), orthogonal init with gains
+  sqrt(2) / 0.01 (policy head) / 1 (value head), Adam-friendly; a categorical head for
+  Discrete actions, a Gaussian with a state-independent log-std for Box actions.
+* :class:`NatureCNNActorCritic` — the Nature DQN trunk shared by actor and critic, for Atari.
+
+Log-probabilities and entropies are written out by hand rather than through
+``torch.distributions``: the formulas are short and skipping the distribution objects' argument
+checks roughly halves the cost of a minibatch step on these small networks.
+
+:meth:`MLPActorCritic.rollout_actor` returns a numpy copy of the current weights for the
+rollout: stepping one env at a time, a numpy forward pass costs a fraction of torch's eager
+per-call overhead, and the sampled actions, log-probs and values are the same computation.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+import torch
+from gymnasium import spaces
+from torch import nn
+
+__all__ = ["MLPActorCritic", "NatureCNNActorCritic", "build_actor_critic", "NumpyMLPPolicy"]
+
+LOG_2PI = math.log(2 * math.pi)
+
+
+def _layer(inp: int, out: int, gain: float) -> nn.Linear:
+    lin = nn.Linear(inp, out)
+    nn.init.orthogonal_(lin.weight, gain)
+    nn.init.zeros_(lin.bias)
+    return lin
+
+
+def _mlp(inp: int, hidden: tuple[int, ...], out: int, out_gain: float) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for h in hidden:
+        layers += [_layer(inp, h, math.sqrt(2)), nn.Tanh()]
+        inp = h
+    layers.append(_layer(inp, out, out_gain))
+    return nn.Sequential(*layers)
+
+
+class _Heads:
+    """Log-prob / entropy / sampling shared by both network kinds."""
+
+    discrete: bool
+    logstd: nn.Parameter | None
+
+    def _dist_terms(self, head: torch.Tensor, actions: torch.Tensor):
+        if self.discrete:
+            logp_all = torch.log_softmax(head, dim=-1)
+            logp = logp_all.gather(-1, actions.long().unsqueeze(-1)).squeeze(-1)
+            entropy = -(logp_all.exp() * logp_all).sum(-1)
+            return logp, entropy
+        assert self.logstd is not None
+        logstd = self.logstd.expand_as(head)
+        z = (actions - head) * torch.exp(-logstd)
+        logp = (-0.5 * z * z - logstd - 0.5 * LOG_2PI).sum(-1)
+        entropy = (logstd + 0.5 * (1.0 + LOG_2PI)).sum(-1)
+        return logp, entropy
+
+    def _sample(self, head: torch.Tensor, deterministic: bool) -> torch.Tensor:
+        if self.discrete:
+            if deterministic:
+                return head.argmax(-1)
+            return torch.multinomial(torch.softmax(head, -1), 1).squeeze(-1)
+        if deterministic:
+            return head
+        assert self.logstd is not None
+        return head + torch.randn_like(head) * self.logstd.exp()
+
+
+class MLPActorCritic(nn.Module, _Heads):
+    def __init__(self, obs_dim: int, action_space: spaces.Space, hidden: tuple[int, ...]) -> None:
+        super().__init__()
+        self.discrete = isinstance(action_space, spaces.Discrete)
+        n_out = int(action_space.n) if self.discrete else int(np.prod(action_space.shape))
+        self.actor = _mlp(obs_dim, hidden, n_out, 0.01)
+        self.critic = _mlp(obs_dim, hidden, 1, 1.0)
+        self.logstd = None if self.discrete else nn.Parameter(torch.zeros(n_out))
+
+    def value(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.critic(obs).squeeze(-1)
+
+    def evaluate(self, obs: torch.Tensor, actions: torch.Tensor):
+        """(log-prob, entropy, value) of ``actions`` under the current policy."""
+        logp, ent = self._dist_terms(self.actor(obs), actions)
+        return logp, ent, self.value(obs)
+
+    def entropy(self, obs: torch.Tensor) -> torch.Tensor:
+        head = self.actor(obs)
+        if self.discrete:
+            logp_all = torch.log_softmax(head, -1)
+            return -(logp_all.exp() * logp_all).sum(-1)
+        return self._dist_terms(head, head)[1]
+
+    def act(self, obs: torch.Tensor, deterministic: bool = False) -> torch.Tensor:
+        return self._sample(self.actor(obs), deterministic)
+
+    def rollout_actor(self) -> NumpyMLPPolicy:
+        return NumpyMLPPolicy(self)
+
+
+class NumpyMLPPolicy:
+    """A frozen numpy copy of an :class:`MLPActorCritic` for stepping the envs."""
+
+    def __init__(self, net: MLPActorCritic) -> None:
+        def weights(seq: nn.Sequential) -> list[tuple[np.ndarray, np.ndarray]]:
+            return [(m.weight.detach().numpy().T.astype(np.float64), m.bias.detach().numpy().astype(np.float64))
+                    for m in seq if isinstance(m, nn.Linear)]
+
+        self.actor = weights(net.actor)
+        self.critic = weights(net.critic)
+        self.discrete = net.discrete
+        self.logstd = None if net.logstd is None else net.logstd.detach().numpy().astype(np.float64)
+
+    @staticmethod
+    def _forward(layers: list[tuple[np.ndarray, np.ndarray]], x: np.ndarray) -> np.ndarray:
+        for w, b in layers[:-1]:
+            x = np.tanh(x @ w + b)
+        w, b = layers[-1]
+        return x @ w + b
+
+    def value(self, obs: np.ndarray) -> np.ndarray:
+        return self._forward(self.critic, obs)[..., 0]
+
+    def step(self, obs: np.ndarray, rng: np.random.Generator):
+        """Sample actions for a batch of observations: (actions, log-probs, values, entropies)."""
+        head = self._forward(self.actor, obs)
+        if self.discrete:
+            z = head - head.max(-1, keepdims=True)
+            logp_all = z - np.log(np.exp(z).sum(-1, keepdims=True))
+            # Gumbel-max: one uniform draw per logit, no Python loop over envs
+            g = -np.log(-np.log(rng.random(head.shape)))
+            actions = np.argmax(logp_all + g, axis=-1)
+            logp = np.take_along_axis(logp_all, actions[:, None], -1)[:, 0]
+            entropy = -(np.exp(logp_all) * logp_all).sum(-1)
+        else:
+            assert self.logstd is not None
+            std = np.exp(self.logstd)
+            noise = rng.standard_normal(head.shape)
+            actions = head + noise * std
+            logp = (-0.5 * noise * noise - self.logstd - 0.5 * LOG_2PI).sum(-1)
+            entropy = np.full(head.shape[0], (self.logstd + 0.5 * (1.0 + LOG_2PI)).sum())
+        return actions, logp, self.value(obs), entropy
+
+
+class NatureCNNActorCritic(nn.Module, _Heads):
+    """Nature DQN CNN on 4x84x84 uint8 frames, shared by a categorical actor and the critic."""
+
+    def __init__(self, action_space: spaces.Space, in_channels: int = 4) -> None:
+        super().__init__()
+        if not isinstance(action_space, spaces.Discrete):
+            raise ValueError("the Atari network needs a Discrete action space")
+        self.discrete = True
+        self.logstd = None
+        g = math.sqrt(2)
+        self.trunk = nn.Sequential(
+            self._conv(in_channels, 32, 8, 4, g), nn.ReLU(),
+            self._conv(32, 64, 4, 2, g), nn.ReLU(),
+            self._conv(64, 64, 3, 1, g), nn.ReLU(),
+            nn.Flatten(), _layer(64 * 7 * 7, 512, g), nn.ReLU(),
+        )
+        self.actor = _layer(512, int(action_space.n), 0.01)
+        self.critic = _layer(512, 1, 1.0)
+
+    @staticmethod
+    def _conv(i: int, o: int, k: int, s: int, gain: float) -> nn.Conv2d:
+        c = nn.Conv2d(i, o, k, s)
+        nn.init.orthogonal_(c.weight, gain)
+        nn.init.zeros_(c.bias)
+        return c
+
+    def _features(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.trunk(obs.float() / 255.0)
+
+    def value(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.critic(self._features(obs)).squeeze(-1)
+
+    def evaluate(self, obs: torch.Tensor, actions: torch.Tensor):
+        f = self._features(obs)
+        logp, ent = self._dist_terms(self.actor(f), actions)
+        return logp, ent, self.critic(f).squeeze(-1)
+
+    def entropy(self, obs: torch.Tensor) -> torch.Tensor:
+        logp_all = torch.log_softmax(self.actor(self._features(obs)), -1)
+        return -(logp_all.exp() * logp_all).sum(-1)
+
+    def act(self, obs: torch.Tensor, deterministic: bool = False) -> torch.Tensor:
+        return self._sample(self.actor(self._features(obs)), deterministic)
+
+    def act_value(self, obs: torch.Tensor):
+        """(actions, log-probs, values, entropies) in one trunk pass, for the rollout."""
+        f = self._features(obs)
+        logp_all = torch.log_softmax(self.actor(f), -1)
+        actions = torch.multinomial(logp_all.exp(), 1).squeeze(-1)
+        logp = logp_all.gather(-1, actions.unsqueeze(-1)).squeeze(-1)
+        entropy = -(logp_all.exp() * logp_all).sum(-1)
+        return actions, logp, self.critic(f).squeeze(-1), entropy
+
+
+def build_actor_critic(obs_space: spaces.Box, action_space: spaces.Space, *, atari: bool,
+                       hidden: tuple[int, ...]) -> nn.Module:
+    if atari:
+        return NatureCNNActorCritic(action_space, in_channels=obs_space.shape[0])
+    if len(obs_space.shape) != 1:
+        raise ValueError(
+            f"MLP policies need flat observations, got shape {obs_space.shape}; "
+            "use an Atari env id for pixels or flatten the observation"
+        )
+    return MLPActorCritic(int(obs_space.shape[0]), action_space, hidden)
+
+
+def network_kind(net: nn.Module) -> str:
+    return "cnn" if isinstance(net, NatureCNNActorCritic) else "mlp"
+
+
+def describe(net: nn.Module) -> dict[str, Any]:
+    return {"kind": network_kind(net), "parameters": sum(p.numel() for p in net.parameters())}
