@@ -113,7 +113,7 @@ def warm_up(model: Any, tokenizer: Any, steps: int = 150, batch_size: int = 32, 
         loss.backward()
         opt.step()
     model.eval()
-    return float(loss)
+    return float(loss.detach())
 
 
 def prompt_dataset(tokenizer: Any, n: int = 64, seed: int = 0) -> Any:

@@ -1,0 +1,444 @@
+"""TRL PPO with PPO-BR's adaptive clipping threshold, scalar or per token.
+
+TRL's ``PPOTrainer.train`` is one long function that reads ``args.cliprange`` inside its
+minibatch loop and has no hook between the rollout and the update epochs, which is where
+Algorithm 1 updates epsilon. A callback cannot reach in there, so :class:`PPOBRTrainer`
+writes the iteration itself, on top of the parent's pieces (its models, optimizer,
+accelerator, dataloader, callbacks and logging, and TRL's generation/forward/reward helpers):
+
+1. **rollout** — sample responses, score them, and keep the per-token entropy of the sampling
+   distribution, computed from the logits generation already produced (no extra forward);
+2. **advantages** — KL-shaped token rewards and GAE, as TRL computes them;
+3. **threshold** — ``schedule.update`` with the rollout's mean per-token entropy (normalised
+   by ``log(vocab)``) and its scores as the "episode returns"; in token mode, additionally one
+   threshold per response token from that token's entropy (``PPOBRSchedule.elementwise``);
+4. **epochs** — TRL's minibatch / micro-batch loop with :func:`ppobr.losses.clipped_surrogate`
+   under the response mask, so epsilon may be a scalar or a ``[batch, response]`` tensor.
+
+With a constant schedule the result equals TRL's own ``train`` (the tests check parameters
+after training against the parent, same seed). Metric names follow TRL (``objective/*``,
+``policy/*``, ``loss/*``, ``val/*``), plus ``train/epsilon`` (scalar mode) or
+``train/epsilon_mean|min|max`` (token mode). The schedule's state is written into every
+checkpoint as ``ppobr_schedule.json`` and restored by ``train(resume_from_checkpoint=...)``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+
+from ppobr.gae import compute_gae
+from ppobr.losses import clipped_surrogate, masked_mean, value_loss
+from ppobr.schedules import EpsilonSchedule, PPOBRSchedule, TrainingSignals, as_schedule
+from ppobr_trl._compat import load_ppo
+
+PPOTrainer, PPOConfig = load_ppo()
+
+# TRL's helpers: the parent's own building blocks, imported rather than re-implemented so that
+# generation, padding and reward reading stay exactly TRL's.
+from trl.experimental.ppo.ppo_trainer import (  # noqa: E402
+    INVALID_LOGPROB,
+    batch_generation,
+    forward,
+    masked_whiten,
+    truncate_response,
+)
+from trl.experimental.utils import first_true_indices, get_reward  # noqa: E402
+from trl.models.utils import unwrap_model_for_generation  # noqa: E402
+from trl.trainer.utils import selective_log_softmax  # noqa: E402
+from transformers import GenerationConfig  # noqa: E402
+from transformers.trainer_utils import PREFIX_CHECKPOINT_DIR  # noqa: E402
+
+__all__ = ["PPOBRTrainer", "SCHEDULE_FILE", "VALUE_MODEL_FILE", "token_entropy"]
+
+SCHEDULE_FILE = "ppobr_schedule.json"
+"""Name of the schedule-state file inside each TRL checkpoint folder."""
+VALUE_MODEL_FILE = "ppobr_value_model.pt"
+"""TRL's PPO checkpoints hold only the policy; the critic is saved next to it for resume."""
+
+
+def token_entropy(logits: torch.Tensor) -> torch.Tensor:
+    """Entropy (nats) of the categorical distribution at every position: ``[..., V] -> [...]``."""
+    logp = torch.log_softmax(logits.float(), dim=-1)
+    return -(logp.exp() * logp).sum(-1)
+
+
+@dataclass
+class _Rollout:
+    """One PPO iteration's samples; response tensors are ``[batch, response_length]``."""
+
+    query_responses: torch.Tensor
+    responses: torch.Tensor
+    context_length: int
+    logprobs: torch.Tensor
+    ref_logprobs: torch.Tensor
+    values: torch.Tensor
+    scores: torch.Tensor
+    entropy: torch.Tensor
+    padding_mask: torch.Tensor
+    padding_mask_p1: torch.Tensor
+    sequence_lengths: torch.Tensor
+    vocab_size: int
+
+
+class PPOBRTrainer(PPOTrainer):  # type: ignore[misc,valid-type]
+    """``trl.experimental.ppo.PPOTrainer`` whose clip range follows an ``EpsilonSchedule``.
+
+    Takes the parent's arguments plus:
+
+    Args:
+        epsilon: the threshold schedule (e.g. ``PPOBRSchedule()``); a float means a constant
+            threshold; ``None`` means ``args.cliprange`` held constant (plain TRL PPO).
+        token_level: one threshold per response token from that token's entropy (needs a
+            ``PPOBRSchedule`` or a subclass: anything with ``elementwise``).
+    """
+
+    def __init__(self, *args: Any, epsilon: float | EpsilonSchedule | None = None,
+                 token_level: bool = False, **kwargs: Any) -> None:
+        config = kwargs.get("args", args[0] if args else None)
+        if not isinstance(config, PPOConfig):
+            raise TypeError(f"args must be a trl.experimental.ppo.PPOConfig, got {type(config).__name__}")
+        self.schedule: EpsilonSchedule = as_schedule(config.cliprange if epsilon is None else epsilon)
+        if not isinstance(token_level, bool):
+            raise TypeError(f"token_level must be a bool, got {type(token_level).__name__}")
+        if token_level and not isinstance(self.schedule, PPOBRSchedule):
+            raise TypeError(
+                f"token_level=True needs a PPOBRSchedule (it has the element-wise formula); got "
+                f"{type(self.schedule).__name__}. Use token_level=False for other schedules."
+            )
+        self.token_level = token_level
+        self.ppobr_iteration = 0
+        super().__init__(*args, **kwargs)
+
+    # ------------------------------------------------------------------------------ training
+    def train(self, resume_from_checkpoint: str | None = None) -> None:  # noqa: C901
+        args = self.args
+        accelerator = self.accelerator
+        device = accelerator.device
+        self._generation_kwargs = {"max_new_tokens": args.response_length,
+                                   "temperature": args.temperature + 1e-7,
+                                   "top_k": 0.0, "top_p": 1.0, "do_sample": True}
+        generation_config = GenerationConfig(**self._generation_kwargs)
+
+        def batches():
+            while True:
+                yield from self.dataloader
+
+        batch_stream = batches()
+        accelerator.print("===training policy (PPO-BR)===")
+        self._start_time = time.time()
+        self.model.train()
+        self._init_state()
+        first = 1
+        if resume_from_checkpoint is not None:
+            first = self._resume(resume_from_checkpoint) + 1
+            for _ in range(first - 1):  # keep the prompt order of an uninterrupted run
+                next(batch_stream)
+        self.control = self.callback_handler.on_train_begin(args, self.state, self.control)
+
+        for update in range(first, args.num_total_batches + 1):
+            self.state.episode += args.batch_size
+            queries = next(batch_stream)["input_ids"].to(device)
+            rollout = self._rollout(queries, generation_config)
+            advantages, returns, kl, non_score = self._advantages(rollout)
+            epsilon = self._next_threshold(rollout, update)
+            stats = self._ppo_epochs(rollout, advantages, returns, epsilon)
+            self._log_iteration(rollout, stats, epsilon, kl, non_score)
+            self.ppobr_iteration += 1
+
+            self.lr_scheduler.step()
+            self.control = self.callback_handler.on_step_end(args, self.state, self.control)
+            if self.control.should_save:
+                self._save_checkpoint(self.model, trial=None)
+                self.control = self.callback_handler.on_save(args, self.state, self.control)
+            if args.num_sample_generations > 0 and (update - 1) % self.sample_generations_freq == 0:
+                self.generate_completions(sampling=True)
+
+        self.control = self.callback_handler.on_train_end(args, self.state, self.control)
+        if self.control.should_save:
+            self._save_checkpoint(self.model, trial=None)
+            self.control = self.callback_handler.on_save(args, self.state, self.control)
+
+    def _init_state(self) -> None:
+        """Trainer-state bookkeeping as the parent sets it up (steps, logging/save cadence)."""
+        args, state = self.args, self.state
+        state.global_step = 0
+        state.episode = 0
+        state.max_steps = args.num_total_batches
+        state.num_train_epochs = args.total_episodes / self.train_dataset_len
+        for name in ("logging_steps", "eval_steps", "save_steps"):
+            value = getattr(args, name)
+            if value is not None:
+                setattr(state, name, math.ceil(state.max_steps * value) if value < 1 else value)
+
+    # ------------------------------------------------------------------------------ 1. rollout
+    @torch.no_grad()
+    def _rollout(self, queries: torch.Tensor, generation_config: GenerationConfig) -> _Rollout:
+        args, model, pad_id = self.args, self.model, self.processing_class.pad_token_id
+        context_length = queries.shape[1]
+        with unwrap_model_for_generation(
+            model, self.accelerator, gather_deepspeed3_params=args.ds3_gather_for_generation,
+            generation_kwargs=self._generation_kwargs,
+        ) as unwrapped:
+            query_responses, gen_logits = batch_generation(
+                unwrapped.policy, queries, args.local_rollout_forward_batch_size, pad_id,
+                generation_config)
+
+        parts: dict[str, list[torch.Tensor]] = {k: [] for k in
+                                                ("resp", "post", "lp", "ref", "val", "score", "ent", "len")}
+        step = args.local_rollout_forward_batch_size
+        critic = self.accelerator.unwrap_model(model).value_model
+        for i in range(0, queries.shape[0], step):
+            query, query_response = queries[i:i + step], query_responses[i:i + step]
+            response = query_response[:, context_length:]
+            logits = gen_logits[i:i + step]
+            parts["lp"].append(selective_log_softmax(logits, response))
+            # PPO-BR's entropy signal: the sampling distribution's entropy at each response
+            # token, from the logits generation already returned (temperature applied).
+            parts["ent"].append(token_entropy(logits))
+            ref_model = self.ref_model
+            if ref_model is None:
+                with self.null_ref_context():
+                    ref_out = forward(model.policy, query_response, pad_id)
+            else:
+                ref_out = forward(ref_model, query_response, pad_id)
+            ref_logits = ref_out.logits[:, context_length - 1:-1] / (args.temperature + 1e-7)
+            parts["ref"].append(selective_log_softmax(ref_logits, response))
+
+            post = response
+            if self.stop_token_id is not None:
+                post = truncate_response(self.stop_token_id, pad_id, response)
+            full_value, _, _ = get_reward(critic, query_response, pad_id, context_length)
+            _, score, _ = get_reward(self.reward_model, torch.cat((query, post), 1), pad_id,
+                                     context_length)
+            parts["resp"].append(response)
+            parts["post"].append(post)
+            parts["val"].append(full_value[:, context_length - 1:-1].squeeze(-1))
+            parts["score"].append(score)
+            parts["len"].append(first_true_indices(post == pad_id) - 1)
+        cat = {k: torch.cat(v, 0) for k, v in parts.items()}
+        responses, post, scores = cat["resp"], cat["post"], cat["score"]
+        if args.missing_eos_penalty is not None:
+            has_eos = torch.any(post == self.processing_class.eos_token_id, dim=-1)
+            scores[~has_eos] -= args.missing_eos_penalty
+
+        # Tokens after a response's end are padding; the value of the token just after the
+        # end is still kept (TRL's "p1" mask), as it bootstraps the last real step.
+        idx = torch.arange(responses.shape[1], device=responses.device).repeat(responses.shape[0], 1)
+        seq_len = cat["len"]
+        padding_mask = idx > seq_len.unsqueeze(1)
+        padding_mask_p1 = idx > (seq_len + 1).unsqueeze(1)
+        return _Rollout(
+            query_responses=query_responses, responses=responses, context_length=context_length,
+            logprobs=cat["lp"].masked_fill(padding_mask, INVALID_LOGPROB),
+            ref_logprobs=cat["ref"].masked_fill(padding_mask, INVALID_LOGPROB),
+            values=cat["val"].masked_fill(padding_mask_p1, 0), scores=scores,
+            entropy=cat["ent"], padding_mask=padding_mask, padding_mask_p1=padding_mask_p1,
+            sequence_lengths=seq_len, vocab_size=int(gen_logits.shape[-1]))
+
+    # ------------------------------------------------------------------------------ 2. advantages
+    @torch.no_grad()
+    def _advantages(self, r: _Rollout) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        args = self.args
+        log_ratio_ref = r.ref_logprobs - r.logprobs
+        kl = -log_ratio_ref if args.kl_estimator == "k1" else log_ratio_ref.exp() - 1 - log_ratio_ref
+        non_score = -args.kl_coef * kl
+        rewards = non_score.clone()
+        rows = torch.arange(rewards.size(0), device=rewards.device)
+        # The score lands on the token after the response's last one when there is room
+        # (the EOS position), else on the last token — TRL's convention.
+        end = torch.where(r.sequence_lengths + 1 < rewards.size(1), r.sequence_lengths + 1,
+                          r.sequence_lengths)
+        rewards[rows, end] += r.scores
+        if args.whiten_rewards:
+            rewards = masked_whiten(rewards, mask=~r.padding_mask_p1, shift_mean=False)
+            rewards = rewards.masked_fill(r.padding_mask_p1, 0)
+        # Token steps are time; the response never "truncates": the sequence ends after the
+        # last position, so that step is terminal (no bootstrap), as in TRL.
+        values_t = r.values.T
+        next_values = torch.cat([values_t[1:], torch.zeros_like(values_t[:1])], 0)
+        terminal = torch.zeros_like(values_t, dtype=torch.bool)
+        terminal[-1] = True
+        adv_t, ret_t = compute_gae(rewards.T, values_t, next_values, terminal,
+                                   torch.zeros_like(terminal), args.gamma, args.lam)
+        advantages = masked_whiten(adv_t.T, ~r.padding_mask).masked_fill(r.padding_mask, 0)
+        return advantages, ret_t.T, kl, non_score
+
+    # ------------------------------------------------------------------------------ 3. threshold
+    @torch.no_grad()
+    def _next_threshold(self, r: _Rollout, update: int) -> float | torch.Tensor:
+        """Algorithm 1's step: update the schedule from this rollout, before the epochs."""
+        valid = (~r.padding_mask).to(r.entropy.dtype)
+        local = torch.stack([(r.entropy * valid).sum(), valid.sum()])
+        total = self.accelerator.reduce(local, reduction="sum") if self.accelerator.num_processes > 1 else local
+        mean_entropy = float(total[0] / total[1].clamp(min=1.0))
+        scores = self.accelerator.gather_for_metrics(r.scores).float().cpu().tolist()
+        max_entropy = math.log(r.vocab_size)  # log|V|: the uniform next-token distribution
+        signals = TrainingSignals(
+            iteration=self.ppobr_iteration,
+            progress=min(1.0, (update - 1) / max(1, self.args.num_total_batches)),
+            entropy=mean_entropy, max_entropy=max_entropy, episode_returns=tuple(scores))
+        eps = float(self.schedule.update(signals))
+        if not (math.isfinite(eps) and eps > 0):
+            raise ValueError(f"the schedule returned clip threshold {eps!r}; it must be finite > 0")
+        self._last_entropy = mean_entropy
+        if not self.token_level:
+            return eps
+        assert isinstance(self.schedule, PPOBRSchedule)
+        return self.schedule.elementwise(r.entropy, max_entropy=max_entropy)
+
+    # ------------------------------------------------------------------------------ 4. epochs
+    def _ppo_epochs(self, r: _Rollout, advantages: torch.Tensor, returns: torch.Tensor,
+                    epsilon: float | torch.Tensor) -> dict[str, torch.Tensor]:
+        args, accelerator, model = self.args, self.accelerator, self.model
+        shape = (args.num_ppo_epochs, args.num_mini_batches, args.gradient_accumulation_steps)
+        stats = {k: torch.zeros(shape, device=accelerator.device) for k in
+                 ("approxkl", "pg_clipfrac", "pg_loss", "vf_loss", "vf_clipfrac", "entropy", "ratio")}
+        ctx = r.context_length
+        for epoch in range(args.num_ppo_epochs):
+            order = np.random.permutation(args.local_batch_size)
+            for mb, mb_start in enumerate(range(0, args.local_batch_size, args.local_mini_batch_size)):
+                mini = order[mb_start:mb_start + args.local_mini_batch_size]
+                for ga, mu_start in enumerate(range(0, args.local_mini_batch_size,
+                                                    args.per_device_train_batch_size)):
+                    idx = mini[mu_start:mu_start + args.per_device_train_batch_size]
+                    with accelerator.accumulate(model):
+                        out, vpred_all = forward(model, r.query_responses[idx],
+                                                 self.processing_class.pad_token_id)
+                        logits = out.logits[:, ctx - 1:-1] / (args.temperature + 1e-7)
+                        resp_mask = ~r.padding_mask[idx]
+                        new_lp = selective_log_softmax(logits, r.responses[idx])
+                        new_lp = new_lp.masked_fill(r.padding_mask[idx], INVALID_LOGPROB)
+                        vpred = vpred_all[:, ctx - 1:-1].squeeze(-1).masked_fill(r.padding_mask_p1[idx], 0)
+                        eps = epsilon[idx] if isinstance(epsilon, torch.Tensor) else epsilon
+                        pg = clipped_surrogate(new_lp, r.logprobs[idx], advantages[idx], eps,
+                                               mask=resp_mask)
+                        v_mask = ~r.padding_mask_p1[idx]
+                        vf = value_loss(vpred, returns[idx], old_values=r.values[idx],
+                                        clip=args.cliprange_value, mask=v_mask)
+                        loss = pg.loss + args.vf_coef * vf
+                        accelerator.backward(loss)
+                        self.optimizer.step()
+                        self.optimizer.zero_grad()
+                    with torch.no_grad():
+                        ratio = (new_lp - r.logprobs[idx]).exp()
+                        adv = advantages[idx]
+                        lo = 1.0 - eps
+                        hi = 1.0 + eps
+                        # TRL's clip fraction: tokens where the clipped term is the active one.
+                        active = -adv * torch.minimum(torch.maximum(ratio, torch.as_tensor(lo)),
+                                                      torch.as_tensor(hi)) > -adv * ratio
+                        old_v = r.values[idx]
+                        v_clip = old_v + (vpred - old_v).clamp(-args.cliprange_value, args.cliprange_value)
+                        v_clipped = (v_clip - returns[idx]) ** 2 > (vpred - returns[idx]) ** 2
+                        at = (epoch, mb, ga)
+                        stats["approxkl"][at] = 0.5 * ((new_lp - r.logprobs[idx]) ** 2).mean()
+                        stats["pg_clipfrac"][at] = masked_mean(active.float(), resp_mask)
+                        stats["pg_loss"][at] = pg.loss.detach()
+                        stats["vf_loss"][at] = vf.detach()
+                        stats["vf_clipfrac"][at] = masked_mean(v_clipped.float(), v_mask)
+                        stats["entropy"][at] = masked_mean(token_entropy(logits), resp_mask)
+                        stats["ratio"][at] = pg.ratio_mean
+        return stats
+
+    # ------------------------------------------------------------------------------ logging
+    @torch.no_grad()
+    def _log_iteration(self, r: _Rollout, stats: dict[str, torch.Tensor],
+                       epsilon: float | torch.Tensor, kl: torch.Tensor, non_score: torch.Tensor) -> None:
+        acc = self.accelerator
+
+        def avg(x: torch.Tensor) -> float:
+            return acc.gather_for_metrics(x).mean().item()
+
+        valid = ~r.padding_mask
+        m: dict[str, float] = {
+            "eps": int(self.state.episode / (time.time() - self._start_time)),
+            "objective/kl": avg(kl.sum(1).mean()),
+            "objective/entropy": avg(((-r.logprobs) * valid.float()).sum(1).mean()),
+            "objective/non_score_reward": avg(non_score.sum(1).mean()),
+            "objective/rlhf_reward": avg(non_score.sum(1).mean() + r.scores.mean()),
+            "objective/scores": avg(r.scores.mean()),
+            "policy/approxkl_avg": avg(stats["approxkl"]),
+            "policy/clipfrac_avg": avg(stats["pg_clipfrac"]),
+            "loss/policy_avg": avg(stats["pg_loss"]),
+            "loss/value_avg": avg(stats["vf_loss"]),
+            "val/clipfrac_avg": avg(stats["vf_clipfrac"]),
+            "policy/entropy_avg": avg(stats["entropy"]),
+            "val/ratio": avg(stats["ratio"]),
+            "val/ratio_var": acc.gather_for_metrics(stats["ratio"]).var().item(),
+            "val/num_eos_tokens": (r.responses == self.processing_class.eos_token_id).sum().item(),
+            "lr": self.lr_scheduler.get_last_lr()[0],
+            "episode": self.state.episode,
+            "train/rollout_entropy": self._last_entropy,
+        }
+        if isinstance(epsilon, torch.Tensor):
+            e = epsilon[valid] if bool(valid.any()) else epsilon.reshape(-1)
+            m["train/epsilon_mean"] = float(e.mean())
+            m["train/epsilon_min"] = float(e.min())
+            m["train/epsilon_max"] = float(e.max())
+        else:
+            m["train/epsilon"] = float(epsilon)
+        self.state.epoch = self.state.episode / self.train_dataset_len
+        self.state.global_step += 1
+        self.log(m)
+
+    # ------------------------------------------------------------------------------ checkpoints
+    def _save_checkpoint(self, model: Any, trial: Any) -> None:
+        super()._save_checkpoint(model, trial)
+        if not self.args.should_save:
+            return
+        folder = os.path.join(self._get_output_dir(trial=trial),
+                              f"{PREFIX_CHECKPOINT_DIR}-{self.state.global_step}")
+        state = {"schedule": self.schedule.state_dict(), "iteration": self.ppobr_iteration,
+                 "episode": self.state.episode, "token_level": self.token_level}
+        with open(os.path.join(folder, SCHEDULE_FILE), "w", encoding="utf-8") as f:
+            json.dump(state, f)
+        critic = self.accelerator.unwrap_model(self.model).value_model
+        torch.save(critic.state_dict(), os.path.join(folder, VALUE_MODEL_FILE))
+
+    def _resume(self, checkpoint: str) -> int:
+        """Restore schedule, counters, policy, critic, optimizer and LR schedule; return the step."""
+        path = os.path.join(checkpoint, SCHEDULE_FILE)
+        if not os.path.isfile(path):
+            raise FileNotFoundError(
+                f"{checkpoint} has no {SCHEDULE_FILE}: it was not written by PPOBRTrainer, so the "
+                "schedule state cannot be restored; start a fresh run instead")
+        with open(path, encoding="utf-8") as f:
+            saved = json.load(f)
+        self.schedule.load_state_dict(saved["schedule"])
+        self.ppobr_iteration = int(saved["iteration"])
+        from transformers import TrainerState
+
+        trainer_state = TrainerState.load_from_json(os.path.join(checkpoint, "trainer_state.json"))
+        self.state.global_step = trainer_state.global_step
+        self.state.episode = int(saved["episode"])
+        self.state.log_history = trainer_state.log_history
+        unwrapped = self.accelerator.unwrap_model(self.model)
+        self._load_policy_weights(unwrapped.policy, checkpoint)
+        unwrapped.value_model.load_state_dict(
+            torch.load(os.path.join(checkpoint, VALUE_MODEL_FILE), weights_only=True))
+        self._load_optimizer_and_scheduler(checkpoint)
+        return self.state.global_step
+
+    @staticmethod
+    def _load_policy_weights(policy: torch.nn.Module, checkpoint: str) -> None:
+        st = os.path.join(checkpoint, "model.safetensors")
+        if os.path.isfile(st):
+            from safetensors.torch import load_file
+
+            state = load_file(st)
+        else:
+            state = torch.load(os.path.join(checkpoint, "pytorch_model.bin"), weights_only=True)
+        missing, unexpected = policy.load_state_dict(state, strict=False)
+        # Tied embeddings are stored once; anything else missing means a different model.
+        missing = [k for k in missing if not k.endswith("lm_head.weight")]
+        if missing or unexpected:
+            raise ValueError(f"checkpoint {checkpoint} does not match the policy: missing "
+                             f"{missing[:5]}, unexpected {unexpected[:5]}")
