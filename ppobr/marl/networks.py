@@ -166,8 +166,8 @@ class ValueNorm:
         self.stats = [RunningMeanStd(()) for _ in range(max(self.groups) + 1)]
 
     def _mean_std(self) -> tuple[torch.Tensor, torch.Tensor]:
-        mean = torch.tensor([self.stats[g].mean for g in self.groups], dtype=torch.float32)
-        var = torch.tensor([self.stats[g].var for g in self.groups], dtype=torch.float32)
+        mean = torch.tensor([float(self.stats[g].mean) for g in self.groups], dtype=torch.float32)
+        var = torch.tensor([float(self.stats[g].var) for g in self.groups], dtype=torch.float32)
         return mean, torch.sqrt(var + 1e-8)
 
     def update(self, returns: torch.Tensor, alive: torch.Tensor) -> None:

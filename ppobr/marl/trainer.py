@@ -233,7 +233,7 @@ class MARLTrainer:
                 self.optimizer.step()
                 for k, v in (("policy_loss", pg.loss), ("value_loss", v_loss), ("entropy_loss", ent_loss),
                              ("approx_kl", pg.approx_kl), ("clip_fraction", pg.clip_fraction)):
-                    stats[k].append(float(v))
+                    stats[k].append(float(v.detach()))
         self.iteration += 1
         self.last_diag = {"approx_kl": _mean(stats["approx_kl"]), "clip_fraction": _mean(stats["clip_fraction"])}
 

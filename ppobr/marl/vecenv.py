@@ -231,9 +231,9 @@ class MultiAgentVecEnv:
                     self._state[e] = self._global_state(e, self._obs[e])
             else:
                 if final_state is not None:
-                    row = np.zeros_like(self._obs[e])
-                    self._write_obs(e, obs, [a for a in acted if a in obs], row)
-                    final_state[e] = self._global_state(e, row)
+                    rows = np.zeros_like(self._obs[: e + 1])
+                    self._write_obs(e, obs, [a for a in acted if a in obs], rows)
+                    final_state[e] = self._global_state(e, rows[e])
                 episodes.append(EpisodeRecord(
                     returns={a: float(self._ep_return[e, i]) for i, a in enumerate(self.spec.agents)
                              if self._ep_present[e, i]},

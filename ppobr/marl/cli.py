@@ -1,0 +1,45 @@
+"""``ppobr train-marl``: the multi-agent trainer's command line (tyro over :class:`MARLConfig`).
+
+    ppobr train-marl --env mpe2.simple_spread_v3 --schedule ppobr --per-agent \
+        --algo mappo --total-timesteps 200000 --run-dir runs/spread
+
+Bad input raises ValueError / ImportError / CheckpointError, which ``ppobr.cli`` turns into one
+``error:`` line and exit status 2.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from collections.abc import Sequence
+
+__all__ = ["train_main", "parse_config"]
+
+
+def parse_config(argv: Sequence[str]):
+    import tyro
+
+    from ppobr.marl.config import MARLConfig
+
+    return tyro.cli(MARLConfig, args=list(argv), prog="ppobr train-marl")
+
+
+def train_main(argv: Sequence[str]) -> int:
+    from ppobr.marl.trainer import MARLTrainer
+
+    cfg = parse_config(argv)
+    trainer = MARLTrainer(cfg)
+    try:
+        rows = trainer.train()
+    finally:
+        trainer.close()
+    last = next((r for r in reversed(rows) if r.get("episode_return_mean") is not None), None)
+    summary = {
+        "iterations": trainer.iteration,
+        "global_step": trainer.global_step,
+        "episode_return_mean": None if last is None else last["episode_return_mean"],
+        "epsilon": {a: float(e) for a, e in zip(trainer.spec.agents, trainer.epsilons())},
+        "run_dir": cfg.run_dir,
+    }
+    print(json.dumps(summary), file=sys.stdout)
+    return 0

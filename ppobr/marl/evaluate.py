@@ -1,0 +1,142 @@
+"""Evaluating a trained multi-agent run: ``ppobr evaluate RUN_DIR`` dispatches here.
+
+The policy is rebuilt from the run's ``config.json`` and ``checkpoints/latest.pt`` (loaded as
+data only), and played for a number of episodes on a fresh env copy, each reset with
+``seed + episode``. The result is the team's mean per-agent return and each agent's.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from ppobr.checkpoint import CheckpointError, load_checkpoint
+from ppobr.marl.config import MARLConfig
+from ppobr.marl.envs import describe_env, load_env_factory
+from ppobr.marl.networks import ActorCritic
+from ppobr.runlog import RunDir
+
+__all__ = ["MARLPolicy", "load_policy", "evaluate_policy", "evaluate_run"]
+
+
+class MARLPolicy:
+    """A trained actor that maps a Parallel env's observation dict to an action dict."""
+
+    def __init__(self, agent: ActorCritic) -> None:
+        self.agent = agent.eval()
+        self.spec = agent.spec
+        self.index = {a: i for i, a in enumerate(self.spec.agents)}
+
+    def act(self, observations: dict[str, Any], deterministic: bool = True) -> dict[str, Any]:
+        spec = self.spec
+        obs = torch.zeros(1, spec.num_agents, spec.max_obs_dim)
+        for a, o in observations.items():
+            i = self.index[a]
+            obs[0, i, : spec.obs_dims[i]] = torch.as_tensor(np.asarray(o, np.float32).reshape(-1))
+        with torch.no_grad():
+            action, _, _ = self.agent.act(obs, deterministic=deterministic)
+        out: dict[str, Any] = {}
+        for a in observations:
+            i = self.index[a]
+            if spec.discrete:
+                out[a] = int(action[0, i])
+            else:
+                d = spec.action_dims[i]
+                out[a] = np.clip(action[0, i, :d].numpy(), spec.action_low[i], spec.action_high[i]).astype(np.float32)
+        return out
+
+
+def load_policy(run_dir: str | Path) -> tuple[MARLPolicy, MARLConfig]:
+    """The actor of the run's latest checkpoint, and the run's config."""
+    rd = RunDir(run_dir)
+    data = rd.read_config()
+    if data.get("kind") != "marl":
+        raise ValueError(f"{run_dir} is not a multi-agent run (config kind {data.get('kind')!r})")
+    cfg = MARLConfig.from_dict({**data, "resume": False})
+    ck = load_checkpoint(rd.latest_checkpoint)
+    if ck.get("kind") != "marl":
+        raise CheckpointError(f"{rd.latest_checkpoint} is not a multi-agent checkpoint")
+    env = load_env_factory(cfg.env, cfg.env_kwargs_dict())()
+    try:
+        spec = describe_env(env)
+    finally:
+        env.close()
+    if list(spec.agents) != list(data.get("agents", spec.agents)):
+        raise ValueError(f"the env's agents {list(spec.agents)} differ from the run's {data.get('agents')}")
+    agent = ActorCritic(spec, centralized=cfg.algo == "mappo", share=cfg.share_parameters,
+                        hidden=cfg.hidden_size)
+    try:
+        agent.load_state_dict(ck["model"])
+    except RuntimeError as exc:
+        raise CheckpointError(f"{rd.latest_checkpoint} does not match the run's config ({exc})") from None
+    return MARLPolicy(agent), cfg
+
+
+def evaluate_policy(policy: MARLPolicy, make_env, episodes: int, seed: int,
+                    deterministic: bool = True, video: str | None = None) -> dict[str, Any]:
+    """Play ``episodes`` episodes; return team and per-agent mean returns."""
+    agents = policy.spec.agents
+    per_agent: dict[str, list[float]] = {a: [] for a in agents}
+    team, lengths = [], []
+    env = make_env()
+    frames: list[np.ndarray] = []
+    try:
+        for ep in range(episodes):
+            obs, _ = env.reset(seed=seed + ep)
+            ret = {a: 0.0 for a in env.agents}
+            steps = 0
+            while env.agents:
+                actions = policy.act({a: obs[a] for a in env.agents}, deterministic=deterministic)
+                obs, rew, _, _, _ = env.step(actions)
+                for a, r in rew.items():
+                    ret[a] = ret.get(a, 0.0) + float(r)
+                steps += 1
+                if video is not None and ep == 0:
+                    frames.append(np.asarray(env.render()))
+            for a, r in ret.items():
+                per_agent[a].append(r)
+            team.append(float(np.mean(list(ret.values()))))
+            lengths.append(steps)
+    finally:
+        env.close()
+    if video is not None:
+        _write_video(frames, Path(video))
+    result: dict[str, Any] = {
+        "episodes": episodes,
+        "mean_return": float(np.mean(team)),
+        "std_return": float(np.std(team)),
+        "mean_length": float(np.mean(lengths)),
+        "deterministic": deterministic,
+    }
+    for a in agents:
+        result[f"mean_return/{a}"] = float(np.mean(per_agent[a])) if per_agent[a] else math.nan
+    return result
+
+
+def _write_video(frames: list[np.ndarray], directory: Path) -> None:
+    try:
+        from gymnasium.utils.save_video import save_video
+    except ImportError as exc:  # pragma: no cover
+        raise ImportError(f"writing a video needs gymnasium's save_video ({exc})") from None
+    directory.mkdir(parents=True, exist_ok=True)
+    try:
+        save_video(frames, str(directory), fps=15, name_prefix="marl-episode")
+    except ImportError as exc:
+        raise ImportError(f"writing a video needs moviepy ({exc}); pip install moviepy") from None
+
+
+def evaluate_run(run_dir: str, episodes: int = 10, video: str | None = None, seed: int = 10_000,
+                 deterministic: bool = True) -> dict[str, Any]:
+    """``ppobr evaluate`` for runs whose config.json has ``"kind": "marl"``."""
+    policy, cfg = load_policy(run_dir)
+    kwargs = cfg.env_kwargs_dict()
+    if video is not None:
+        kwargs["render_mode"] = "rgb_array"
+    make_env = load_env_factory(cfg.env, kwargs)
+    result = evaluate_policy(policy, make_env, episodes, seed, deterministic, video)
+    result["run_dir"] = str(run_dir)
+    return result
