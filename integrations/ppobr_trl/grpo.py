@@ -1,1 +1,236 @@
-class GRPOBRTrainer: pass
+"""TRL GRPO with PPO-BR's adaptive clipping threshold driving GRPO's low/high clip.
+
+GRPO's "PPO iteration" is one generation batch: it is sampled and scored once, then reused for
+``num_iterations`` passes (``steps_per_generation`` optimizer micro-steps each). The schedule is
+updated once per generation batch, from
+
+* the mean per-token entropy of the policy that generated it, over completion tokens, and
+* the batch's rewards (GRPO's weighted sum over reward functions) as the "episode returns",
+
+and sets ``epsilon_low`` to the schedule's threshold and ``epsilon_high`` to the same threshold
+times the configured ratio ``epsilon_high / epsilon`` (1 unless you asked for DAPO's clip-higher),
+so PPO-BR moves the trust region and the user's asymmetry is kept.
+
+Where the entropy comes from, at no extra forward pass:
+
+* off-policy (``num_iterations > 1`` or more generation steps than accumulation steps): GRPO
+  already runs the generating policy over the batch for ``old_per_token_logps``; that pass is
+  asked for entropies too, and they are kept with the batch (``ppobr_entropy``) so token-level
+  thresholds come from the generating policy's entropy, fixed for the iteration;
+* on-policy: GRPO skips that pass (the ratio is identically 1, so clipping is inert). The
+  first loss forward after generation runs on the unchanged generating policy; the schedule is
+  updated from its entropies (that micro-batch's share of the batch) right after the forward,
+  before the clip is applied.
+
+Token mode: ``epsilon_low``/``epsilon_high`` become ``[batch, completion]`` tensors for the
+duration of each loss call (GRPO's clamp and clip-ratio metrics broadcast them); scalars
+outside it. Metrics: ``epsilon`` (scalar) or ``epsilon_mean|min|max`` (token), reported as
+``train/epsilon...`` by TRL's loggers. Schedule state lives in each checkpoint as
+``ppobr_schedule.json`` and is restored by ``train(resume_from_checkpoint=...)``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from typing import Any
+
+import torch
+
+from ppobr.schedules import EpsilonSchedule, PPOBRSchedule, TrainingSignals, as_schedule
+from ppobr_trl._compat import load_grpo
+from ppobr_trl.ppo import SCHEDULE_FILE, token_entropy  # noqa: F401  (token_entropy re-exported)
+
+GRPOTrainer, GRPOConfig = load_grpo()
+
+from transformers.trainer_utils import PREFIX_CHECKPOINT_DIR  # noqa: E402
+
+__all__ = ["GRPOBRTrainer"]
+
+_CLIPPED_LOSSES = ("grpo", "bnpo", "dr_grpo", "dapo", "luspo")
+
+
+class GRPOBRTrainer(GRPOTrainer):  # type: ignore[misc,valid-type]
+    """``trl.GRPOTrainer`` whose clip range follows an ``EpsilonSchedule``.
+
+    Takes the parent's arguments plus:
+
+    Args:
+        epsilon: the threshold schedule; a float means constant; ``None`` means
+            ``args.epsilon`` held constant (plain GRPO).
+        token_level: one threshold per completion token (needs a ``PPOBRSchedule`` and
+            ``importance_sampling_level="token"``).
+    """
+
+    def __init__(self, *args: Any, epsilon: float | EpsilonSchedule | None = None,
+                 token_level: bool = False, **kwargs: Any) -> None:
+        config = kwargs.get("args", args[1] if len(args) > 1 else None)
+        if not isinstance(config, GRPOConfig):
+            raise TypeError(f"args must be a trl.GRPOConfig, got {type(config).__name__}")
+        if config.loss_type not in _CLIPPED_LOSSES:
+            raise ValueError(
+                f"loss_type={config.loss_type!r} does not use a two-sided clip range, so PPO-BR "
+                f"has nothing to drive; use one of {_CLIPPED_LOSSES}")
+        if getattr(config, "use_liger_kernel", False):
+            raise ValueError("use_liger_kernel=True fixes the clip range inside the Liger loss at "
+                             "construction; GRPOBRTrainer needs use_liger_kernel=False")
+        if not isinstance(token_level, bool):
+            raise TypeError(f"token_level must be a bool, got {type(token_level).__name__}")
+        self.schedule: EpsilonSchedule = as_schedule(config.epsilon if epsilon is None else epsilon)
+        if token_level:
+            if not isinstance(self.schedule, PPOBRSchedule):
+                raise TypeError(f"token_level=True needs a PPOBRSchedule (element-wise formula); got "
+                                f"{type(self.schedule).__name__}")
+            if config.importance_sampling_level != "token":
+                raise ValueError("token_level=True needs importance_sampling_level='token' (a "
+                                 "sequence-level ratio has no per-token clip)")
+        self.token_level = token_level
+        high = config.epsilon if config.epsilon_high is None else config.epsilon_high
+        self._high_ratio = float(high) / float(config.epsilon)
+        self.ppobr_iteration = 0
+        self._collect_old_entropy = False
+        self._old_entropy: torch.Tensor | None = None
+        self._pending_update = False
+        self._rewards: torch.Tensor | None = None
+        super().__init__(*args, **kwargs)
+        self._set_scalar(self.schedule.value)
+
+    # ------------------------------------------------------------------------------ helpers
+    def _set_scalar(self, eps: float) -> None:
+        if not (math.isfinite(eps) and eps > 0):
+            raise ValueError(f"the schedule returned clip threshold {eps!r}; it must be finite > 0")
+        self.epsilon_low = float(eps)
+        self.epsilon_high = float(eps) * self._high_ratio
+
+    def _max_entropy(self) -> float:
+        model = self.accelerator.unwrap_model(self.model)
+        return math.log(int(model.config.get_text_config().vocab_size))
+
+    def _update_schedule(self, entropy: torch.Tensor, mask: torch.Tensor) -> None:
+        """One PPO-BR step from per-token entropies (under ``mask``) and the stored rewards."""
+        m = mask.to(entropy.dtype)
+        local = torch.stack([(entropy.detach() * m).sum(), m.sum()])
+        total = self.accelerator.reduce(local, reduction="sum") if self.accelerator.num_processes > 1 else local
+        rewards = self._rewards if self._rewards is not None else torch.zeros(0)
+        rewards = rewards[~torch.isnan(rewards)]
+        steps = max(1, int(self.state.max_steps or 1))
+        signals = TrainingSignals(
+            iteration=self.ppobr_iteration, progress=min(1.0, self.state.global_step / steps),
+            entropy=float(total[0] / total[1].clamp(min=1.0)), max_entropy=self._max_entropy(),
+            episode_returns=tuple(rewards.float().cpu().tolist()))
+        self._set_scalar(float(self.schedule.update(signals)))
+        self.ppobr_iteration += 1
+        self._pending_update = False
+
+    # ------------------------------------------------------------------------------ hooks
+    def _calculate_rewards(self, inputs: Any, prompts: Any, completions: Any,
+                           completion_ids_list: Any) -> torch.Tensor:
+        per_func = super()._calculate_rewards(inputs, prompts, completions, completion_ids_list)
+        # GRPO's own aggregate (weighted sum over reward functions), for the reward signal.
+        weights = self.reward_weights.to(per_func.device).unsqueeze(0)
+        rewards = (per_func * weights).nansum(dim=1)
+        rewards[torch.isnan(per_func).all(dim=1)] = torch.nan
+        self._rewards = rewards.detach()
+        return per_func
+
+    def _generate_and_score_completions(self, inputs: Any) -> dict[str, Any]:
+        training = self.model.training
+        self._collect_old_entropy = training
+        self._old_entropy = None
+        try:
+            output = super()._generate_and_score_completions(inputs)
+        finally:
+            self._collect_old_entropy = False
+        if not training:
+            return output
+        if self._old_entropy is not None:
+            self._update_schedule(self._old_entropy, output["completion_mask"])
+            if self.token_level:
+                output["ppobr_entropy"] = self._old_entropy
+        else:
+            self._pending_update = True  # on-policy: update at the first loss forward
+        self._old_entropy = None
+        return output
+
+    def _get_per_token_logps_and_entropies(self, model: Any, input_ids: torch.Tensor,
+                                           attention_mask: torch.Tensor, logits_to_keep: int,
+                                           batch_size: int | None = None,
+                                           compute_entropy: bool = False,
+                                           **kwargs: Any) -> tuple[Any, Any, Any]:
+        if self._collect_old_entropy:
+            # The first forward inside generation is the generating policy's, for the old
+            # log-probs (the reference model comes after): ask it for entropies as well.
+            self._collect_old_entropy = False
+            logps, ent, aux = super()._get_per_token_logps_and_entropies(
+                model, input_ids, attention_mask, logits_to_keep, batch_size,
+                compute_entropy=True, **kwargs)
+            self._old_entropy = ent.detach()
+            return logps, (ent if compute_entropy else None), aux
+        logps, ent, aux = super()._get_per_token_logps_and_entropies(
+            model, input_ids, attention_mask, logits_to_keep, batch_size,
+            compute_entropy=compute_entropy, **kwargs)
+        if compute_entropy and ent is not None and self.model.training:
+            mask = attention_mask[:, -logits_to_keep:]
+            if self._pending_update:
+                self._update_schedule(ent, mask)
+            if self.token_level and self._token_source is None:
+                self._install_token_eps(ent.detach(), mask)
+        return logps, ent, aux
+
+    def _install_token_eps(self, entropy: torch.Tensor, mask: torch.Tensor) -> None:
+        assert isinstance(self.schedule, PPOBRSchedule)
+        eps = self.schedule.elementwise(entropy.float(), max_entropy=self._max_entropy())
+        self.epsilon_low = eps
+        self.epsilon_high = eps * self._high_ratio
+        valid = eps[mask.bool()] if bool(mask.any()) else eps.reshape(-1)
+        metrics = self._metrics["train"]
+        metrics["epsilon_mean"].append(float(valid.mean()))
+        metrics["epsilon_min"].append(float(valid.min()))
+        metrics["epsilon_max"].append(float(valid.max()))
+
+    _token_source: torch.Tensor | None = None
+
+    def _compute_loss(self, model: Any, inputs: dict[str, Any]) -> torch.Tensor:
+        training = self.model.training
+        self._token_source = None
+        if training and self.token_level and "ppobr_entropy" in inputs:
+            # Off-policy: thresholds from the generating policy's entropy, fixed for the batch.
+            self._token_source = inputs["ppobr_entropy"]
+            self._install_token_eps(self._token_source, inputs["completion_mask"])
+        try:
+            loss = super()._compute_loss(model, inputs)
+        finally:
+            self._token_source = None
+            if isinstance(self.epsilon_low, torch.Tensor):
+                # Scalars outside the loss call (logging, saving, the next update).
+                self._set_scalar(self.schedule.value)
+        if training and not self.token_level:
+            self._metrics["train"]["epsilon"].append(float(self.epsilon_low))
+        return loss
+
+    # ------------------------------------------------------------------------------ checkpoints
+    def _save_checkpoint(self, model: Any, trial: Any) -> None:
+        super()._save_checkpoint(model, trial)
+        if not self.args.should_save:
+            return
+        folder = os.path.join(self._get_output_dir(trial=trial),
+                              f"{PREFIX_CHECKPOINT_DIR}-{self.state.global_step}")
+        with open(os.path.join(folder, SCHEDULE_FILE), "w", encoding="utf-8") as f:
+            json.dump({"schedule": self.schedule.state_dict(), "iteration": self.ppobr_iteration,
+                       "token_level": self.token_level}, f)
+
+    def _load_optimizer_and_scheduler(self, checkpoint: str | None) -> None:
+        super()._load_optimizer_and_scheduler(checkpoint)
+        if checkpoint is None:
+            return
+        path = os.path.join(checkpoint, SCHEDULE_FILE)
+        if not os.path.isfile(path):
+            raise FileNotFoundError(
+                f"{checkpoint} has no {SCHEDULE_FILE}: it was not written by GRPOBRTrainer, so the "
+                "schedule state cannot be restored; start a fresh run instead")
+        with open(path, encoding="utf-8") as f:
+            saved = json.load(f)
+        self.schedule.load_state_dict(saved["schedule"])
+        self.ppobr_iteration = int(saved["iteration"])
+        self._set_scalar(self.schedule.value)

@@ -17,8 +17,9 @@ accelerator, dataloader, callbacks and logging, and TRL's generation/forward/rew
 
 With a constant schedule the result equals TRL's own ``train`` (the tests check parameters
 after training against the parent, same seed). Metric names follow TRL (``objective/*``,
-``policy/*``, ``loss/*``, ``val/*``), plus ``train/epsilon`` (scalar mode) or
-``train/epsilon_mean|min|max`` (token mode). The schedule's state is written into every
+``policy/*``, ``loss/*``, ``val/*``), plus ``epsilon`` (scalar mode) or
+``epsilon_mean|min|max`` (token mode) and ``rollout_entropy``; TRL's reporting integrations
+(TensorBoard, W&B) prefix training logs with ``train/``, so dashboards show ``train/epsilon``. The schedule's state is written into every
 checkpoint as ``ppobr_schedule.json`` and restored by ``train(resume_from_checkpoint=...)``.
 """
 
@@ -376,15 +377,15 @@ class PPOBRTrainer(PPOTrainer):  # type: ignore[misc,valid-type]
             "val/num_eos_tokens": (r.responses == self.processing_class.eos_token_id).sum().item(),
             "lr": self.lr_scheduler.get_last_lr()[0],
             "episode": self.state.episode,
-            "train/rollout_entropy": self._last_entropy,
+            "rollout_entropy": self._last_entropy,
         }
         if isinstance(epsilon, torch.Tensor):
             e = epsilon[valid] if bool(valid.any()) else epsilon.reshape(-1)
-            m["train/epsilon_mean"] = float(e.mean())
-            m["train/epsilon_min"] = float(e.min())
-            m["train/epsilon_max"] = float(e.max())
+            m["epsilon_mean"] = float(e.mean())
+            m["epsilon_min"] = float(e.min())
+            m["epsilon_max"] = float(e.max())
         else:
-            m["train/epsilon"] = float(epsilon)
+            m["epsilon"] = float(epsilon)
         self.state.epoch = self.state.episode / self.train_dataset_len
         self.state.global_step += 1
         self.log(m)
