@@ -19,9 +19,15 @@ __all__ = ["train_main", "parse_config"]
 def parse_config(argv: Sequence[str]):
     import tyro
 
-    from ppobr.marl.config import MARLConfig
+    from ppobr.marl.config import MARLConfig, _defer_validation
 
-    return tyro.cli(MARLConfig, args=list(argv), prog="ppobr train-marl")
+    token = _defer_validation.set(True)
+    try:
+        cfg = tyro.cli(MARLConfig, args=list(argv), prog="ppobr train-marl")
+    finally:
+        _defer_validation.reset(token)
+    cfg.validate()
+    return cfg
 
 
 def train_main(argv: Sequence[str]) -> int:

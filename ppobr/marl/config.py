@@ -6,12 +6,17 @@ at construction with a message that names the field and the fix.
 
 from __future__ import annotations
 
+import contextvars
 import json
 import math
 from dataclasses import asdict, dataclass
 from typing import Any, Literal
 
 __all__ = ["MARLConfig"]
+
+# The CLI parses first and validates after, so that a bad value becomes ppobr's one-line
+# `error:` (exit 2) rather than tyro's own error box: while this is set, __post_init__ waits.
+_defer_validation: contextvars.ContextVar[bool] = contextvars.ContextVar("_defer_validation", default=False)
 
 
 @dataclass
@@ -66,6 +71,9 @@ class MARLConfig:
     """Value loss weight."""
     max_grad_norm: float = 0.5
     """Global gradient-norm clip."""
+    fresh_env_per_episode: bool = True
+    """Build a new env instance for every episode, so that envs which keep state across
+    reset() (KAZ's spawn timer) still replay exactly on resume; off saves ~0.6 ms per episode."""
     hidden_size: int = 64
     """Width of the two hidden layers of every actor and critic."""
     seed: int = 1
@@ -84,6 +92,12 @@ class MARLConfig:
     """Run pettingzoo.test.parallel_api_test on the env before training."""
 
     def __post_init__(self) -> None:
+        if not _defer_validation.get():
+            self.validate()
+
+    def validate(self) -> None:
+        """Raise ValueError naming the first bad field and how to fix it."""
+
         def bad(name: str, fix: str) -> ValueError:
             return ValueError(f"{name}={getattr(self, name)!r} is invalid: {fix}")
 

@@ -68,11 +68,10 @@ class CueEnv(ParallelEnv):
         if seed is not None:
             self._np_random = np.random.default_rng(seed)
         self._resets += 1
-        if self.rename_on_reset and self._resets > 1:
-            # a misbehaving env: new names after a reset (the trainer must refuse it)
-            self.agents = [f"player_{i}" for i in range(len(self.n_actions))]
-        else:
-            self.agents = list(self.possible_agents)
+        if self.rename_on_reset and seed is not None and seed % 2 == 1:
+            # a misbehaving env: other agent names after some resets (the trainer must refuse it)
+            self.possible_agents = [f"player_{i}" for i in range(len(self.n_actions))]
+        self.agents = list(self.possible_agents)
         self._t = 0
         self._cue = [int(self._np_random.integers(n)) for n in self.n_actions]
         return self._observe(), {a: {} for a in self.agents}

@@ -13,8 +13,9 @@ Conventions (same-step autoreset, as in the single-agent trainer):
   left), it is reset within the same call: the returned observation starts the new episode, and
   ``final_obs`` / ``final_state`` hold the observation the ending step really reached, so the
   trainer can bootstrap truncated agents from it.
-* Every reset gets a seed drawn from the vectoriser's own generator. An env copy's state is then
-  fully given by (that seed, the actions taken since), which is how :meth:`snapshot` and
+* Every reset gets a seed drawn from the vectoriser's own generator, and (by default) a new env
+  instance, since some envs keep state across ``reset()``. An env copy's state is then fully
+  given by (that seed, the actions taken since), which is how :meth:`snapshot` and
   :meth:`restore` resume a run exactly: replay the episode so far and verify the observation.
 """
 
@@ -77,8 +78,9 @@ class MultiAgentVecEnv:
     """``num_envs`` copies of a Parallel env; see the module docstring for the conventions."""
 
     def __init__(self, make_env: Callable[[], Any], num_envs: int, spec: EnvSpec, seed: int,
-                 with_state: bool = False) -> None:
+                 with_state: bool = False, fresh_env_per_episode: bool = True) -> None:
         self.make_env = make_env
+        self.fresh_env_per_episode = fresh_env_per_episode
         self.spec = spec
         self.num_envs = int(num_envs)
         self.with_state = with_state
@@ -129,10 +131,15 @@ class MultiAgentVecEnv:
         # no state(): the observations of all agents side by side (zeros for absent agents)
         return np.concatenate([obs_row[i, :d] for i, d in enumerate(self.spec.obs_dims)])
 
-    def _reset_copy(self, e: int) -> None:
+    def _reset_copy(self, e: int, rebuild: bool = True) -> None:
         seed = int(self.rng.integers(0, 2**31 - 1))
         self._seeds[e] = seed
         self._history[e] = []
+        if rebuild and self.fresh_env_per_episode:
+            # some envs keep state across reset() (KAZ's zombie spawn timer): a new instance
+            # per episode makes the copy a function of (seed, actions) alone, so it replays
+            self.envs[e].close()
+            self.envs[e] = self.make_env()
         obs, _ = self.envs[e].reset(seed=seed)
         agents = list(self.envs[e].agents)
         for a in agents:
@@ -155,7 +162,7 @@ class MultiAgentVecEnv:
 
     def reset(self) -> VecStep:
         for e in range(self.num_envs):
-            self._reset_copy(e)
+            self._reset_copy(e, rebuild=False)  # the instances are new already
         E, A = self._alive.shape
         zeros = np.zeros((E, A), np.float32)
         return VecStep(self._obs.copy(), self._alive.copy(),
@@ -230,7 +237,9 @@ class MultiAgentVecEnv:
                 if self._state is not None:
                     self._state[e] = self._global_state(e, self._obs[e])
             else:
-                if final_state is not None:
+                if final_state is not None and trunc[e].any():
+                    # only a truncated agent is bootstrapped from the final state (some envs,
+                    # e.g. multiwalker after a fall, cannot even compute it once terminated)
                     rows = np.zeros_like(self._obs[: e + 1])
                     self._write_obs(e, obs, [a for a in acted if a in obs], rows)
                     final_state[e] = self._global_state(e, rows[e])
