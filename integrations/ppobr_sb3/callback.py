@@ -67,19 +67,26 @@ def max_entropy_of(action_space: spaces.Space) -> tuple[float | None, int]:
 
 @torch.no_grad()
 def policy_entropy(policy: Any, observations: np.ndarray | dict[str, np.ndarray],
-                   batch_size: int = 4096) -> float:
+                   batch_size: int = 4096, *, leading_dims: int = 2) -> float:
     """Mean entropy (nats) of ``policy``'s action distribution over a batch of observations.
 
     ``observations`` has the rollout buffer's layout ``[n_steps, n_envs, ...]`` (or a dict of
-    such arrays); it is flattened over steps and envs and evaluated in chunks to bound memory.
+    such arrays; ``leading_dims=1`` for an already flat ``[n, ...]`` batch); it is flattened
+    and evaluated in chunks to bound memory.
     """
+    if leading_dims not in (1, 2):
+        raise ValueError(f"leading_dims={leading_dims!r} must be 1 (flat) or 2 (steps, envs)")
+
+    def flatten(v: np.ndarray) -> np.ndarray:
+        n = int(np.prod(v.shape[:leading_dims]))
+        return v.reshape(n, *v.shape[leading_dims:])
+
     if isinstance(observations, dict):
-        first = next(iter(observations.values()))
-        n = first.shape[0] * first.shape[1]
-        flat = {k: v.reshape(n, *v.shape[2:]) for k, v in observations.items()}
+        flat = {k: flatten(v) for k, v in observations.items()}
+        n = next(iter(flat.values())).shape[0]
     else:
-        n = observations.shape[0] * observations.shape[1]
-        flat = observations.reshape(n, *observations.shape[2:])
+        flat = flatten(observations)
+        n = flat.shape[0]
     total = 0.0
     for start in range(0, n, batch_size):
         if isinstance(flat, dict):
@@ -143,8 +150,10 @@ class PPOBRCallback(BaseCallback):
 
     def _on_rollout_end(self) -> None:
         model = self.model
-        entropy = policy_entropy(model.policy, model.rollout_buffer.observations,
-                                 self.entropy_batch_size)
+        buffer = model.rollout_buffer
+        # SB3 flattens the buffer to [n_steps * n_envs, ...] only when train() starts sampling.
+        entropy = policy_entropy(model.policy, buffer.observations, self.entropy_batch_size,
+                                 leading_dims=1 if getattr(buffer, "generator_ready", False) else 2)
         total = max(int(getattr(model, "_total_timesteps", 0)), 1)
         signals = TrainingSignals(
             iteration=self.iteration,

@@ -415,9 +415,7 @@ class PPOBRTrainer(PPOTrainer):  # type: ignore[misc,valid-type]
             saved = json.load(f)
         self.schedule.load_state_dict(saved["schedule"])
         self.ppobr_iteration = int(saved["iteration"])
-        from transformers import TrainerState
-
-        trainer_state = TrainerState.load_from_json(os.path.join(checkpoint, "trainer_state.json"))
+        trainer_state = type(self.state).load_from_json(os.path.join(checkpoint, "trainer_state.json"))
         self.state.global_step = trainer_state.global_step
         self.state.episode = int(saved["episode"])
         self.state.log_history = trainer_state.log_history
@@ -425,7 +423,12 @@ class PPOBRTrainer(PPOTrainer):  # type: ignore[misc,valid-type]
         self._load_policy_weights(unwrapped.policy, checkpoint)
         unwrapped.value_model.load_state_dict(
             torch.load(os.path.join(checkpoint, VALUE_MODEL_FILE), weights_only=True))
-        self._load_optimizer_and_scheduler(checkpoint)
+        # transformers' own loader relies on Trainer attributes TRL's PPO never sets; the two
+        # files are plain state dicts, so load them directly (data only: weights_only=True).
+        for obj, name in ((self.optimizer, "optimizer.pt"), (self.lr_scheduler, "scheduler.pt")):
+            file = os.path.join(checkpoint, name)
+            if os.path.isfile(file):
+                obj.load_state_dict(torch.load(file, map_location="cpu", weights_only=True))
         return self.state.global_step
 
     @staticmethod

@@ -1,0 +1,167 @@
+"""GRPOBRTrainer against TRL's own GRPOTrainer, with tiny models (a few seconds each)."""
+
+from __future__ import annotations
+
+import copy
+import json
+import random
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+pytest.importorskip("trl")
+
+from trl import GRPOConfig, GRPOTrainer  # noqa: E402
+
+from ppobr.schedules import PPOBRSchedule  # noqa: E402
+from ppobr_trl import GRPOBRTrainer, grpo_reward  # noqa: E402
+from ppobr_trl.ppo import SCHEDULE_FILE  # noqa: E402
+from ppobr_trl.toy import addition_reward, char_tokenizer, prompt_dataset, tiny_gpt2, warm_up  # noqa: E402
+
+torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="module")
+def parts():
+    tok = char_tokenizer()
+    base = tiny_gpt2(tok, seed=0)
+    warm_up(base, tok, steps=60)
+    ds = prompt_dataset(tok, 32).remove_columns(["input_ids"])
+    return tok, base, ds
+
+
+def make(cls, parts, out, *, num_iterations=2, max_steps=6, save_steps=None, epsilon_high=None, **kw):
+    tok, base, ds = parts
+    np.random.seed(0)
+    random.seed(0)
+    torch.manual_seed(0)
+    cfg = GRPOConfig(
+        output_dir=str(out), per_device_train_batch_size=8, num_generations=4,
+        max_completion_length=4, num_iterations=num_iterations, max_steps=max_steps,
+        report_to="none", logging_steps=1, bf16=False, disable_tqdm=True, learning_rate=3e-3,
+        seed=0, beta=0.0, epsilon_high=epsilon_high,
+        save_strategy="no" if save_steps is None else "steps", save_steps=save_steps or 500)
+    return cls(model=copy.deepcopy(base), reward_funcs=[grpo_reward(addition_reward)], args=cfg,
+               train_dataset=ds, processing_class=tok, **kw)
+
+
+class ClampSpy:
+    """Records the (low, high) bounds of GRPO's ratio clamp inside its loss."""
+
+    def __init__(self, monkeypatch):
+        self.bounds = []
+        real = torch.clamp
+
+        def spy(*args, **kw):
+            caller = sys._getframe(1).f_code
+            if caller.co_name == "_compute_loss" and caller.co_filename.endswith("grpo_trainer.py") and len(args) == 3:
+                lo, hi = args[1], args[2]
+                self.bounds.append((lo.clone() if isinstance(lo, torch.Tensor) else lo,
+                                    hi.clone() if isinstance(hi, torch.Tensor) else hi))
+            return real(*args, **kw)
+
+        monkeypatch.setattr(torch, "clamp", spy)
+
+
+class TracedSchedule(PPOBRSchedule):
+    def __init__(self, **kw):
+        super().__init__(**kw)
+        self.outputs, self.iterations, self.token_outputs = [], [], []
+
+    def update(self, signals):
+        self.iterations.append(signals.iteration)
+        self.outputs.append(super().update(signals))
+        return self.outputs[-1]
+
+    def elementwise(self, entropy, max_entropy=None, action_dims=1):
+        eps = super().elementwise(entropy, max_entropy=max_entropy, action_dims=action_dims)
+        self.token_outputs.append(eps.clone())
+        return eps
+
+
+def params(t):
+    return [p.detach().clone() for p in t.model.parameters()]
+
+
+def test_constant_threshold_reproduces_trl_grpo_exactly(parts, tmp_path):
+    parent = make(GRPOTrainer, parts, tmp_path / "p")
+    parent.train()
+    ours = make(GRPOBRTrainer, parts, tmp_path / "o", epsilon=0.2)
+    ours.train()
+    token = make(GRPOBRTrainer, parts, tmp_path / "t", token_level=True,
+                 epsilon=PPOBRSchedule(lambda1=0.0, lambda2=0.0))
+    token.train()
+    for other in (ours, token):
+        assert max(float((a - b).abs().max()) for a, b in zip(params(parent), params(other))) == 0.0
+    moved = max(float((a - b).abs().max()) for a, b in zip(params(ours), parts[1].parameters()))
+    assert moved > 1e-4
+
+
+@pytest.mark.parametrize("num_iterations", [2, 1])
+def test_clip_used_by_the_loss_is_the_schedules_output(parts, tmp_path, monkeypatch, num_iterations):
+    spy = ClampSpy(monkeypatch)
+    sched = TracedSchedule(window=1, temperature=0.5)
+    t = make(GRPOBRTrainer, parts, tmp_path / "r", num_iterations=num_iterations, epsilon=sched)
+    t.train()
+    n_gen = 6 // num_iterations
+    assert len(sched.outputs) == n_gen and len(spy.bounds) == 6
+    for step, (lo, hi) in enumerate(spy.bounds):
+        eps = sched.outputs[step // num_iterations]
+        assert (lo, hi) == (1 - eps, 1 + eps), f"step {step}: clamp {lo, hi}, schedule {eps}"
+    assert len(set(sched.outputs)) > 1
+    logged = [h["epsilon"] for h in t.state.log_history if "epsilon" in h]
+    assert logged == pytest.approx([sched.outputs[s // num_iterations] for s in range(6)])
+
+
+def test_asymmetric_clip_keeps_the_configured_ratio(parts, tmp_path, monkeypatch):
+    spy = ClampSpy(monkeypatch)
+    sched = TracedSchedule(window=1)
+    make(GRPOBRTrainer, parts, tmp_path / "r", epsilon=sched, epsilon_high=0.28).train()
+    for step, (lo, hi) in enumerate(spy.bounds):
+        eps = sched.outputs[step // 2]
+        assert lo == pytest.approx(1 - eps) and hi == pytest.approx(1 + 1.4 * eps)
+
+
+def test_token_mode_clamps_each_token_with_its_own_threshold(parts, tmp_path, monkeypatch):
+    spy = ClampSpy(monkeypatch)
+    sched = TracedSchedule(window=1)
+    t = make(GRPOBRTrainer, parts, tmp_path / "r", epsilon=sched, token_level=True)
+    t.train()
+    assert len(spy.bounds) == 6 and len(sched.token_outputs) == 6
+    for (lo, hi), eps in zip(spy.bounds, sched.token_outputs):
+        assert isinstance(lo, torch.Tensor) and lo.shape == eps.shape
+        assert torch.equal(lo, 1 - eps) and torch.equal(hi, 1 + eps)
+        assert float(eps.min()) >= sched.eps_min - 1e-6 and float(eps.max()) <= sched.eps_max + 1e-6
+    # Off-policy: both passes over one generation batch use the generating policy's thresholds.
+    assert torch.equal(sched.token_outputs[0], sched.token_outputs[1])
+    assert any(float(e.max() - e.min()) > 1e-4 for e in sched.token_outputs)
+    assert isinstance(t.epsilon_low, float)  # scalars again outside the loss
+    assert all({"epsilon_mean", "epsilon_min", "epsilon_max"} <= h.keys() for h in t.state.log_history[:-1])
+
+
+def test_checkpoint_resume_restores_the_schedule(parts, tmp_path):
+    a = make(GRPOBRTrainer, parts, tmp_path / "a", save_steps=2, epsilon=PPOBRSchedule(window=1))
+    a.train()
+    saved = json.loads((tmp_path / "a" / "checkpoint-4" / SCHEDULE_FILE).read_text())
+    assert saved["iteration"] == 2
+    sched = TracedSchedule(window=1)
+    b = make(GRPOBRTrainer, parts, tmp_path / "b", epsilon=sched)
+    b.train(resume_from_checkpoint=str(tmp_path / "a" / "checkpoint-4"))
+    assert sched.iterations == [2]  # one more generation after step 4, numbered on from the save
+    rw, saved_rw = sched.state_dict()["rewards"], saved["schedule"]["rewards"]
+    assert rw["history"][:1] == saved_rw["history"][-1:]
+
+
+def test_bad_configuration_is_refused(parts, tmp_path):
+    with pytest.raises(TypeError, match="EpsilonSchedule"):
+        make(GRPOBRTrainer, parts, tmp_path / "x", epsilon=[0.2])
+    with pytest.raises(TypeError, match="PPOBRSchedule"):
+        make(GRPOBRTrainer, parts, tmp_path / "x", epsilon=0.2, token_level=True)
+    tok, base, ds = parts
+    cfg = GRPOConfig(output_dir=str(tmp_path / "x"), loss_type="sapo", report_to="none", bf16=False,
+                     per_device_train_batch_size=8, num_generations=4)
+    with pytest.raises(ValueError, match="two-sided clip"):
+        GRPOBRTrainer(model=copy.deepcopy(base), reward_funcs=[grpo_reward(addition_reward)],
+                      args=cfg, train_dataset=ds, processing_class=tok)
