@@ -48,9 +48,11 @@ def _resolve(target: str) -> Callable:
 def user_errors() -> tuple[type[BaseException], ...]:
     """Exception types that mean bad input, not a bug: shown as one line, exit 2."""
     from ppobr.checkpoint import CheckpointError
+    from ppobr.errors import TrainingDivergedError
 
-    errs: list[type[BaseException]] = [ValueError, FileNotFoundError, CheckpointError,
-                                       ImportError, NotADirectoryError]
+    errs: list[type[BaseException]] = [ValueError, FileNotFoundError, FileExistsError,
+                                       CheckpointError, TrainingDivergedError, ImportError,
+                                       NotADirectoryError]
     try:
         from gymnasium.error import Error as GymError
 

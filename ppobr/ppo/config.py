@@ -20,7 +20,7 @@ FAMILIES = ("classic", "box2d", "mujoco", "atari")
 
 PRESETS: dict[str, dict[str, Any]] = {
     # CleanRL ppo.py
-    "classic": dict(total_timesteps=150_000, num_envs=4, num_steps=128, learning_rate=2.5e-4,
+    "classic": dict(total_timesteps=500_000, num_envs=4, num_steps=128, learning_rate=2.5e-4,
                     update_epochs=4, num_minibatches=4, clip_coef=0.2, ent_coef=0.01,
                     gamma=0.99, gae_lambda=0.95, normalize_obs=False, normalize_reward=False),
     # LunarLander-style discrete Box2D: longer horizon and bigger batches (rl-zoo's settings)
@@ -49,7 +49,7 @@ class PPOConfig:
     parameters (ppobr:lambda1=0.7,contraction=progress), a number for a constant, or kl for
     the KL-PPO baseline (adaptive KL penalty, no clipping)."""
     total_timesteps: int | None = None
-    """Environment steps to train for (preset: 150k classic, 1M box2d/mujoco, 10M atari)."""
+    """Environment steps to train for (preset: 500k classic, 1M box2d/mujoco, 10M atari)."""
     seed: int = 1
     """Seed of torch, numpy and the environments."""
     run_dir: str | None = None

@@ -142,7 +142,8 @@ def make_env(env_id: str, env_kwargs: dict[str, Any] | None = None,
     if is_atari(env_id):
         return _atari_env(env_id, env_kwargs, render_mode)
     try:
-        env = gym.make(env_id, render_mode=render_mode, **env_kwargs)
+        extra = {} if render_mode is None else {"render_mode": render_mode}
+        env = gym.make(env_id, **extra, **env_kwargs)
     except TypeError as exc:
         raise ValueError(f"{env_id}: bad env_kwargs {env_kwargs} ({exc})") from None
     return gym.wrappers.RecordEpisodeStatistics(env)

@@ -33,6 +33,7 @@ from ppobr.checkpoint import (
     save_checkpoint,
     set_rng_state,
 )
+from ppobr.errors import TrainingDivergedError
 from ppobr.gae import compute_gae
 from ppobr.losses import AdaptiveKLPenalty, clipped_surrogate, value_loss
 from ppobr.normalize import ObsNormalizer, RewardScaler
@@ -47,10 +48,6 @@ __all__ = ["PPOTrainer", "TrainingDivergedError", "RunExistsError"]
 
 # config fields that may differ between a run and its resumption
 RESUME_IGNORED = ("resume", "progress", "tensorboard", "torch_threads", "run_dir")
-
-
-class TrainingDivergedError(RuntimeError):
-    """A loss or a signal became NaN/inf; training stopped, the last checkpoint is kept."""
 
 
 class RunExistsError(FileExistsError):
@@ -311,8 +308,8 @@ class PPOTrainer:
                 loss = pg.loss - cfg.ent_coef * ent + cfg.vf_coef * v_loss
                 if not torch.isfinite(loss):
                     raise TrainingDivergedError(
-                        f"the loss became {float(loss)} at iteration {self.iteration + 1} "
-                        f"(policy {float(pg.loss)}, value {float(v_loss)}); training stopped, "
+                        f"the loss became {float(loss.detach())} at iteration {self.iteration + 1} "
+                        f"(policy {float(pg.loss.detach())}, value {float(v_loss.detach())}); training stopped, "
                         f"the last good checkpoint {self.run.latest_checkpoint} is kept"
                     )
                 self.optimizer.zero_grad(set_to_none=True)
@@ -338,21 +335,25 @@ class PPOTrainer:
         return out
 
     # ---- the loop --------------------------------------------------------------------
-    def train(self) -> list[dict[str, Any]]:
-        """Run until ``total_timesteps``; return this session's metrics rows."""
+    def train(self, until_step: int | None = None) -> list[dict[str, Any]]:
+        """Train until ``total_timesteps`` (or, in whole iterations, until ``until_step``, after
+        which a checkpoint is written so a later ``--resume`` continues); return the rows."""
         cfg = self.cfg
-        resumed = self.iteration > 0
         logger = MetricsLogger(self.run, total_steps=cfg.num_iterations * cfg.batch_size,
-                               resume_iteration=self.iteration if resumed or cfg.resume else None,
+                               resume_iteration=self.iteration if cfg.resume or self.iteration else None,
                                resume_step=self.global_step, tensorboard=cfg.tensorboard,
                                progress=cfg.progress)
         rows = []
         try:
             while self.iteration < cfg.num_iterations:
+                if until_step is not None and self.global_step >= until_step:
+                    break
                 row = self.iteration_step()
                 logger.log(row)
                 rows.append(row)
-                if self.iteration % cfg.checkpoint_every == 0 or self.iteration == cfg.num_iterations:
+                stop = until_step is not None and self.global_step >= until_step
+                if (self.iteration % cfg.checkpoint_every == 0 or stop
+                        or self.iteration == cfg.num_iterations):
                     logger.sync()
                     self.save()
         finally:
