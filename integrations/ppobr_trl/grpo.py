@@ -34,6 +34,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import time
 from typing import Any
 
 import torch
@@ -89,6 +90,8 @@ class GRPOBRTrainer(GRPOTrainer):  # type: ignore[misc,valid-type]
         high = config.epsilon if config.epsilon_high is None else config.epsilon_high
         self._high_ratio = float(high) / float(config.epsilon)
         self.ppobr_iteration = 0
+        self.ppobr_seconds = 0.0
+        """Wall time in PPO-BR's own work (schedule updates, per-token thresholds)."""
         self._collect_old_entropy = False
         self._old_entropy: torch.Tensor | None = None
         self._pending_update = False
@@ -109,6 +112,7 @@ class GRPOBRTrainer(GRPOTrainer):  # type: ignore[misc,valid-type]
 
     def _update_schedule(self, entropy: torch.Tensor, mask: torch.Tensor) -> None:
         """One PPO-BR step from per-token entropies (under ``mask``) and the stored rewards."""
+        t0 = time.perf_counter()
         m = mask.to(entropy.dtype)
         local = torch.stack([(entropy.detach() * m).sum(), m.sum()])
         total = self.accelerator.reduce(local, reduction="sum") if self.accelerator.num_processes > 1 else local
@@ -122,6 +126,7 @@ class GRPOBRTrainer(GRPOTrainer):  # type: ignore[misc,valid-type]
         self._set_scalar(float(self.schedule.update(signals)))
         self.ppobr_iteration += 1
         self._pending_update = False
+        self.ppobr_seconds += time.perf_counter() - t0
 
     # ------------------------------------------------------------------------------ hooks
     def _calculate_rewards(self, inputs: Any, prompts: Any, completions: Any,
@@ -179,6 +184,7 @@ class GRPOBRTrainer(GRPOTrainer):  # type: ignore[misc,valid-type]
         return logps, ent, aux
 
     def _install_token_eps(self, entropy: torch.Tensor, mask: torch.Tensor) -> None:
+        t0 = time.perf_counter()
         assert isinstance(self.schedule, PPOBRSchedule)
         eps = self.schedule.elementwise(entropy.float(), max_entropy=self._max_entropy())
         self.epsilon_low = eps
@@ -188,6 +194,7 @@ class GRPOBRTrainer(GRPOTrainer):  # type: ignore[misc,valid-type]
         metrics["epsilon_mean"].append(float(valid.mean()))
         metrics["epsilon_min"].append(float(valid.min()))
         metrics["epsilon_max"].append(float(valid.max()))
+        self.ppobr_seconds += time.perf_counter() - t0
 
     _token_source: torch.Tensor | None = None
 

@@ -116,6 +116,8 @@ class PPOBRTrainer(PPOTrainer):  # type: ignore[misc,valid-type]
             )
         self.token_level = token_level
         self.ppobr_iteration = 0
+        self.ppobr_seconds = 0.0
+        """Wall time spent in PPO-BR's own work (entropy signal, schedule, thresholds)."""
         super().__init__(*args, **kwargs)
 
     # ------------------------------------------------------------------------------ training
@@ -149,7 +151,9 @@ class PPOBRTrainer(PPOTrainer):  # type: ignore[misc,valid-type]
             queries = next(batch_stream)["input_ids"].to(device)
             rollout = self._rollout(queries, generation_config)
             advantages, returns, kl, non_score = self._advantages(rollout)
+            t0 = time.perf_counter()
             epsilon = self._next_threshold(rollout, update)
+            self.ppobr_seconds += time.perf_counter() - t0
             stats = self._ppo_epochs(rollout, advantages, returns, epsilon)
             self._log_iteration(rollout, stats, epsilon, kl, non_score)
             self.ppobr_iteration += 1
@@ -203,7 +207,9 @@ class PPOBRTrainer(PPOTrainer):  # type: ignore[misc,valid-type]
             parts["lp"].append(selective_log_softmax(logits, response))
             # PPO-BR's entropy signal: the sampling distribution's entropy at each response
             # token, from the logits generation already returned (temperature applied).
+            t0 = time.perf_counter()
             parts["ent"].append(token_entropy(logits))
+            self.ppobr_seconds += time.perf_counter() - t0
             ref_model = self.ref_model
             if ref_model is None:
                 with self.null_ref_context():
