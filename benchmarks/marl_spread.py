@@ -1,0 +1,280 @@
+"""simple_spread_v3 (N=3, 25 steps): ppobr's IPPO/MAPPO x {constant, shared PPO-BR, per-agent
+PPO-BR} next to a random policy and Stable-Baselines3 PPO with parameter sharing via SuperSuit.
+
+    python -m benchmarks.marl_spread grid  --steps 150000 --seeds 1 2 3   # learning runs (2 at once)
+    python -m benchmarks.marl_spread speed --steps 20000 --reps 3         # env steps/s, side by side
+    python -m benchmarks.marl_spread table                                 # results -> markdown
+
+Every run trains on the same budget of env steps (parallel env transitions; one env step is
+three agent steps) and is then evaluated with the same routine: 50 episodes of the *sampled*
+policy on env seeds 100000.. (the same seeds for every run). The statistic is the mean
+per-agent episode return. Per-run JSON summaries go to benchmarks/results/marl/runs/.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+from typing import Any
+
+RESULTS = Path(__file__).resolve().parent / "results" / "marl"
+RUNS = RESULTS / "runs"
+ENV = "mpe2.simple_spread_v3"
+EVAL_EPISODES = 50
+EVAL_SEED = 100_000
+
+# the shared hyper-parameters (SB3 gets the same ones where they exist)
+COMMON = dict(num_envs=8, num_steps=128, learning_rate=7e-4, gamma=0.95, gae_lambda=0.95,
+              ent_coef=0.01, update_epochs=4)
+OURS = {
+    "ippo-constant": dict(algo="ippo", schedule="constant", per_agent=False),
+    "ippo-ppobr-shared": dict(algo="ippo", schedule="ppobr", per_agent=False),
+    "ippo-ppobr-per-agent": dict(algo="ippo", schedule="ppobr", per_agent=True),
+    "mappo-constant": dict(algo="mappo", schedule="constant", per_agent=False),
+    "mappo-ppobr-shared": dict(algo="mappo", schedule="ppobr", per_agent=False),
+    "mappo-ppobr-per-agent": dict(algo="mappo", schedule="ppobr", per_agent=True),
+}
+SB3 = {
+    # same gamma as ours; and the configuration of ANCHORS.md (SB3's default gamma 0.99)
+    "sb3-supersuit": dict(gamma=0.95),
+    "sb3-supersuit-g0.99": dict(gamma=0.99),
+}
+
+
+# ---------------------------------------------------------------------------- evaluation
+def evaluate(act_fn, episodes: int = EVAL_EPISODES, seed: int = EVAL_SEED) -> dict[str, Any]:
+    """Mean per-agent return of ``act_fn(obs_dict) -> action_dict`` on fixed env seeds."""
+    import numpy as np
+    from mpe2 import simple_spread_v3
+
+    env = simple_spread_v3.parallel_env()
+    team, per_agent = [], {a: [] for a in env.possible_agents}
+    for ep in range(episodes):
+        obs, _ = env.reset(seed=seed + ep)
+        ret = dict.fromkeys(env.agents, 0.0)
+        while env.agents:
+            obs, rew, _, _, _ = env.step(act_fn(obs))
+            for a, r in rew.items():
+                ret[a] += r
+        team.append(float(np.mean(list(ret.values()))))
+        for a, r in ret.items():
+            per_agent[a].append(r)
+    env.close()
+    return {"eval_return": float(np.mean(team)), "eval_return_std": float(np.std(team)),
+            **{f"eval_return/{a}": float(np.mean(v)) for a, v in per_agent.items()}}
+
+
+# ---------------------------------------------------------------------------- one run
+def run_ours(name: str, seed: int, steps: int, out_dir: Path | None = None) -> dict[str, Any]:
+    import numpy as np
+
+    from ppobr.marl import MARLConfig, MARLTrainer
+    from ppobr.marl.evaluate import MARLPolicy
+
+    cfg = MARLConfig(env=ENV, total_timesteps=steps, seed=seed, progress=False, tensorboard=False,
+                     run_dir=None if out_dir is None else str(out_dir / f"{name}-s{seed}"),
+                     **COMMON, **OURS[name])
+    tr = MARLTrainer(cfg)
+    t0 = time.perf_counter()
+    rows = tr.train()
+    wall = time.perf_counter() - t0
+    tr.close()
+    policy = MARLPolicy(tr.agent)
+    torch_seed(seed + 7)
+    ev = evaluate(lambda obs: policy.act(obs, deterministic=False))
+    last = [r["episode_return_mean"] for r in rows[-10:] if r["episode_return_mean"] is not None]
+    eps_final = {k: rows[-1][k] for k in rows[-1] if k.startswith("epsilon/")}
+    return {"name": name, "seed": seed, "env_steps": tr.global_step, "wall_s": wall,
+            "env_steps_per_s": tr.global_step / wall, "train_return_last10": float(np.mean(last)),
+            "epsilon_final": eps_final, **ev}
+
+
+def run_sb3(name: str, seed: int, steps: int, threads: int | None = 1) -> dict[str, Any]:
+    import numpy as np
+    import supersuit as ss
+    import torch
+    from mpe2 import simple_spread_v3
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.utils import set_random_seed
+
+    if threads is not None:
+        # the grid runs two processes on two cores: one torch thread each, as ours uses
+        torch.set_num_threads(threads)
+    set_random_seed(seed)  # SuperSuit's vector env has no seed(): seed the libraries by hand
+    env = ss.pettingzoo_env_to_vec_env_v1(simple_spread_v3.parallel_env())
+    env = ss.concat_vec_envs_v1(env, COMMON["num_envs"], num_cpus=0, base_class="stable_baselines3")
+    model = PPO("MlpPolicy", env, n_steps=COMMON["num_steps"], batch_size=256,
+                n_epochs=COMMON["update_epochs"], learning_rate=COMMON["learning_rate"],
+                ent_coef=COMMON["ent_coef"], gae_lambda=COMMON["gae_lambda"],
+                gamma=SB3[name]["gamma"], verbose=0)
+    # SB3 counts agent steps (one per agent per env step): 3 agents -> 3x the env steps
+    t0 = time.perf_counter()
+    model.learn(total_timesteps=steps * 3)
+    wall = time.perf_counter() - t0
+    env_steps = model.num_timesteps // 3
+    train_returns = [ep["r"] for ep in list(model.ep_info_buffer)[-40:]] if model.ep_info_buffer else []
+    env.close()
+
+    def act(obs):
+        names = list(obs)
+        acts, _ = model.predict(np.stack([obs[a] for a in names]), deterministic=False)
+        return {a: int(x) for a, x in zip(names, acts)}
+
+    torch_seed(seed + 7)
+    ev = evaluate(act)
+    return {"name": name, "seed": seed, "env_steps": env_steps, "wall_s": wall,
+            "env_steps_per_s": env_steps / wall,
+            "train_return_last10": float(np.mean(train_returns)) if train_returns else None, **ev}
+
+
+def run_random(seed: int) -> dict[str, Any]:
+    import numpy as np
+    from mpe2 import simple_spread_v3
+
+    env = simple_spread_v3.parallel_env()
+    rng = np.random.default_rng(seed)
+    ev = evaluate(lambda obs: {a: int(rng.integers(env.action_space(a).n)) for a in obs})
+    return {"name": "random", "seed": seed, "env_steps": 0, **ev}
+
+
+def torch_seed(seed: int) -> None:
+    import torch
+
+    torch.manual_seed(seed)
+
+
+def _one(job: tuple[str, int, int]) -> dict[str, Any]:
+    name, seed, steps = job
+    if name in OURS:
+        res = run_ours(name, seed, steps)
+    elif name in SB3:
+        res = run_sb3(name, seed, steps)
+    else:
+        res = run_random(seed)
+    RUNS.mkdir(parents=True, exist_ok=True)
+    (RUNS / f"{name}-s{seed}.json").write_text(json.dumps(res, indent=1) + "\n")
+    print(f"{name} seed {seed}: eval {res['eval_return']:.2f} "
+          f"({res.get('env_steps_per_s', 0):.0f} env steps/s)", flush=True)
+    return res
+
+
+def grid(args: argparse.Namespace) -> None:
+    names = args.only or ["random", *OURS, *SB3]
+    jobs = [(n, s, args.steps) for n in names for s in args.seeds
+            if args.force or not (RUNS / f"{n}-s{s}.json").exists()]
+    # random first (instant), SB3 with our gamma next, ours, and the ANCHORS SB3 config last
+    rank = {n: i for i, n in enumerate(["random", "sb3-supersuit", *OURS, "sb3-supersuit-g0.99"])}
+    jobs.sort(key=lambda j: rank[j[0]])
+    with ProcessPoolExecutor(max_workers=args.workers) as pool:
+        list(pool.map(_one, jobs))
+
+
+# ---------------------------------------------------------------------------- throughput
+_SPEED_CHILD = """
+import json, sys, time
+sys.path.insert(0, {root!r})
+from benchmarks.marl_spread import run_ours, run_sb3, OURS
+name, steps = {name!r}, {steps}
+if name in OURS:
+    r = run_ours(name, 1, steps)
+elif name == "sb3-supersuit":
+    r = run_sb3(name, 1, steps, threads=1)
+else:  # torch's default thread count, as SB3 runs out of the box
+    r = run_sb3("sb3-supersuit", 1, steps, threads=None)
+print(json.dumps({{"name": name, "env_steps_per_s": r["env_steps_per_s"]}}))
+"""
+
+
+def speed(args: argparse.Namespace) -> None:
+    """Training throughput, ours and SB3's, each in a fresh process, interleaved, one at a time."""
+    root = str(Path(__file__).resolve().parent.parent)
+    names = ["ippo-ppobr-per-agent", "mappo-ppobr-per-agent", "sb3-supersuit",
+             "sb3-supersuit-default-threads"]
+    got: dict[str, list[float]] = {n: [] for n in names}
+    for rep in range(args.reps):
+        for n in names:
+            code = _SPEED_CHILD.format(root=root, name=n, steps=args.steps)
+            out = subprocess.run([sys.executable, "-W", "ignore", "-c", code], capture_output=True,
+                                 text=True, check=True, env={**os.environ})
+            sps = json.loads(out.stdout.strip().splitlines()[-1])["env_steps_per_s"]
+            got[n].append(sps)
+            print(f"rep {rep} {n}: {sps:.0f} env steps/s", flush=True)
+    summary = {n: {"median_env_steps_per_s": statistics.median(v), "runs": v} for n, v in got.items()}
+    sb3 = summary["sb3-supersuit"]["median_env_steps_per_s"]
+    for n in names:
+        summary[n]["vs_sb3"] = summary[n]["median_env_steps_per_s"] / sb3
+    summary["steps_per_run"] = args.steps
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    (RESULTS / "speed.json").write_text(json.dumps(summary, indent=1) + "\n")
+    print(json.dumps(summary, indent=1))
+
+
+# ---------------------------------------------------------------------------- table
+def table(args: argparse.Namespace) -> None:
+    import numpy as np
+
+    rows = [json.loads(p.read_text()) for p in sorted(RUNS.glob("*.json"))]
+    by: dict[str, list[dict]] = {}
+    for r in rows:
+        by.setdefault(r["name"], []).append(r)
+    order = ["random", *OURS, *SB3]
+    lines = ["| method | seeds | eval return per agent (mean ± std over seeds) | per seed | "
+             "agent_0 / agent_1 / agent_2 | train return (last 10 it.) | env steps/s (in grid) |",
+             "|---|---|---|---|---|---|---|"]
+    for name in order:
+        rs = sorted(by.get(name, []), key=lambda r: r["seed"])
+        if not rs:
+            continue
+        ev = np.array([r["eval_return"] for r in rs])
+        per = " / ".join(f"{np.mean([r[f'eval_return/agent_{i}'] for r in rs]):.2f}" for i in range(3))
+        tr = [r["train_return_last10"] for r in rs if r.get("train_return_last10") is not None]
+        sps = [r["env_steps_per_s"] for r in rs if r.get("env_steps_per_s")]
+        std = ev.std(ddof=1) if len(ev) > 1 else 0.0
+        lines.append(f"| {name} | {len(rs)} | {ev.mean():.2f} ± {std:.2f} | "
+                     f"{', '.join(f'{x:.2f}' for x in ev)} | {per} | "
+                     f"{f'{np.mean(tr):.2f}' if tr else '–'} | "
+                     f"{f'{np.median(sps):.0f}' if sps else '–'} |")
+    steps = {r["env_steps"] for r in rows if r["name"] != "random"}
+    text = [f"simple_spread_v3 (N=3, 25 steps), budget {sorted(steps)} env steps per run, "
+            f"eval: {EVAL_EPISODES} episodes of the sampled policy on env seeds {EVAL_SEED}+.", "",
+            *lines]
+    speed_path = RESULTS / "speed.json"
+    if speed_path.exists():
+        sp = json.loads(speed_path.read_text())
+        text += ["", f"Throughput, side by side (fresh process per run, interleaved, "
+                     f"{sp['steps_per_run']} env steps each, median of {len(sp['sb3-supersuit']['runs'])}):", "",
+                 "| trainer | env steps/s (median) | runs | vs SB3 |", "|---|---|---|---|"]
+        for n, v in sp.items():
+            if isinstance(v, dict):
+                text.append(f"| {n} | {v['median_env_steps_per_s']:.0f} | "
+                            f"{', '.join(f'{x:.0f}' for x in v['runs'])} | {v['vs_sb3']:.2f}x |")
+    (RESULTS / "spread.md").write_text("\n".join(text) + "\n")
+    print("\n".join(text))
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(prog="python -m benchmarks.marl_spread")
+    sub = p.add_subparsers(dest="cmd", required=True)
+    g = sub.add_parser("grid")
+    g.add_argument("--steps", type=int, default=150_000)
+    g.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3])
+    g.add_argument("--workers", type=int, default=2)
+    g.add_argument("--only", nargs="+", default=None)
+    g.add_argument("--force", action="store_true", help="rerun runs whose JSON exists")
+    s = sub.add_parser("speed")
+    s.add_argument("--steps", type=int, default=20_000)
+    s.add_argument("--reps", type=int, default=3)
+    sub.add_parser("table")
+    args = p.parse_args(argv)
+    {"grid": grid, "speed": speed, "table": table}[args.cmd](args)
+
+
+if __name__ == "__main__":
+    main()
