@@ -1,0 +1,76 @@
+"""``python -m benchmarks run|report|list`` (also ``ppobr bench ...``).
+
+    python -m benchmarks run --suite paper --scale smoke [--results DIR] [--jobs 2]
+                             [--tasks T ...] [--methods M ...] [--seeds N]
+                             [--backend local|ray] [--address ray://host:10001]
+    python -m benchmarks report RESULTS_DIR
+    python -m benchmarks list
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m benchmarks", description="ppobr's benchmark suite")
+    sub = p.add_subparsers(dest="cmd", required=True)
+    r = sub.add_parser("run", help="run a suite (skips finished runs)")
+    r.add_argument("--suite", default="paper")
+    r.add_argument("--scale", default="smoke")
+    r.add_argument("--results", default=None, help="results directory (default benchmarks/results/_work/<suite>-<scale>)")
+    r.add_argument("--jobs", type=int, default=2, help="runs in parallel (local backend)")
+    r.add_argument("--tasks", nargs="*", default=None)
+    r.add_argument("--methods", nargs="*", default=None)
+    r.add_argument("--seeds", type=int, default=None, help="override the scale's seed count")
+    r.add_argument("--backend", default="local", choices=["local", "ray"])
+    r.add_argument("--address", default=None, help="Ray cluster address (with --backend ray)")
+    r.add_argument("--timeout", type=float, default=None, help="seconds per run before it counts as crashed")
+    r.add_argument("--retry-crashed", action="store_true", help="run crashed runs again")
+    r.add_argument("--no-report", action="store_true", help="do not write the report afterwards")
+    rep = sub.add_parser("report", help="write RESULTS/report.md and RESULTS/figures/")
+    rep.add_argument("results")
+    rep.add_argument("-o", "--output", default=None)
+    sub.add_parser("list", help="suites, tasks and methods")
+    args = p.parse_args(list(sys.argv[1:] if argv is None else argv))
+
+    from benchmarks import suites
+
+    try:
+        if args.cmd == "list":
+            for s in suites.SUITES.values():
+                print(f"suite {s.name}: {s.description}")
+                print(f"  tasks: {', '.join(s.tasks)}")
+                for kind, ms in s.methods.items():
+                    print(f"  {kind} methods: {', '.join(ms)}")
+            return 0
+        if args.cmd == "run":
+            from benchmarks.runner import run_specs
+
+            specs = suites.expand(args.suite, args.scale, args.tasks, args.methods, args.seeds)
+            results = args.results or f"benchmarks/results/_work/{args.suite}-{args.scale}"
+            summaries = run_specs(specs, results, jobs=args.jobs, backend=args.backend,
+                                  address=args.address, timeout=args.timeout,
+                                  retry_crashed=args.retry_crashed)
+            crashed = [s for s in summaries if s["status"] != "ok"]
+            print(f"{len(summaries) - len(crashed)} ok, {len(crashed)} crashed; results in {results}")
+            if not args.no_report:
+                from benchmarks.report import build_report
+
+                print(f"report: {build_report(results)}")
+            return 1 if crashed else 0
+        if args.cmd == "report":
+            from benchmarks.report import build_report
+
+            print(f"report: {build_report(args.results, args.output)}")
+            return 0
+    except (ValueError, FileNotFoundError, ImportError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

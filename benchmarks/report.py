@@ -1,0 +1,330 @@
+"""``python -m benchmarks report RESULTS``: the Markdown report and its figures, from the run
+summaries alone (so committed summaries regenerate every number).
+
+Definitions (the same for every method):
+
+* **final return** — the mean return of the last 100 training episodes at the end of training
+  (multi-agent / language-model runs: a moving average over the last 10% of iterations).
+* **final-phase std** — standard deviation of the per-iteration mean episode return over the
+  last 20% of iterations, averaged over seeds: the paper's "reward variance" (fluctuation).
+* **convergence step** — the first env step at which the smoothed return reaches
+  ``R_low + 0.9 (R_ref - R_low)`` and never falls more than 10% below it afterwards, where
+  ``R_low`` is the mean initial return of the task's runs and ``R_ref`` the median final return
+  of the task's baseline (PPO; IPPO; TRL PPO). Runs that never get there are "not converged"
+  and shown as such (k/n converged), never dropped.
+* **normalised score** — ``(R - R_low) / (R_high - R_low)``, ``R_high`` the best final return of
+  any run of the task; aggregates (IQM, probability of improvement, profiles) use it.
+"""
+
+from __future__ import annotations
+
+import json
+import statistics
+from collections import defaultdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from benchmarks import stats
+
+__all__ = ["load_summaries", "build_report", "BASELINE"]
+
+BASELINE = {
+    "ppobr-plateau": "ppo", "ppobr-progress": "ppo", "entropy-only": "ppo", "reward-only": "ppo",
+    "anneal": "ppo", "kl-ppo": "ppo",
+    "ippo-ppobr-shared": "ippo", "ippo-ppobr-per-agent": "ippo", "mappo": "ippo",
+    "mappo-ppobr-shared": "mappo", "mappo-ppobr-per-agent": "mappo",
+    "ppobr-ppo": "trl-ppo", "ppobr-ppo-token": "trl-ppo", "grpo": "trl-ppo",
+    "grpo-ppobr": "grpo", "grpo-ppobr-token": "grpo",
+}
+PRIMARY = {"gym": "ppo", "marl": "ippo", "lm": "trl-ppo"}
+
+
+def load_summaries(results: str | Path) -> tuple[dict[str, Any], list[dict[str, Any]]]:
+    results = Path(results)
+    manifest_path = results / "suite.json"
+    if not manifest_path.is_file():
+        raise FileNotFoundError(f"{results} is not a benchmark results directory (no suite.json)")
+    manifest = json.loads(manifest_path.read_text())
+    rows = [json.loads(p.read_text()) for p in sorted((results / "summaries").glob("*.json"))]
+    if not rows:
+        raise ValueError(f"{results} has no run summaries yet; run `python -m benchmarks run` first")
+    return manifest, rows
+
+
+def _fmt(x: float | None, digits: int = 1) -> str:
+    if x is None or (isinstance(x, float) and np.isnan(x)):
+        return "–"
+    if abs(x) >= 1e4:
+        return f"{x:,.0f}"
+    return f"{x:.{digits}f}"
+
+
+def _steps(x: float | None) -> str:
+    if x is None:
+        return "n/c"
+    return f"{x / 1e3:.0f}k" if x < 1e6 else f"{x / 1e6:.2f}M"
+
+
+class TaskStats:
+    """Everything the tables need for one task."""
+
+    def __init__(self, task: str, runs: list[dict[str, Any]]) -> None:
+        self.task = task
+        self.kind = runs[0]["task_kind"]
+        self.ok = [r for r in runs if r["status"] == "ok" and r.get("final_return") is not None]
+        self.crashed = [r for r in runs if r not in self.ok]
+        self.by_method: dict[str, list[dict]] = defaultdict(list)
+        for r in self.ok:
+            self.by_method[r["method"]].append(r)
+        finals = [r["final_return"] for r in self.ok]
+        inits = [r["initial_return"] for r in self.ok if r.get("initial_return") is not None]
+        self.r_low = statistics.fmean(inits) if inits else 0.0
+        self.r_high = max(finals) if finals else 1.0
+        base = self.by_method.get(PRIMARY.get(self.kind, ""), []) or self.ok
+        self.r_ref = statistics.median(r["final_return"] for r in base) if base else self.r_high
+        self.threshold = self.r_low + 0.9 * (self.r_ref - self.r_low)
+
+    def norm(self, r: float) -> float:
+        span = self.r_high - self.r_low
+        return (r - self.r_low) / span if span > 0 else 0.0
+
+    def conv(self, run: dict) -> float | None:
+        return stats.convergence_step(run["curve"], self.threshold)
+
+    def method_row(self, method: str) -> dict[str, Any]:
+        runs = self.by_method.get(method, [])
+        finals = [r["final_return"] for r in runs]
+        convs = [self.conv(r) for r in runs]
+        reached = [c for c in convs if c is not None]
+        return {
+            "n": len(runs),
+            "final_mean": statistics.fmean(finals) if finals else None,
+            "final_std": statistics.pstdev(finals) if len(finals) > 1 else (0.0 if finals else None),
+            "phase_std": statistics.fmean(r["final_phase_std"] for r in runs) if runs else None,
+            "conv_median": statistics.median(reached) if reached else None,
+            "conv_reached": len(reached),
+            "sps": statistics.median(r["steps_per_second"] for r in runs) if runs else None,
+            "finals": finals,
+        }
+
+
+def _plot_task(ts: TaskStats, methods: list[str], fig_dir: Path) -> list[str]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    files = []
+    fig, (ax_r, ax_e) = plt.subplots(1, 2, figsize=(11, 4))
+    for m in methods:
+        runs = ts.by_method.get(m, [])
+        if not runs:
+            continue
+        grid = np.linspace(0, min(r["global_step"] for r in runs), 100)
+        ys = np.array([np.interp(grid, [c[0] for c in r["curve"]], [c[1] for c in r["curve"]]) for r in runs])
+        mean, sd = ys.mean(0), ys.std(0)
+        line, = ax_r.plot(grid, mean, label=f"{m} (n={len(runs)})")
+        ax_r.fill_between(grid, mean - sd, mean + sd, color=line.get_color(), alpha=0.15)
+        eps = [r["epsilon"].get("epsilon") for r in runs if r.get("epsilon", {}).get("epsilon")]
+        if eps:
+            e = np.array([np.interp(grid, [p[0] for p in s], [p[1] for p in s]) for s in eps])
+            ax_e.plot(grid, e.mean(0), color=line.get_color(), label=m)
+    ax_r.axhline(ts.threshold, color="grey", ls=":", lw=1, label="convergence threshold")
+    ax_r.set(title=f"{ts.task}: return (mean ± 1 std over seeds)", xlabel="env steps", ylabel="return")
+    ax_e.set(title=f"{ts.task}: epsilon (mean over seeds)", xlabel="env steps", ylabel="epsilon")
+    for ax in (ax_r, ax_e):
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    name = f"{ts.task.replace('/', '_')}_curves.png"
+    fig.savefig(fig_dir / name, dpi=110)
+    plt.close(fig)
+    files.append(name)
+
+    agent_runs = [r for r in ts.ok if any(k.startswith("epsilon/") for k in r.get("epsilon", {}))]
+    if agent_runs:
+        fig, axes = plt.subplots(1, min(3, len({r["method"] for r in agent_runs})), figsize=(12, 3.6),
+                                 squeeze=False)
+        per_method = defaultdict(list)
+        for r in agent_runs:
+            per_method[r["method"]].append(r)
+        for ax, (m, runs) in zip(axes[0], sorted(per_method.items())):
+            r = sorted(runs, key=lambda r: r["seed"])[0]
+            for k, s in sorted(r["epsilon"].items()):
+                if k.startswith("epsilon/"):
+                    ax.plot([p[0] for p in s], [p[1] for p in s], label=k.split("/", 1)[1])
+            ax.set(title=f"{m} seed {r['seed']}", xlabel="env steps", ylabel="epsilon per agent")
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize=6)
+        fig.tight_layout()
+        name = f"{ts.task.replace('/', '_')}_agent_epsilon.png"
+        fig.savefig(fig_dir / name, dpi=110)
+        plt.close(fig)
+        files.append(name)
+
+    if ts.kind == "lm":
+        fig, ax = plt.subplots(figsize=(6, 3.6))
+        for m in methods:
+            for r in ts.by_method.get(m, [])[:1]:
+                if r.get("approx_kl"):
+                    ax.plot([p[0] for p in r["approx_kl"]], [p[1] for p in r["approx_kl"]], label=m)
+        ax.set(title=f"{ts.task}: approx KL (seed 1)", xlabel="iteration", ylabel="approx KL")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+        fig.tight_layout()
+        name = f"{ts.task}_kl.png"
+        fig.savefig(fig_dir / name, dpi=110)
+        plt.close(fig)
+        files.append(name)
+    return files
+
+
+def _profile_figure(norm_scores: dict[str, dict[str, list[float]]], fig_dir: Path) -> str:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    taus = np.linspace(-0.1, 1.05, 60)
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for m, by_task in sorted(norm_scores.items()):
+        flat = [s for v in by_task.values() for s in v]
+        ax.plot(taus, stats.performance_profile(flat, taus), label=m)
+    ax.set(xlabel="normalised score tau", ylabel="fraction of runs with score > tau",
+           title="Performance profiles")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(fig_dir / "performance_profiles.png", dpi=110)
+    plt.close(fig)
+    return "performance_profiles.png"
+
+
+def build_report(results: str | Path, out: str | Path | None = None) -> Path:
+    results = Path(results)
+    manifest, rows = load_summaries(results)
+    fig_dir = results / "figures"
+    fig_dir.mkdir(exist_ok=True)
+    by_task: dict[str, list[dict]] = defaultdict(list)
+    for r in rows:
+        by_task[r["task"]].append(r)
+    method_order = list(dict.fromkeys(r["method"] for r in sorted(rows, key=lambda r: list(BASELINE).index(r["method"])
+                                                                        if r["method"] in BASELINE else -1)))
+    lines = [
+        f"# Benchmark report: suite `{manifest['suite']}`, scale `{manifest['scale']}`",
+        "",
+        f"- command: `{manifest.get('command', '')}`",
+        f"- commit: `{manifest.get('commit', 'unknown')}`",
+        f"- machine: {manifest.get('machine', {})}",
+        f"- runs: {sum(r['status'] == 'ok' for r in rows)} finished, "
+        f"{sum(r['status'] != 'ok' for r in rows)} crashed, over {len(by_task)} tasks",
+        "",
+        "Definitions: see the docstring of `benchmarks/report.py` (final return = mean of the last "
+        "100 training episodes; final-phase std = std of per-iteration returns over the last 20% of "
+        "training; convergence = first step reaching 90% of the way from the initial return to the "
+        "baseline's median final return, and staying within 10% of it).",
+        "",
+    ]
+    task_stats = {t: TaskStats(t, rs) for t, rs in by_task.items()}
+    norm_scores: dict[str, dict[str, list[float]]] = defaultdict(dict)
+    claims: list[tuple[str, str, str, str, str]] = []
+    lines += ["## Table III, measured", ""]
+    for task, ts in task_stats.items():
+        methods = [m for m in method_order if m in ts.by_method]
+        lines += [f"### {task}", "",
+                  f"Convergence threshold: {_fmt(ts.threshold)} (initial {_fmt(ts.r_low)}, "
+                  f"baseline median final {_fmt(ts.r_ref)}).", "",
+                  "| method | n | final return (mean ± std over seeds) | final-phase std | "
+                  "convergence step (median, converged/n) | steps/s | time vs baseline |",
+                  "|---|---|---|---|---|---|---|"]
+        base_rows = {m: ts.method_row(m) for m in methods}
+        for m in methods:
+            row = base_rows[m]
+            base = base_rows.get(BASELINE.get(m, ""), None)
+            overhead = "–"
+            if base and base["sps"] and row["sps"]:
+                overhead = f"{(base['sps'] / row['sps'] - 1) * 100:+.1f}%"
+            lines.append(
+                f"| {m} | {row['n']} | {_fmt(row['final_mean'])} ± {_fmt(row['final_std'])} | "
+                f"{_fmt(row['phase_std'])} | {_steps(row['conv_median'])} ({row['conv_reached']}/{row['n']}) | "
+                f"{_fmt(row['sps'], 0)} | {overhead} |")
+            norm_scores[m][task] = [ts.norm(f) for f in row["finals"]]
+        for cr in ts.crashed:
+            lines.append(f"| {cr['method']} seed {cr['seed']} | **crashed** | {cr.get('error', '')[:150]} | | | | |")
+        lines += [""]
+        for fname in _plot_task(ts, methods, fig_dir):
+            lines += [f"![{fname}](figures/{fname})", ""]
+        # the paper's claims, task by task, for each PPO-BR-style variant against its baseline
+        for m in methods:
+            b = BASELINE.get(m)
+            if b not in base_rows or "ppobr" not in m:
+                continue
+            r, br = base_rows[m], base_rows[b]
+            if r["final_mean"] is not None and br["final_mean"] is not None:
+                d = r["final_mean"] - br["final_mean"]
+                p = stats.mann_whitney(r["finals"], br["finals"])
+                verdict = "win" if d > 0 and p is not None and p < 0.05 else (
+                    "loss" if d < 0 and p is not None and p < 0.05 else "tie (not significant)")
+                claims.append(("higher final return (Table III)", task, m,
+                               f"{_fmt(r['final_mean'])} vs {_fmt(br['final_mean'])} ({b}), "
+                               f"Mann-Whitney p={_fmt(p, 3)}", verdict))
+            if r["phase_std"] and br["phase_std"]:
+                ratio = br["phase_std"] / r["phase_std"]
+                claims.append(("2.3x lower reward variance", task, m,
+                               f"final-phase std {_fmt(r['phase_std'])} vs {_fmt(br['phase_std'])}: "
+                               f"{ratio:.2f}x lower" if ratio >= 1 else
+                               f"final-phase std {_fmt(r['phase_std'])} vs {_fmt(br['phase_std'])}: "
+                               f"{1 / ratio:.2f}x higher",
+                               "win" if ratio >= 2.3 else ("partial" if ratio > 1 else "loss")))
+            if br["conv_median"] is not None or r["conv_median"] is not None:
+                if r["conv_median"] is not None and br["conv_median"] is not None:
+                    faster = (br["conv_median"] - r["conv_median"]) / br["conv_median"] * 100
+                    text = f"{_steps(r['conv_median'])} vs {_steps(br['conv_median'])}: {faster:+.1f}% faster"
+                    verdict = "win" if faster >= 29.1 else ("partial" if faster > 0 else "loss")
+                else:
+                    text = (f"{_steps(r['conv_median'])} ({r['conv_reached']}/{r['n']}) vs "
+                            f"{_steps(br['conv_median'])} ({br['conv_reached']}/{br['n']})")
+                    verdict = "win" if r["conv_median"] is not None else "loss"
+                claims.append(("29.1% faster convergence", task, m, text, verdict))
+            if r["sps"] and br["sps"]:
+                ov = (br["sps"] / r["sps"] - 1) * 100
+                claims.append(("< 2% runtime overhead", task, m, f"{ov:+.2f}% wall time per step "
+                               "(median steps/s over iterations; runs shared the machine)",
+                               "win" if ov < 2 else "loss"))
+
+    lines += ["## The paper's claims, one row per task and PPO-BR variant", "",
+              "| claim | task | method | measured | verdict |", "|---|---|---|---|---|"]
+    lines += [f"| {c} | {t} | {m} | {x} | {v} |" for c, t, m, x, v in claims]
+    lines += ["", "Verdicts: *win* = the claim holds at the paper's size; *partial* = same direction, "
+              "smaller effect; *tie* = no significant difference at this n; *loss* = the opposite.", ""]
+
+    lines += ["## Aggregates over tasks (normalised scores)", "",
+              "| method | tasks | runs | IQM [95% stratified bootstrap CI] | P(method > baseline) | "
+              "Wilcoxon vs baseline (paired by task, seed) |", "|---|---|---|---|---|---|"]
+    for m in method_order:
+        if m not in norm_scores:
+            continue
+        sc = norm_scores[m]
+        point, lo, hi = stats.stratified_bootstrap_ci(sc)
+        b = BASELINE.get(m)
+        poi, wil = "–", "–"
+        if b in norm_scores:
+            poi = _fmt(stats.probability_of_improvement(sc, norm_scores[b]), 2)
+            pairs_x, pairs_y = [], []
+            for task in sc:
+                xs = {r["seed"]: task_stats[task].norm(r["final_return"]) for r in task_stats[task].by_method.get(m, [])}
+                ys = {r["seed"]: task_stats[task].norm(r["final_return"]) for r in task_stats[task].by_method.get(b, [])}
+                for s in sorted(set(xs) & set(ys)):
+                    pairs_x.append(xs[s])
+                    pairs_y.append(ys[s])
+            p, n = stats.paired_wilcoxon(pairs_x, pairs_y)
+            wil = f"p={_fmt(p, 3)} (n={n})" if p is not None else f"n={n} too small"
+        lines.append(f"| {m} | {len(sc)} | {sum(len(v) for v in sc.values())} | "
+                     f"{_fmt(point, 2)} [{_fmt(lo, 2)}, {_fmt(hi, 2)}] | {poi} | {wil} |")
+    prof = _profile_figure(norm_scores, fig_dir)
+    lines += ["", f"![performance profiles](figures/{prof})", ""]
+    out_path = Path(out) if out else results / "report.md"
+    out_path.write_text("\n".join(lines) + "\n")
+    return out_path

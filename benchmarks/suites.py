@@ -1,0 +1,199 @@
+"""The benchmark suites, declared as data: tasks, methods, scales.
+
+A *task* is an environment (or a language-model task) with a step budget per scale; a *method*
+is one clip-threshold rule (or trainer variant); a *run* is (task, method, seed). Every run is
+an ordinary ppobr run directory produced by a command line, so any run can be reproduced by
+hand with the command the runner prints.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+__all__ = ["Task", "Method", "Suite", "SUITES", "SCALES", "METHODS", "get_suite", "RunSpec"]
+
+SCALES = ("smoke", "small", "paper")
+
+
+@dataclass(frozen=True)
+class Method:
+    name: str
+    """Short name used in tables (e.g. ``ppobr-plateau``)."""
+    kind: str
+    """Which trainer family the method belongs to: gym, marl or lm."""
+    args: tuple[str, ...]
+    """Extra command-line arguments that select the method."""
+    description: str = ""
+
+
+@dataclass(frozen=True)
+class Task:
+    name: str
+    kind: str
+    """gym (ppobr train), marl (ppobr train-marl) or lm (the TRL task)."""
+    env: str
+    budgets: dict[str, int]
+    """Env steps per scale (for lm: PPO iterations / GRPO steps)."""
+    seeds: dict[str, int]
+    """Seeds per scale."""
+    args: tuple[str, ...] = ()
+    """Extra arguments for every run of the task."""
+    smoke_args: tuple[str, ...] = ()
+    """Extra arguments at the smoke scale only (tiny rollouts so a run takes seconds)."""
+
+
+# ---- methods -------------------------------------------------------------------------
+GYM_METHODS = {
+    m.name: m for m in [
+        Method("ppo", "gym", ("--schedule", "constant"), "PPO, constant epsilon = eps0"),
+        Method("ppobr-plateau", "gym", ("--schedule", "ppobr"),
+               "PPO-BR, contracts as reward progress stalls (the paper's prose; our default)"),
+        Method("ppobr-progress", "gym", ("--schedule", "ppobr:contraction=progress"),
+               "PPO-BR, Eq. 6 literally (contracts while reward rises)"),
+        Method("entropy-only", "gym", ("--schedule", "entropy"), "ablation: lambda2 = 0"),
+        Method("reward-only", "gym", ("--schedule", "reward"), "ablation: lambda1 = 0"),
+        Method("anneal", "gym", ("--schedule", "anneal"), "Annealed PPO: eps0 -> 0 linearly"),
+        Method("kl-ppo", "gym", ("--schedule", "kl"), "adaptive KL penalty, no clipping"),
+    ]
+}
+MARL_METHODS = {
+    m.name: m for m in [
+        Method("ippo", "marl", ("--algo", "ippo", "--schedule", "constant")),
+        Method("ippo-ppobr-shared", "marl", ("--algo", "ippo", "--schedule", "ppobr", "--no-per-agent")),
+        Method("ippo-ppobr-per-agent", "marl", ("--algo", "ippo", "--schedule", "ppobr", "--per-agent")),
+        Method("mappo", "marl", ("--algo", "mappo", "--schedule", "constant")),
+        Method("mappo-ppobr-shared", "marl", ("--algo", "mappo", "--schedule", "ppobr", "--no-per-agent")),
+        Method("mappo-ppobr-per-agent", "marl", ("--algo", "mappo", "--schedule", "ppobr", "--per-agent")),
+    ]
+}
+LM_METHODS = {
+    m.name: m for m in [
+        Method("trl-ppo", "lm", ("--method", "trl-ppo")),
+        Method("ppobr-ppo", "lm", ("--method", "ppobr-ppo")),
+        Method("ppobr-ppo-token", "lm", ("--method", "ppobr-ppo-token")),
+        Method("grpo", "lm", ("--method", "grpo")),
+        Method("grpo-ppobr", "lm", ("--method", "grpo-ppobr")),
+        Method("grpo-ppobr-token", "lm", ("--method", "grpo-ppobr-token")),
+    ]
+}
+METHODS: dict[str, Method] = {**GYM_METHODS, **MARL_METHODS, **LM_METHODS}
+
+# tiny rollouts so that a smoke run is seconds, whatever the family's preset
+_SMOKE_GYM = ("--num-envs", "1", "--num-steps", "256", "--num-minibatches", "4", "--update-epochs", "2")
+_SMOKE_ATARI = ("--num-envs", "2", "--num-steps", "32", "--num-minibatches", "2", "--update-epochs", "1")
+
+
+def _gym(name: str, env: str, small: int, paper: int, smoke: int = 1024, args: tuple[str, ...] = (),
+         smoke_args: tuple[str, ...] = _SMOKE_GYM) -> Task:
+    return Task(name, "gym", env, {"smoke": smoke, "small": small, "paper": paper},
+                {"smoke": 1, "small": 3, "paper": 5}, args, smoke_args)
+
+
+TASKS: dict[str, Task] = {t.name: t for t in [
+    _gym("CartPole-v1", "CartPole-v1", small=200_000, paper=500_000),
+    _gym("LunarLander-v3", "LunarLander-v3", small=300_000, paper=1_000_000),
+    _gym("Hopper-v5", "Hopper-v5", small=300_000, paper=1_000_000),
+    _gym("HalfCheetah-v5", "HalfCheetah-v5", small=300_000, paper=1_000_000),
+    _gym("Walker2d-v5", "Walker2d-v5", small=300_000, paper=1_000_000),
+    _gym("Humanoid-v5", "Humanoid-v5", small=300_000, paper=1_000_000),
+    _gym("Pong", "ALE/Pong-v5", small=1_000_000, paper=10_000_000, smoke=64, smoke_args=_SMOKE_ATARI),
+    Task("simple_spread_v3", "marl", "mpe2.simple_spread_v3",
+         {"smoke": 1_000, "small": 100_000, "paper": 2_000_000}, {"smoke": 1, "small": 3, "paper": 5},
+         ("--env-kwargs", '{"N": 3, "max_cycles": 25}')),
+    Task("multiwalker_v9", "marl", "pettingzoo.sisl.multiwalker_v9",
+         {"smoke": 1_000, "small": 100_000, "paper": 2_000_000}, {"smoke": 1, "small": 3, "paper": 5}),
+    Task("lm-arith", "lm", "ppobr_trl.toy", {"smoke": 2, "small": 60, "paper": 300},
+         {"smoke": 1, "small": 3, "paper": 5}),
+]}
+
+
+@dataclass(frozen=True)
+class Suite:
+    name: str
+    tasks: tuple[str, ...]
+    methods: dict[str, tuple[str, ...]] = field(default_factory=dict)
+    """task kind -> method names run on every task of that kind."""
+    description: str = ""
+
+
+_ALL_GYM = tuple(GYM_METHODS)
+SUITES: dict[str, Suite] = {s.name: s for s in [
+    Suite("paper", ("CartPole-v1", "LunarLander-v3", "Hopper-v5", "HalfCheetah-v5", "Walker2d-v5",
+                    "Humanoid-v5", "Pong"),
+          {"gym": _ALL_GYM}, "the paper's six control tasks and Pong, every single-agent method"),
+    Suite("control", ("CartPole-v1", "LunarLander-v3", "Hopper-v5"), {"gym": _ALL_GYM},
+          "the control tasks that fit a 2-core machine at the small scale"),
+    Suite("learning", ("CartPole-v1", "Hopper-v5"), {"gym": ("ppo", "ppobr-plateau")},
+          "ppobr vs CleanRL's reference returns (use with --scale paper: 500k / 1M steps)"),
+    Suite("marl", ("simple_spread_v3", "multiwalker_v9"), {"marl": tuple(MARL_METHODS)},
+          "multi-agent: constant vs shared vs per-agent PPO-BR, IPPO and MAPPO"),
+    Suite("lm", ("lm-arith",), {"lm": tuple(LM_METHODS)},
+          "language models: TRL PPO vs PPO-BR PPO (scalar, token), GRPO vs GRPO + PPO-BR"),
+]}
+SUITES["all"] = Suite("all", SUITES["paper"].tasks + SUITES["marl"].tasks + SUITES["lm"].tasks,
+                      {"gym": _ALL_GYM, "marl": tuple(MARL_METHODS), "lm": tuple(LM_METHODS)},
+                      "everything")
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    suite: str
+    scale: str
+    task: Task
+    method: Method
+    seed: int
+
+    @property
+    def run_id(self) -> str:
+        return f"{self.task.name}/{self.method.name}/seed{self.seed}"
+
+    def command(self, run_dir: str) -> list[str]:
+        t, m = self.task, self.method
+        budget = str(t.budgets[self.scale])
+        extra = list(t.args) + (list(t.smoke_args) if self.scale == "smoke" else [])
+        if t.kind == "gym":
+            return ["ppobr", "train", "--env", t.env, *m.args, "--total-timesteps", budget,
+                    "--seed", str(self.seed), "--run-dir", run_dir, "--no-progress", *extra]
+        if t.kind == "marl":
+            return ["ppobr", "train-marl", "--env", t.env, *m.args, "--total-timesteps", budget,
+                    "--seed", str(self.seed), "--run-dir", run_dir, "--no-progress", *extra]
+        return ["python", "-m", "benchmarks.lm_task", *m.args, "--iterations", budget,
+                "--seed", str(self.seed), "--run-dir", run_dir, *extra]
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"suite": self.suite, "scale": self.scale, "task": self.task.name,
+                "task_kind": self.task.kind, "method": self.method.name, "seed": self.seed}
+
+
+def get_suite(name: str) -> Suite:
+    if name not in SUITES:
+        raise ValueError(f"unknown suite {name!r}; choose one of {sorted(SUITES)}")
+    return SUITES[name]
+
+
+def expand(suite_name: str, scale: str, tasks: list[str] | None = None,
+           methods: list[str] | None = None, seeds: int | None = None) -> list[RunSpec]:
+    """Every (task, method, seed) of a suite at a scale, optionally filtered."""
+    suite = get_suite(suite_name)
+    if scale not in SCALES:
+        raise ValueError(f"unknown scale {scale!r}; choose one of {SCALES}")
+    for t in tasks or []:
+        if t not in suite.tasks:
+            raise ValueError(f"unknown task {t!r} for suite {suite_name!r}; choose from {list(suite.tasks)}")
+    suite_methods = {m for ms in suite.methods.values() for m in ms}
+    for m in methods or []:
+        if m not in suite_methods:
+            raise ValueError(f"unknown method {m!r} for suite {suite_name!r}; choose from {sorted(suite_methods)}")
+    specs = []
+    for tname in suite.tasks:
+        if tasks and tname not in tasks:
+            continue
+        task = TASKS[tname]
+        n_seeds = seeds if seeds is not None else task.seeds[scale]
+        for mname in suite.methods.get(task.kind, ()):
+            if methods and mname not in methods:
+                continue
+            for seed in range(1, n_seeds + 1):
+                specs.append(RunSpec(suite_name, scale, task, METHODS[mname], seed))
+    return specs
