@@ -1,0 +1,156 @@
+"""The language-model benchmark task: one-digit addition with a programmatic reward.
+
+    python -m benchmarks.lm_task --method ppobr-ppo --iterations 60 --seed 1 --run-dir DIR
+
+Methods: ``trl-ppo`` (TRL's PPOTrainer, constant clip), ``ppobr-ppo`` / ``ppobr-ppo-token``
+(PPOBRTrainer, scalar / per-token PPO-BR), ``grpo`` (TRL's GRPOTrainer), ``grpo-ppobr`` /
+``grpo-ppobr-token`` (GRPOBRTrainer). Every method starts from the same warmed-up tiny GPT-2
+(``ppobr_trl.toy``) and is fed the same reward function. PPO and GRPO see the same number of
+completions per iteration (16), and GRPO runs 2 passes per batch so its clip is active
+(GRPO with beta = 0, TRL's default: no reference model; PPO keeps its KL penalty of 0.02).
+
+Writes an ordinary run directory: ``config.json`` (kind ``lm``) and ``metrics.jsonl`` with one
+row per iteration (``episode_return_mean`` is the mean reward of the iteration's completions,
+``global_step`` the number of completions so far), plus the final greedy accuracy in
+``result.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import math
+import random
+import tempfile
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+METHODS = ("trl-ppo", "ppobr-ppo", "ppobr-ppo-token", "grpo", "grpo-ppobr", "grpo-ppobr-token")
+BATCH = 16
+
+
+def _rows_from_logs(logs: list[dict[str, Any]], grpo: bool, t0: float) -> list[dict[str, Any]]:
+    rows = []
+    get = (lambda h, k: h.get(k, h.get(f"train/{k}")))
+    for h in logs:
+        score = get(h, "reward") if grpo else get(h, "objective/scores")
+        if score is None:
+            continue
+        i = len(rows) + 1
+        eps = get(h, "epsilon")
+        if eps is None:
+            eps = get(h, "epsilon_mean")
+        rows.append({
+            "iteration": i,
+            "global_step": i * BATCH,
+            "time_s": None,
+            "epsilon": eps,
+            "epsilon_min": get(h, "epsilon_min"),
+            "epsilon_max": get(h, "epsilon_max"),
+            "entropy": get(h, "entropy") if grpo else get(h, "policy/entropy_avg"),
+            "episode_return_mean": score,
+            "episodes": BATCH,
+            "approx_kl": get(h, "kl") if grpo else get(h, "policy/approxkl_avg"),
+            "clip_fraction": get(h, "clip_ratio/region_mean") if grpo else get(h, "policy/clipfrac_avg"),
+            "policy_loss": get(h, "loss") if grpo else get(h, "loss/policy_avg"),
+            "value_loss": None if grpo else get(h, "loss/value_avg"),
+            "explained_variance": None,
+            "steps_per_second": None,
+        })
+    return rows
+
+
+def run(method: str, iterations: int, seed: int, run_dir: str) -> dict[str, Any]:
+    if method not in METHODS:
+        raise ValueError(f"unknown method {method!r}; choose one of {METHODS}")
+    if iterations < 1:
+        raise ValueError(f"--iterations={iterations} must be >= 1")
+    import numpy as np
+    import torch
+    import transformers
+
+    from ppobr.schedules import PPOBRSchedule
+    from ppobr_trl import GRPOBRTrainer, PPOBRTrainer, RewardFunctionModel, grpo_reward
+    from ppobr_trl.toy import (accuracy, addition_reward, char_tokenizer, prompt_dataset, tiny_gpt2,
+                               tiny_value_model, warm_up)
+
+    torch.set_num_threads(1)
+    transformers.logging.set_verbosity_error()
+    out = Path(run_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "config.json").write_text(json.dumps({"kind": "lm", "method": method, "iterations": iterations,
+                                                 "seed": seed, "batch": BATCH}, indent=2) + "\n")
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+    tok = char_tokenizer()
+    policy = tiny_gpt2(tok, seed=0)  # the same start for every method and seed
+    warm_up(policy, tok, steps=150, seed=0)
+    before = accuracy(policy, tok)
+    grpo = method.startswith("grpo")
+    schedule = None if method in ("trl-ppo", "grpo") else PPOBRSchedule()
+    token = method.endswith("-token")
+    t0 = time.time()
+    with tempfile.TemporaryDirectory() as tmp:
+        if grpo:
+            from trl import GRPOConfig
+
+            ds = prompt_dataset(tok, 256, seed=seed).remove_columns(["input_ids"])
+            cfg = GRPOConfig(output_dir=tmp, per_device_train_batch_size=BATCH, num_generations=4,
+                             max_completion_length=3, num_iterations=2, max_steps=2 * iterations,
+                             report_to="none", logging_steps=1, bf16=False, disable_tqdm=True,
+                             learning_rate=3e-4, seed=seed, beta=0.0, save_strategy="no")
+            trainer = GRPOBRTrainer(model=policy, reward_funcs=[grpo_reward(addition_reward)], args=cfg,
+                                    train_dataset=ds, processing_class=tok, epsilon=schedule,
+                                    token_level=token)
+        else:
+            from trl.experimental.ppo import PPOConfig
+
+            train = prompt_dataset(tok, 256, seed=seed).remove_columns(["prompt"])
+            cfg = PPOConfig(output_dir=tmp, per_device_train_batch_size=BATCH, num_mini_batches=2,
+                            num_ppo_epochs=4, total_episodes=BATCH * iterations, response_length=3,
+                            stop_token="eos", learning_rate=3e-4, kl_coef=0.02, report_to="none",
+                            num_sample_generations=0, save_strategy="no", logging_steps=1, bf16=False,
+                            seed=seed, disable_tqdm=True)
+            trainer = PPOBRTrainer(args=cfg, processing_class=tok, model=policy,
+                                   ref_model=copy.deepcopy(policy),
+                                   reward_model=RewardFunctionModel(addition_reward, tok, prompts=train["input_ids"]),
+                                   value_model=tiny_value_model(policy), train_dataset=train,
+                                   epsilon=schedule, token_level=token)
+        trainer.train()
+        wall = time.time() - t0
+        model = trainer.accelerator.unwrap_model(trainer.model)
+        after = accuracy(model if grpo else model.policy, tok)
+    logs = trainer.state.log_history
+    rows = _rows_from_logs(logs, grpo, t0)
+    # GRPO logs every optimizer step, but only a generation step carries the batch's reward:
+    # rows without a reward were dropped above, so one row = one generation batch, as for PPO
+    for r in rows:
+        r["time_s"] = wall * r["iteration"] / max(1, len(rows))
+        r["steps_per_second"] = BATCH * len(rows) / wall
+    with open(out / "metrics.jsonl", "w") as fh:
+        for r in rows:
+            fh.write(json.dumps({k: (None if isinstance(v, float) and not math.isfinite(v) else v)
+                                 for k, v in r.items()}) + "\n")
+    result = {"method": method, "seed": seed, "accuracy_before": before, "accuracy_after": after,
+              "wall_s": wall, "iterations": len(rows)}
+    (out / "result.json").write_text(json.dumps(result, indent=2) + "\n")
+    return result
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m benchmarks.lm_task", description=__doc__.splitlines()[0])
+    p.add_argument("--method", required=True, choices=METHODS)
+    p.add_argument("--iterations", type=int, default=60)
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--run-dir", required=True)
+    args = p.parse_args(argv)
+    print(json.dumps(run(args.method, args.iterations, args.seed, args.run_dir)))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,96 @@
+"""The benchmark suite: the paper suite at smoke scale end to end, statistics, bad input."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from benchmarks import stats, suites
+from benchmarks.report import build_report
+from benchmarks.runner import ResultsMismatchError, run_specs
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def test_paper_suite_smoke_runs_and_reports(tmp_path):
+    results = tmp_path / "res"
+    cmd = [sys.executable, "-m", "benchmarks", "run", "--suite", "paper", "--scale", "smoke",
+           "--results", str(results), "--jobs", "2"]
+    res = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=1500)
+    assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-2000:]
+    summaries = [json.loads(p.read_text()) for p in (results / "summaries").glob("*.json")]
+    expected = len(suites.SUITES["paper"].tasks) * len(suites.GYM_METHODS)
+    assert len(summaries) == expected and all(s["status"] == "ok" for s in summaries)
+    report = (results / "report.md").read_text()
+    for task in suites.SUITES["paper"].tasks:
+        assert f"### {task}" in report
+        assert (results / "figures" / f"{task}_curves.png").is_file()
+    assert "## The paper's claims" in report and "29.1% faster convergence" in report
+    assert "IQM" in report and (results / "figures" / "performance_profiles.png").is_file()
+    # finished runs are skipped the second time
+    again = subprocess.run(cmd + ["--no-report"], capture_output=True, text=True, cwd=ROOT, timeout=300)
+    assert f"{expected} runs already finished, 0 to run" in again.stdout
+
+
+def test_crashed_runs_are_reported_not_dropped(tmp_path):
+    good = suites.expand("control", "smoke", tasks=["CartPole-v1"], methods=["ppo"])[0]
+    bad_task = suites.Task("Broken-v0", "gym", "NoSuchEnv-v0", {"smoke": 512}, {"smoke": 1},
+                           smoke_args=good.task.smoke_args)
+    bad = suites.RunSpec("control", "smoke", bad_task, good.method, 1)
+    out = run_specs([good, bad], tmp_path / "r", jobs=2)
+    status = {s["task"]: s["status"] for s in out}
+    assert status == {"CartPole-v1": "ok", "Broken-v0": "crashed"}
+    crashed = next(s for s in out if s["task"] == "Broken-v0")
+    assert "NoSuchEnv-v0" in crashed["error"]
+    text = build_report(tmp_path / "r").read_text()
+    assert "**crashed**" in text and "Broken-v0" in text
+    assert "1 crashed" in text
+
+
+def test_results_dir_of_another_suite_is_refused(tmp_path):
+    spec = suites.expand("control", "smoke", tasks=["CartPole-v1"], methods=["ppo"])[0]
+    run_specs([spec], tmp_path / "r")
+    other = suites.expand("learning", "smoke", tasks=["CartPole-v1"], methods=["ppo"])[0]
+    with pytest.raises(ResultsMismatchError, match="another --results"):
+        run_specs([other], tmp_path / "r")
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["run", "--suite", "nope"], "unknown suite 'nope'"),
+    (["run", "--suite", "paper", "--tasks", "Pongg"], "unknown task 'Pongg'"),
+    (["run", "--suite", "paper", "--methods", "ppo-br"], "unknown method 'ppo-br'"),
+    (["run", "--suite", "paper", "--scale", "huge"], "unknown scale 'huge'"),
+    (["report", "/nonexistent/results"], "not a benchmark results directory"),
+])
+def test_bad_names_are_clear_errors(args, needle):
+    res = subprocess.run([sys.executable, "-m", "benchmarks", *args], capture_output=True, text=True, cwd=ROOT)
+    assert res.returncode == 2 and needle in res.stderr and "Traceback" not in res.stderr
+
+
+def test_iqm_and_bootstrap():
+    assert stats.iqm([1, 2, 3, 4]) == pytest.approx(2.5)
+    assert stats.iqm([0, 1, 2, 3, 100, -100, 4, 5]) == pytest.approx(2.5)
+    from scipy.stats import trim_mean
+
+    x = np.random.default_rng(0).normal(size=13)
+    assert stats.iqm(x) == pytest.approx(trim_mean(x, 0.25), rel=0.2)
+    point, lo, hi = stats.stratified_bootstrap_ci({"a": [1, 2, 3], "b": [4, 5, 6]})
+    assert lo <= point <= hi
+
+
+def test_probability_of_improvement_and_profiles():
+    assert stats.probability_of_improvement({"t": [2, 3]}, {"t": [0, 1]}) == 1.0
+    assert stats.probability_of_improvement({"t": [1]}, {"t": [1]}) == 0.5
+    assert stats.probability_of_improvement({"t": [0], "u": [5]}, {"t": [1], "u": [1]}) == 0.5
+    assert stats.performance_profile([0.1, 0.5, 0.9], [0.0, 0.5, 1.0]) == [1.0, pytest.approx(1 / 3), 0.0]
+
+
+def test_convergence_step_requires_staying_near_the_threshold():
+    curve = [[0, 0], [10, 95], [20, 40], [30, 92], [40, 100]]
+    assert stats.convergence_step(curve, 90) == 30  # the early spike to 95 falls back to 40
+    assert stats.convergence_step(curve, 200) is None
