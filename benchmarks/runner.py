@@ -150,6 +150,9 @@ def _child_main(argv: list[str], log_path: str) -> None:
     fd = os.open(log_path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
     os.dup2(fd, 1)
     os.dup2(fd, 2)
+    # rebind the Python-level streams too (the parent's may be a capture object, not fd 1/2)
+    sys.stdout = os.fdopen(1, "w", buffering=1, closefd=False)
+    sys.stderr = os.fdopen(2, "w", buffering=1, closefd=False)
     os.environ["TRL_EXPERIMENTAL_SILENCE"] = "1"
     rc = 1
     try:
