@@ -91,12 +91,13 @@ def _gym(name: str, env: str, small: int, paper: int, smoke: int = 1024, args: t
 
 
 TASKS: dict[str, Task] = {t.name: t for t in [
-    _gym("CartPole-v1", "CartPole-v1", small=200_000, paper=500_000),
-    _gym("LunarLander-v3", "LunarLander-v3", small=300_000, paper=1_000_000),
-    _gym("Hopper-v5", "Hopper-v5", small=300_000, paper=1_000_000),
-    _gym("HalfCheetah-v5", "HalfCheetah-v5", small=300_000, paper=1_000_000),
-    _gym("Walker2d-v5", "Walker2d-v5", small=300_000, paper=1_000_000),
-    _gym("Humanoid-v5", "Humanoid-v5", small=300_000, paper=1_000_000),
+    # small: sized so the control suite (3 tasks x 7 methods x 3 seeds) is ~1 hour on 2 cores
+    _gym("CartPole-v1", "CartPole-v1", small=100_000, paper=500_000),
+    _gym("LunarLander-v3", "LunarLander-v3", small=200_000, paper=1_000_000),
+    _gym("Hopper-v5", "Hopper-v5", small=200_000, paper=1_000_000),
+    _gym("HalfCheetah-v5", "HalfCheetah-v5", small=200_000, paper=1_000_000),
+    _gym("Walker2d-v5", "Walker2d-v5", small=200_000, paper=1_000_000),
+    _gym("Humanoid-v5", "Humanoid-v5", small=200_000, paper=1_000_000),
     _gym("Pong", "ALE/Pong-v5", small=1_000_000, paper=10_000_000, smoke=64, smoke_args=_SMOKE_ATARI),
     Task("simple_spread_v3", "marl", "mpe2.simple_spread_v3",
          {"smoke": 1_000, "small": 100_000, "paper": 2_000_000}, {"smoke": 1, "small": 3, "paper": 5},
