@@ -81,6 +81,7 @@ METHODS: dict[str, Method] = {**GYM_METHODS, **MARL_METHODS, **LM_METHODS}
 
 # tiny rollouts so that a smoke run is seconds, whatever the family's preset
 _SMOKE_GYM = ("--num-envs", "1", "--num-steps", "256", "--num-minibatches", "4", "--update-epochs", "2")
+_SMOKE_MARL = ("--num-envs", "2", "--num-steps", "64", "--num-minibatches", "2", "--update-epochs", "1")
 _SMOKE_ATARI = ("--num-envs", "2", "--num-steps", "32", "--num-minibatches", "2", "--update-epochs", "1")
 
 
@@ -100,10 +101,11 @@ TASKS: dict[str, Task] = {t.name: t for t in [
     _gym("Humanoid-v5", "Humanoid-v5", small=200_000, paper=1_000_000),
     _gym("Pong", "ALE/Pong-v5", small=1_000_000, paper=10_000_000, smoke=64, smoke_args=_SMOKE_ATARI),
     Task("simple_spread_v3", "marl", "mpe2.simple_spread_v3",
-         {"smoke": 1_000, "small": 100_000, "paper": 2_000_000}, {"smoke": 1, "small": 3, "paper": 5},
-         ("--env-kwargs", '{"N": 3, "max_cycles": 25}')),
+         {"smoke": 512, "small": 100_000, "paper": 2_000_000}, {"smoke": 1, "small": 3, "paper": 5},
+         ("--env-kwargs", '{"N": 3, "max_cycles": 25}', "--gamma", "0.95"), _SMOKE_MARL),
     Task("multiwalker_v9", "marl", "pettingzoo.sisl.multiwalker_v9",
-         {"smoke": 1_000, "small": 100_000, "paper": 2_000_000}, {"smoke": 1, "small": 3, "paper": 5}),
+         {"smoke": 512, "small": 60_000, "paper": 2_000_000}, {"smoke": 1, "small": 3, "paper": 5},
+         ("--no-share-parameters",), _SMOKE_MARL),
     Task("lm-arith", "lm", "ppobr_trl.toy", {"smoke": 2, "small": 60, "paper": 300},
          {"smoke": 1, "small": 3, "paper": 5}),
 ]}
