@@ -8,7 +8,7 @@ PPO-BR} next to a random policy and Stable-Baselines3 PPO with parameter sharing
 Every run trains on the same budget of env steps (parallel env transitions; one env step is
 three agent steps) and is then evaluated with the same routine: 50 episodes of the *sampled*
 policy on env seeds 100000.. (the same seeds for every run). The statistic is the mean
-per-agent episode return. Per-run JSON summaries go to benchmarks/results/marl/runs/.
+per-agent episode return. Per-run JSON summaries go to benchmarks/results/marl/per_run/.
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ from pathlib import Path
 from typing import Any
 
 RESULTS = Path(__file__).resolve().parent / "results" / "marl"
-RUNS = RESULTS / "runs"
+RUNS = RESULTS / "per_run"  # (results/*/runs/ is git-ignored: that name is for scratch runs)
 ENV = "mpe2.simple_spread_v3"
 EVAL_EPISODES = 50
 EVAL_SEED = 100_000
