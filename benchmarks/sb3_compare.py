@@ -118,13 +118,24 @@ def main(argv: list[str] | None = None) -> None:
         for seed in args.seeds:
             for arm in ("ppo", "ppobr"):
                 jobs.append((env_id, int(steps), seed, arm))
-    rows: list[dict[str, Any]] = []
+    # Each finished run is appended to a JSONL file at once, so an interrupted comparison
+    # resumes where it stopped instead of re-running finished seeds.
+    log = args.out.with_suffix(".runs.jsonl")
+    log.parent.mkdir(parents=True, exist_ok=True)
+    done = [json.loads(line) for line in log.read_text().splitlines()] if log.exists() else []
+    key = lambda r: (r["env"], r["steps"], r["seed"], r["arm"])  # noqa: E731
+    have = {key(r): r for r in done}
+    rows: list[dict[str, Any]] = [have[j] for j in jobs if j in have]
+    todo = [j for j in jobs if j not in have]
     t0 = time.perf_counter()
-    with ProcessPoolExecutor(max_workers=args.workers) as pool:
-        for r in pool.map(run_one, *zip(*jobs)):
+    with ProcessPoolExecutor(max_workers=args.workers) as pool, log.open("a") as f:
+        for r in pool.map(run_one, *zip(*todo)) if todo else ():
             rows.append(r)
+            f.write(json.dumps(r) + "\n")
+            f.flush()
             print(f"{r['env']} seed {r['seed']} {r['arm']}: last100 {r['last100']:.1f} "
                   f"all {r['all_mean']:.1f} eps {r['eps_mean']:.3f} ({r['wall_s']:.0f}s)", flush=True)
+    rows = [r for r in rows if key(r) in set(jobs)]
     text = table(rows)
     print(text)
     print(f"total wall: {time.perf_counter() - t0:.0f} s")

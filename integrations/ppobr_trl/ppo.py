@@ -66,9 +66,13 @@ VALUE_MODEL_FILE = "ppobr_value_model.pt"
 
 
 def token_entropy(logits: torch.Tensor) -> torch.Tensor:
-    """Entropy (nats) of the categorical distribution at every position: ``[..., V] -> [...]``."""
+    """Entropy (nats) of the categorical distribution at every position: ``[..., V] -> [...]``.
+
+    Logits of ``-inf`` (tokens a logits processor suppressed) count as probability 0, not NaN.
+    """
     logp = torch.log_softmax(logits.float(), dim=-1)
-    return -(logp.exp() * logp).sum(-1)
+    p = logp.exp()
+    return -torch.where(p > 0, p * logp, torch.zeros_like(p)).sum(-1)
 
 
 @dataclass

@@ -15,7 +15,7 @@ from typing import Any
 import torch
 
 __all__ = ["char_tokenizer", "tiny_gpt2", "tiny_value_model", "addition_prompts",
-           "addition_reward", "warm_up", "prompt_dataset"]
+           "addition_reward", "warm_up", "prompt_dataset", "accuracy"]
 
 CHARS = "0123456789+= "
 PAD, EOS, BOS = "<pad>", "<eos>", "<bos>"
@@ -51,9 +51,14 @@ def tiny_gpt2(tokenizer: Any, seed: int = 0, n_layer: int = 2, n_embd: int = 64)
 
     torch.manual_seed(seed)
     model = GPT2LMHeadModel(_config(tokenizer, n_layer, n_embd))
+    # Never sample <pad>: TRL's PPO treats a generated pad as the end of the response, so a
+    # response that starts with one is masked out entirely — an unpenalised "free" action that
+    # a policy punished for wrong answers drifts towards. (Transformers merges these defaults
+    # into the GenerationConfig TRL passes to generate.)
     model.generation_config = GenerationConfig(pad_token_id=tokenizer.pad_token_id,
                                                eos_token_id=tokenizer.eos_token_id,
-                                               bos_token_id=tokenizer.bos_token_id)
+                                               bos_token_id=tokenizer.bos_token_id,
+                                               suppress_tokens=[tokenizer.pad_token_id])
     return model
 
 
@@ -86,12 +91,15 @@ def addition_reward(prompts: list[str], completions: list[str]) -> list[float]:
     return rewards
 
 
-def warm_up(model: Any, tokenizer: Any, steps: int = 150, batch_size: int = 32, lr: float = 3e-3,
-            seed: int = 0, label_noise: float = 0.3) -> float:
+def warm_up(model: Any, tokenizer: Any, steps: int = 900, batch_size: int = 64, lr: float = 1e-3,
+            seed: int = 0, label_noise: float = 0.0) -> float:
     """Supervised warm-up on generated ``a+b=c<eos>`` lines; returns the final loss.
 
-    ``label_noise`` replaces that fraction of answers by a random digit, so the warmed policy
-    is right only part of the time and RL has something left to do.
+    Modular addition has a long loss plateau: the 2-layer, 64-wide GPT-2 stays at chance
+    (accuracy ~0.1) for about 700 steps of batch 64 at lr 1e-3, then climbs (measured here:
+    greedy accuracy 0.21 at 750 steps, 0.59 at 900, 0.79 at 1050, 0.99 at 1200). The default
+    900 steps stops on the climb, so RL starts from a policy that is right some of the time.
+    ``label_noise`` replaces that fraction of answers by a random digit.
     """
     rng = random.Random(seed)
     torch.manual_seed(seed)
@@ -124,3 +132,18 @@ def prompt_dataset(tokenizer: Any, n: int = 64, seed: int = 0) -> Any:
     prompts = [p for p, _ in pairs]
     ids = tokenizer(prompts, add_special_tokens=False)["input_ids"]
     return Dataset.from_dict({"input_ids": ids, "prompt": prompts})
+
+
+@torch.no_grad()
+def accuracy(model: Any, tokenizer: Any, n: int = 200, seed: int = 12345) -> float:
+    """Greedy-decoding accuracy of ``model`` on ``n`` fresh addition prompts."""
+    pairs = addition_prompts(n, seed)
+    ids = torch.tensor(tokenizer([p for p, _ in pairs], add_special_tokens=False)["input_ids"])
+    was_training = model.training
+    model.eval()
+    out = model.generate(input_ids=ids, attention_mask=torch.ones_like(ids), max_new_tokens=3,
+                         do_sample=False, pad_token_id=tokenizer.pad_token_id,
+                         eos_token_id=tokenizer.eos_token_id)
+    model.train(was_training)
+    completions = tokenizer.batch_decode(out[:, ids.shape[1]:], skip_special_tokens=True)
+    return sum(addition_reward([p for p, _ in pairs], completions)) / n
