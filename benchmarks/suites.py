@@ -95,18 +95,18 @@ TASKS: dict[str, Task] = {t.name: t for t in [
     # small: sized so the control suite (3 tasks x 7 methods x 3 seeds) is ~1 hour on 2 cores
     _gym("CartPole-v1", "CartPole-v1", small=100_000, paper=500_000),
     _gym("LunarLander-v3", "LunarLander-v3", small=200_000, paper=1_000_000),
-    _gym("Hopper-v5", "Hopper-v5", small=200_000, paper=1_000_000),
+    _gym("Hopper-v5", "Hopper-v5", small=150_000, paper=1_000_000),
     _gym("HalfCheetah-v5", "HalfCheetah-v5", small=200_000, paper=1_000_000),
     _gym("Walker2d-v5", "Walker2d-v5", small=200_000, paper=1_000_000),
     _gym("Humanoid-v5", "Humanoid-v5", small=200_000, paper=1_000_000),
     _gym("Pong", "ALE/Pong-v5", small=1_000_000, paper=10_000_000, smoke=64, smoke_args=_SMOKE_ATARI),
     Task("simple_spread_v3", "marl", "mpe2.simple_spread_v3",
-         {"smoke": 512, "small": 100_000, "paper": 2_000_000}, {"smoke": 1, "small": 3, "paper": 5},
+         {"smoke": 512, "small": 60_000, "paper": 2_000_000}, {"smoke": 1, "small": 3, "paper": 5},
          ("--env-kwargs", '{"N": 3, "max_cycles": 25}', "--gamma", "0.95"), _SMOKE_MARL),
     Task("multiwalker_v9", "marl", "pettingzoo.sisl.multiwalker_v9",
-         {"smoke": 512, "small": 60_000, "paper": 2_000_000}, {"smoke": 1, "small": 3, "paper": 5},
+         {"smoke": 512, "small": 30_000, "paper": 2_000_000}, {"smoke": 1, "small": 3, "paper": 5},
          ("--no-share-parameters",), _SMOKE_MARL),
-    Task("lm-arith", "lm", "ppobr_trl.toy", {"smoke": 2, "small": 60, "paper": 300},
+    Task("lm-arith", "lm", "ppobr_trl.toy", {"smoke": 2, "small": 40, "paper": 300},
          {"smoke": 1, "small": 3, "paper": 5}),
 ]}
 
