@@ -32,6 +32,8 @@ CASES = {
                                        share_parameters=False),
     "kaz-mappo-shared": dict(env="pettingzoo.butterfly.knights_archers_zombies_v11", algo="mappo",
                              env_kwargs='{"max_cycles": 40}'),
+    "toy-mappo-no-state": dict(env="ppobr.marl.toy", algo="mappo",
+                               env_kwargs='{"n_actions": [2, 3], "has_state": false}'),
     "toy-mixed-spaces-shared": dict(env="ppobr.marl.toy", env_kwargs='{"n_actions": [2, 5], "obs_dims": [3, 7]}'),
     "toy-mixed-spaces-separate": dict(env="ppobr.marl.toy", share_parameters=False, schedule="constant",
                                       env_kwargs='{"n_actions": [2, 5], "obs_dims": [3, 7]}'),

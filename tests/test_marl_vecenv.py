@@ -68,6 +68,16 @@ def test_centralised_state_and_fallback_to_concatenated_observations():
     np.testing.assert_array_equal(s.state[0], np.asarray(vec.envs[0].state(), np.float32))
 
 
+def test_env_without_state_gives_the_critic_all_observations():
+    make, spec = toy(n_actions=[2, 3], obs_dims=[4, 3], has_state=False, die_at={"agent_1": 1})
+    assert spec.state_dim is None and spec.critic_state_dim == 7
+    vec = MultiAgentVecEnv(make, 1, spec, seed=0, with_state=True)
+    s = vec.reset()
+    np.testing.assert_array_equal(s.state[0], np.concatenate([s.obs[0, 0, :4], s.obs[0, 1, :3]]))
+    s = vec.step(np.zeros((1, 2), np.int64))  # agent_1 is gone: its part of the state is zeros
+    assert (s.state[0, 4:] == 0).all() and s.state[0, :4].sum() == 1.0
+
+
 def kaz_vec(seed=0):
     make = load_env_factory("pettingzoo.butterfly.knights_archers_zombies_v11", {"max_cycles": 120})
     spec = describe_env(make())

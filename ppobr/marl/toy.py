@@ -24,7 +24,8 @@ class CueEnv(ParallelEnv):
 
     def __init__(self, n_actions: tuple[int, ...] | list[int] = (2, 5), obs_dims: tuple[int, ...] | list[int] | None = None,
                  max_cycles: int = 10, die_at: dict[str, int] | None = None,
-                 rename_on_reset: bool = False, dict_obs: bool = False, render_mode: str | None = None) -> None:
+                 rename_on_reset: bool = False, dict_obs: bool = False, has_state: bool = True,
+                 render_mode: str | None = None) -> None:
         self.n_actions = [int(n) for n in n_actions]
         self.obs_dims = [int(d) for d in (obs_dims or self.n_actions)]
         if any(d < n for d, n in zip(self.obs_dims, self.n_actions)):
@@ -33,6 +34,7 @@ class CueEnv(ParallelEnv):
         self.die_at = dict(die_at or {})
         self.rename_on_reset = rename_on_reset
         self.dict_obs = dict_obs
+        self.has_state = has_state
         self.render_mode = render_mode
         self.possible_agents = [f"agent_{i}" for i in range(len(self.n_actions))]
         self._resets = 0
@@ -91,6 +93,8 @@ class CueEnv(ParallelEnv):
         return obs, rewards, term, trunc, infos
 
     def state(self) -> np.ndarray:
+        if not self.has_state:
+            raise NotImplementedError("this CueEnv was built with has_state=False")
         st = np.zeros(sum(self.n_actions), np.float32)
         off = 0
         for i, n in enumerate(self.n_actions):
