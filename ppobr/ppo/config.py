@@ -22,19 +22,25 @@ PRESETS: dict[str, dict[str, Any]] = {
     # CleanRL ppo.py
     "classic": dict(total_timesteps=500_000, num_envs=4, num_steps=128, learning_rate=2.5e-4,
                     update_epochs=4, num_minibatches=4, clip_coef=0.2, ent_coef=0.01,
-                    gamma=0.99, gae_lambda=0.95, normalize_obs=False, normalize_reward=False),
-    # LunarLander-style discrete Box2D: longer horizon and bigger batches (rl-zoo's settings)
+                    gamma=0.99, gae_lambda=0.95, normalize_obs=False, normalize_reward=False,
+                    clip_vloss=True),
+    # LunarLander-style discrete Box2D: longer horizon and bigger batches (rl-zoo's settings).
+    # No value clipping: with unscaled returns of +-100, a value that may move only clip_coef
+    # per iteration never catches up (explained variance stayed at 0 over 200k steps).
     "box2d": dict(total_timesteps=1_000_000, num_envs=8, num_steps=256, learning_rate=3e-4,
                   update_epochs=4, num_minibatches=8, clip_coef=0.2, ent_coef=0.01,
-                  gamma=0.999, gae_lambda=0.98, normalize_obs=False, normalize_reward=False),
+                  gamma=0.999, gae_lambda=0.98, normalize_obs=False, normalize_reward=False,
+                  clip_vloss=False),
     # CleanRL ppo_continuous_action.py
     "mujoco": dict(total_timesteps=1_000_000, num_envs=1, num_steps=2048, learning_rate=3e-4,
                    update_epochs=10, num_minibatches=32, clip_coef=0.2, ent_coef=0.0,
-                   gamma=0.99, gae_lambda=0.95, normalize_obs=True, normalize_reward=True),
+                   gamma=0.99, gae_lambda=0.95, normalize_obs=True, normalize_reward=True,
+                   clip_vloss=True),
     # CleanRL ppo_atari.py
     "atari": dict(total_timesteps=10_000_000, num_envs=8, num_steps=128, learning_rate=2.5e-4,
                   update_epochs=4, num_minibatches=4, clip_coef=0.1, ent_coef=0.01,
-                  gamma=0.99, gae_lambda=0.95, normalize_obs=False, normalize_reward=False),
+                  gamma=0.99, gae_lambda=0.95, normalize_obs=False, normalize_reward=False,
+                  clip_vloss=True),
 }
 
 
@@ -82,8 +88,8 @@ class PPOConfig:
     """Normalise advantages per minibatch."""
     clip_coef: float | None = None
     """Base clip threshold eps0 (also the value-clipping range)."""
-    clip_vloss: bool = True
-    """Clip the value loss around the rollout's values."""
+    clip_vloss: bool | None = None
+    """Clip the value loss around the rollout's values (preset: on, except box2d)."""
     ent_coef: float | None = None
     """Entropy bonus coefficient."""
     vf_coef: float = 0.5
