@@ -216,7 +216,8 @@ def build_report(results: str | Path, out: str | Path | None = None) -> Path:
         f"# Benchmark report: suite `{manifest['suite']}`, scale `{manifest['scale']}`",
         "",
         f"- command: `{manifest.get('command', '')}`",
-        f"- commit: `{manifest.get('commit', 'unknown')}`",
+        f"- commit: `{manifest.get('commit', 'unknown')}`"
+        + "".join(f", resumed at `{r['commit']}`" for r in manifest.get("resumed", [])),
         f"- machine: {manifest.get('machine', {})}",
         f"- runs: {sum(r['status'] == 'ok' for r in rows)} finished, "
         f"{sum(r['status'] != 'ok' for r in rows)} crashed, over {len(by_task)} tasks",

@@ -222,6 +222,10 @@ def _check_manifest(results: Path, suite: str, scale: str) -> None:
                 f"{results} holds results of suite {old.get('suite')!r} at scale {old.get('scale')!r}, "
                 f"not {suite!r} at {scale!r}; use another --results directory"
             )
+        # a resumed suite may run on newer code: keep every (commit, time) it ran under
+        old.setdefault("resumed", []).append({"time": time.strftime("%Y-%m-%d %H:%M:%S"),
+                                              "commit": git_commit()})
+        manifest.write_text(json.dumps(old, indent=2) + "\n")
     else:
         results.mkdir(parents=True, exist_ok=True)
         manifest.write_text(json.dumps({
