@@ -29,7 +29,7 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--schedule", default="ppobr", help='e.g. "ppobr", "ppobr:lambda1=0.7", "0.2"')
     p.add_argument("--token-level", action="store_true")
-    p.add_argument("--iterations", type=int, default=80)
+    p.add_argument("--iterations", type=int, default=60)
     p.add_argument("--warmup-steps", type=int, default=900)
     p.add_argument("--seed", type=int, default=0)
     args = p.parse_args()

@@ -141,6 +141,17 @@ def test_token_mode_clamps_each_token_with_its_own_threshold(parts, tmp_path, mo
     assert all({"epsilon_mean", "epsilon_min", "epsilon_max"} <= h.keys() for h in t.state.log_history[:-1])
 
 
+def test_on_policy_token_mode_updates_once_per_generation(parts, tmp_path, monkeypatch):
+    # num_iterations=1: no old-log-prob pass, so the update and the per-token thresholds come
+    # from the first loss forward after generation (the unchanged generating policy).
+    spy = ClampSpy(monkeypatch)
+    sched = TracedSchedule(window=1)
+    make(GRPOBRTrainer, parts, tmp_path / "r", num_iterations=1, epsilon=sched, token_level=True).train()
+    assert len(sched.outputs) == 6 and len(spy.bounds) == 6 and len(sched.token_outputs) == 6
+    for (lo, _), eps in zip(spy.bounds, sched.token_outputs):
+        assert torch.equal(lo, 1 - eps)
+
+
 def test_checkpoint_resume_restores_the_schedule(parts, tmp_path):
     a = make(GRPOBRTrainer, parts, tmp_path / "a", save_steps=2, epsilon=PPOBRSchedule(window=1))
     a.train()
