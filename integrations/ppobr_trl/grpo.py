@@ -189,11 +189,16 @@ class GRPOBRTrainer(GRPOTrainer):  # type: ignore[misc,valid-type]
         eps = self.schedule.elementwise(entropy.float(), max_entropy=self._max_entropy())
         self.epsilon_low = eps
         self.epsilon_high = eps * self._high_ratio
-        valid = eps[mask.bool()] if bool(mask.any()) else eps.reshape(-1)
-        metrics = self._metrics["train"]
-        metrics["epsilon_mean"].append(float(valid.mean()))
-        metrics["epsilon_min"].append(float(valid.min()))
-        metrics["epsilon_max"].append(float(valid.max()))
+        m = mask.to(eps.dtype)
+        # One host transfer for the three metrics (this runs on every loss call).
+        mean, lo, hi = torch.stack([(eps * m).sum() / m.sum().clamp(min=1.0),
+                                    eps.masked_fill(m == 0, math.inf).min(),
+                                    eps.masked_fill(m == 0, -math.inf).max()]).tolist()
+        if math.isfinite(lo):  # not an all-padding micro-batch
+            metrics = self._metrics["train"]
+            metrics["epsilon_mean"].append(mean)
+            metrics["epsilon_min"].append(lo)
+            metrics["epsilon_max"].append(hi)
         self.ppobr_seconds += time.perf_counter() - t0
 
     _token_source: torch.Tensor | None = None
