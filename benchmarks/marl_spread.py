@@ -82,9 +82,9 @@ def run_ours(name: str, seed: int, steps: int, out_dir: Path | None = None) -> d
                      run_dir=None if out_dir is None else str(out_dir / f"{name}-s{seed}"),
                      **COMMON, **OURS[name])
     tr = MARLTrainer(cfg)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     rows = tr.train()
-    wall = time.perf_counter() - t0
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     tr.close()
     policy = MARLPolicy(tr.agent)
     torch_seed(seed + 7)
@@ -92,7 +92,7 @@ def run_ours(name: str, seed: int, steps: int, out_dir: Path | None = None) -> d
     last = [r["episode_return_mean"] for r in rows[-10:] if r["episode_return_mean"] is not None]
     eps_final = {k: rows[-1][k] for k in rows[-1] if k.startswith("epsilon/")}
     return {"name": name, "seed": seed, "env_steps": tr.global_step, "wall_s": wall,
-            "env_steps_per_s": tr.global_step / wall, "train_return_last10": float(np.mean(last)),
+            "env_steps_per_s": tr.global_step / wall, "env_steps_per_cpu_s": tr.global_step / cpu, "train_return_last10": float(np.mean(last)),
             "epsilon_final": eps_final, **ev}
 
 
@@ -115,9 +115,9 @@ def run_sb3(name: str, seed: int, steps: int, threads: int | None = 1) -> dict[s
                 ent_coef=COMMON["ent_coef"], gae_lambda=COMMON["gae_lambda"],
                 gamma=SB3[name]["gamma"], verbose=0)
     # SB3 counts agent steps (one per agent per env step): 3 agents -> 3x the env steps
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     model.learn(total_timesteps=steps * 3)
-    wall = time.perf_counter() - t0
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     env_steps = model.num_timesteps // 3
     train_returns = [ep["r"] for ep in list(model.ep_info_buffer)[-40:]] if model.ep_info_buffer else []
     env.close()
@@ -130,7 +130,7 @@ def run_sb3(name: str, seed: int, steps: int, threads: int | None = 1) -> dict[s
     torch_seed(seed + 7)
     ev = evaluate(act)
     return {"name": name, "seed": seed, "env_steps": env_steps, "wall_s": wall,
-            "env_steps_per_s": env_steps / wall,
+            "env_steps_per_s": env_steps / wall, "env_steps_per_cpu_s": env_steps / cpu,
             "train_return_last10": float(np.mean(train_returns)) if train_returns else None, **ev}
 
 
@@ -188,31 +188,43 @@ elif name == "sb3-supersuit":
     r = run_sb3(name, 1, steps, threads=1)
 else:  # torch's default thread count, as SB3 runs out of the box
     r = run_sb3("sb3-supersuit", 1, steps, threads=None)
-print(json.dumps({{"name": name, "env_steps_per_s": r["env_steps_per_s"]}}))
+print(json.dumps({{"name": name, "env_steps_per_s": r["env_steps_per_s"],
+                  "env_steps_per_cpu_s": r["env_steps_per_cpu_s"]}}))
 """
 
 
 def speed(args: argparse.Namespace) -> None:
-    """Training throughput, ours and SB3's, each in a fresh process, interleaved, one at a time."""
+    """Training throughput, ours and SB3's, each in a fresh process, interleaved, one at a time.
+
+    Wall-clock steps/s depends on what else the machine runs; steps per CPU-second of the
+    process (all its threads) is the steadier figure on a shared machine. Both are reported.
+    """
     root = str(Path(__file__).resolve().parent.parent)
-    names = ["ippo-ppobr-per-agent", "mappo-ppobr-per-agent", "sb3-supersuit",
-             "sb3-supersuit-default-threads"]
-    got: dict[str, list[float]] = {n: [] for n in names}
+    names = args.names
+    got: dict[str, dict[str, list[float]]] = {n: {"wall": [], "cpu": []} for n in names}
     for rep in range(args.reps):
         for n in names:
             code = _SPEED_CHILD.format(root=root, name=n, steps=args.steps)
             out = subprocess.run([sys.executable, "-W", "ignore", "-c", code], capture_output=True,
                                  text=True, check=True, env={**os.environ})
-            sps = json.loads(out.stdout.strip().splitlines()[-1])["env_steps_per_s"]
-            got[n].append(sps)
-            print(f"rep {rep} {n}: {sps:.0f} env steps/s", flush=True)
-    summary = {n: {"median_env_steps_per_s": statistics.median(v), "runs": v} for n, v in got.items()}
-    sb3 = summary["sb3-supersuit"]["median_env_steps_per_s"]
+            res = json.loads(out.stdout.strip().splitlines()[-1])
+            got[n]["wall"].append(res["env_steps_per_s"])
+            got[n]["cpu"].append(res["env_steps_per_cpu_s"])
+            print(f"rep {rep} {n}: {res['env_steps_per_s']:.0f} env steps/s wall, "
+                  f"{res['env_steps_per_cpu_s']:.0f} per CPU-second", flush=True)
+    summary: dict[str, Any] = {
+        n: {"median_env_steps_per_s": statistics.median(v["wall"]), "runs": v["wall"],
+            "median_env_steps_per_cpu_s": statistics.median(v["cpu"]), "runs_cpu": v["cpu"]}
+        for n, v in got.items()}
+    ref = summary.get("sb3-supersuit")
     for n in names:
-        summary[n]["vs_sb3"] = summary[n]["median_env_steps_per_s"] / sb3
+        if ref:
+            summary[n]["vs_sb3"] = summary[n]["median_env_steps_per_s"] / ref["median_env_steps_per_s"]
+            summary[n]["vs_sb3_cpu"] = (summary[n]["median_env_steps_per_cpu_s"]
+                                        / ref["median_env_steps_per_cpu_s"])
     summary["steps_per_run"] = args.steps
     RESULTS.mkdir(parents=True, exist_ok=True)
-    (RESULTS / "speed.json").write_text(json.dumps(summary, indent=1) + "\n")
+    (RESULTS / args.out).write_text(json.dumps(summary, indent=1) + "\n")
     print(json.dumps(summary, indent=1))
 
 
@@ -245,16 +257,23 @@ def table(args: argparse.Namespace) -> None:
     text = [f"simple_spread_v3 (N=3, 25 steps), budget {sorted(steps)} env steps per run, "
             f"eval: {EVAL_EPISODES} episodes of the sampled policy on env seeds {EVAL_SEED}+.", "",
             *lines]
-    speed_path = RESULTS / "speed.json"
-    if speed_path.exists():
+    for speed_path in sorted(RESULTS.glob("speed*.json")):
         sp = json.loads(speed_path.read_text())
-        text += ["", f"Throughput, side by side (fresh process per run, interleaved, "
-                     f"{sp['steps_per_run']} env steps each, median of {len(sp['sb3-supersuit']['runs'])}):", "",
-                 "| trainer | env steps/s (median) | runs | vs SB3 |", "|---|---|---|---|"]
-        for n, v in sp.items():
-            if isinstance(v, dict):
-                text.append(f"| {n} | {v['median_env_steps_per_s']:.0f} | "
-                            f"{', '.join(f'{x:.0f}' for x in v['runs'])} | {v['vs_sb3']:.2f}x |")
+        entries = {n: v for n, v in sp.items() if isinstance(v, dict)}
+        reps = len(next(iter(entries.values()))["runs"])
+        text += ["", f"Throughput ({speed_path.name}): each run a fresh process, runs interleaved, one "
+                     f"at a time, {sp['steps_per_run']} env steps each, median of {reps}:", "",
+                 "| trainer | env steps/s, wall (median) | runs | per CPU-second (median) | runs | "
+                 "vs SB3 (wall / CPU) |", "|---|---|---|---|---|---|"]
+        for n, v in entries.items():
+            cpu = v.get("runs_cpu")
+            text.append(
+                f"| {n} | {v['median_env_steps_per_s']:.0f} | {', '.join(f'{x:.0f}' for x in v['runs'])} | "
+                f"{v['median_env_steps_per_cpu_s']:.0f} | {', '.join(f'{x:.0f}' for x in cpu)} | "
+                if cpu else
+                f"| {n} | {v['median_env_steps_per_s']:.0f} | {', '.join(f'{x:.0f}' for x in v['runs'])} | – | – | ")
+            vs = [f"{v[k]:.2f}x" for k in ("vs_sb3", "vs_sb3_cpu") if k in v]
+            text[-1] += (" / ".join(vs) or "–") + " |"
     (RESULTS / "spread.md").write_text("\n".join(text) + "\n")
     print("\n".join(text))
 
@@ -271,6 +290,9 @@ def main(argv: list[str] | None = None) -> None:
     s = sub.add_parser("speed")
     s.add_argument("--steps", type=int, default=20_000)
     s.add_argument("--reps", type=int, default=3)
+    s.add_argument("--names", nargs="+", default=["ippo-ppobr-per-agent", "mappo-ppobr-per-agent",
+                                                   "sb3-supersuit", "sb3-supersuit-default-threads"])
+    s.add_argument("--out", default="speed.json")
     sub.add_parser("table")
     args = p.parse_args(argv)
     {"grid": grid, "speed": speed, "table": table}[args.cmd](args)
@@ -278,3 +300,27 @@ def main(argv: list[str] | None = None) -> None:
 
 if __name__ == "__main__":
     main()
+
+
+def env_only(steps: int = 20_000) -> dict[str, float]:
+    """The ceiling: 8 copies of the env stepped with random actions, no learning at all.
+
+    python -c "from benchmarks.marl_spread import env_only; print(env_only())"
+    """
+    import numpy as np
+    from mpe2 import simple_spread_v3
+
+    envs = [simple_spread_v3.parallel_env() for _ in range(8)]
+    for i, e in enumerate(envs):
+        e.reset(seed=i)
+    rng = np.random.default_rng(0)
+    t0, c0 = time.perf_counter(), time.process_time()
+    n = 0
+    while n < steps:
+        for e in envs:
+            e.step({a: int(rng.integers(5)) for a in e.agents})
+            n += 1
+            if not e.agents:
+                e.reset()
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    return {"env_steps_per_s": n / wall, "env_steps_per_cpu_s": n / cpu}
