@@ -14,7 +14,7 @@ from ppobr.runlog import read_metrics
 
 REQUIRED_KEYS = ("iteration", "global_step", "time_s", "entropy", "episode_return_mean", "episodes",
                  "approx_kl", "clip_fraction", "policy_loss", "value_loss", "explained_variance",
-                 "steps_per_second", "epsilon")
+                 "steps_per_second", "epsilon", "episode_return_last100")
 
 
 def small(**kw):
@@ -57,6 +57,9 @@ def test_smoke_every_env_and_mode(name):
         assert math.isfinite(rows[-1][key]), key
     if cfg.per_agent is False or cfg.schedule == "constant":
         assert len({rows[-1][f"epsilon/{a}"] for a in tr.spec.agents}) == 1
+    if cfg.schedule == "ppobr":
+        phi = [rows[-1][f"epsilon_phi/{a}"] for a in tr.spec.agents] if cfg.per_agent else [rows[-1]["epsilon_phi"]]
+        assert all(0.0 <= p <= 1.0 for p in phi)
 
 
 def test_dead_steps_count_nowhere():

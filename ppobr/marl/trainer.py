@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections import deque
 from collections.abc import Callable
 from typing import Any
 
@@ -79,6 +80,7 @@ class MARLTrainer:
         self.global_step = 0
         self.elapsed = 0.0  # wall seconds of earlier sessions of this run (resume)
         self.last_diag: dict[str, float | None] = {"approx_kl": None, "clip_fraction": None}
+        self.recent_returns: deque[float] = deque(maxlen=100)  # team means of recent episodes
         self.run_dir = RunDir(cfg.run_dir) if cfg.run_dir else None
         resumed = False
         if cfg.resume:
@@ -239,6 +241,7 @@ class MARLTrainer:
         self.last_diag = {"approx_kl": _mean(stats["approx_kl"]), "clip_fraction": _mean(stats["clip_fraction"])}
 
         # ---- 5. the metrics row
+        self.recent_returns.extend(ep.team_mean for ep in episodes)
         live_ret, live_val = ret[alive_buf], values[alive_buf]
         var_ret = float(live_ret.var()) if live_ret.numel() > 1 else float("nan")
         explained = float("nan") if not var_ret > 0 else 1.0 - float((live_ret - live_val).var()) / var_ret
@@ -252,6 +255,7 @@ class MARLTrainer:
             "steps_per_second": T * E / dt,
             "episodes": len(episodes),
             "episode_return_mean": _mean([ep.team_mean for ep in episodes]),
+            "episode_return_last100": _mean(list(self.recent_returns)),
             "episode_length_mean": _mean([ep.length for ep in episodes]),
             "entropy": float((ent_buf * alive_f).sum() / alive_f.sum().clamp(min=1)),
             "epsilon": float(eps.mean()),
@@ -263,6 +267,10 @@ class MARLTrainer:
             "clip_fraction": self.last_diag["clip_fraction"],
             "explained_variance": explained,
         }
+        for name, sched in zip(spec.agents if cfg.per_agent else ("",), self.schedules):
+            for k in ("phi", "rho"):  # PPO-BR's two signals, to see why a threshold moved
+                if hasattr(sched, k):
+                    row[f"epsilon_{k}/{name}" if name else f"epsilon_{k}"] = float(getattr(sched, k))
         for i, a in enumerate(spec.agents):
             row[f"epsilon/{a}"] = float(eps[i])
             row[f"entropy/{a}"] = float(ent_agent[i]) if agent_steps[i] > 0 else None
@@ -308,6 +316,7 @@ class MARLTrainer:
             "value_norm": self.value_norm.state_dict(),
             "schedules": [s.state_dict() for s in self.schedules],
             "last_diag": dict(self.last_diag),
+            "recent_returns": list(self.recent_returns),
             "rng": rng_state(),
             "np_rng": numpy_rng_to_json(self.np_rng),
             "envs": self.vec.snapshot(),
@@ -331,6 +340,7 @@ class MARLTrainer:
         self.global_step = int(ck["global_step"])
         self.elapsed = float(ck["elapsed"])
         self.last_diag = dict(ck["last_diag"])
+        self.recent_returns = deque((float(x) for x in ck["recent_returns"]), maxlen=100)
         self.np_rng = numpy_rng_from_json(ck["np_rng"])
         self.current = self.vec.restore(ck["envs"])
         set_rng_state(ck["rng"])  # last: replaying the envs must not disturb it
