@@ -114,3 +114,33 @@ def test_restore_refuses_a_snapshot_that_does_not_replay():
     other, _ = kaz_vec()
     with pytest.raises(CheckpointError, match="not deterministic"):
         other.restore(snap)
+
+
+@pytest.mark.parametrize("path,kwargs", [
+    ("mpe2.simple_spread_v3", {}),
+    ("pettingzoo.sisl.multiwalker_v9", {"max_cycles": 60}),
+    ("pettingzoo.butterfly.knights_archers_zombies_v11", {"max_cycles": 150}),
+])
+def test_lean_aec_step_gives_the_wrappers_transitions(path, kwargs):
+    """The lean step must reproduce PettingZoo's aec_to_parallel wrapper exactly."""
+    make = load_env_factory(path, kwargs)
+    spec = describe_env(make())
+    rng = np.random.default_rng(0)
+    if spec.discrete:
+        actions = rng.integers(0, spec.max_action_dim, size=(200, 2, spec.num_agents))
+    else:
+        actions = rng.uniform(-1, 1, size=(200, 2, spec.num_agents, spec.max_action_dim)).astype(np.float32)
+    lean = MultiAgentVecEnv(make, 2, spec, seed=5, with_state=True, lean_aec_step=True)
+    plain = MultiAgentVecEnv(make, 2, spec, seed=5, with_state=True, lean_aec_step=False)
+    from pettingzoo.utils.conversions import aec_to_parallel_wrapper
+
+    assert type(lean.envs[0]) is aec_to_parallel_wrapper  # the lean path is really taken
+    lean.reset(), plain.reset()
+    ends = 0
+    for a in actions:
+        x, y = lean.step(a), plain.step(a)
+        for field in ("obs", "alive", "state", "reward", "terminated", "truncated", "final_obs"):
+            np.testing.assert_array_equal(getattr(x, field), getattr(y, field), err_msg=field)
+        ends += len(x.episodes)
+        assert [e.returns for e in x.episodes] == [e.returns for e in y.episodes]
+    assert ends >= 1  # the comparison went through at least one episode end

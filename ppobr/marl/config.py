@@ -74,6 +74,9 @@ class MARLConfig:
     fresh_env_per_episode: bool = True
     """Build a new env instance for every episode, so that envs which keep state across
     reset() (KAZ's spawn timer) still replay exactly on resume; off saves ~0.6 ms per episode."""
+    lean_aec_step: bool = True
+    """Step AEC envs behind PettingZoo's aec_to_parallel wrapper without its redundant second
+    observe() per agent (same transitions, ~30% cheaper steps); off: call env.step as is."""
     hidden_size: int = 64
     """Width of the two hidden layers of every actor and critic."""
     seed: int = 1

@@ -69,7 +69,8 @@ class MARLTrainer:
         self.centralized = cfg.algo == "mappo"
         self.vec = MultiAgentVecEnv(self.make_env, cfg.num_envs, self.spec, seed=cfg.seed + 1,
                                     with_state=self.centralized,
-                                    fresh_env_per_episode=cfg.fresh_env_per_episode)
+                                    fresh_env_per_episode=cfg.fresh_env_per_episode,
+                                    lean_aec_step=cfg.lean_aec_step)
         self.agent = ActorCritic(self.spec, centralized=self.centralized,
                                  share=cfg.share_parameters, hidden=cfg.hidden_size)
         self.optimizer = torch.optim.Adam(self.agent.parameters(), lr=cfg.learning_rate, eps=1e-5)
