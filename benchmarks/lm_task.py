@@ -88,7 +88,7 @@ def run(method: str, iterations: int, seed: int, run_dir: str) -> dict[str, Any]
     torch.manual_seed(seed)
     tok = char_tokenizer()
     policy = tiny_gpt2(tok, seed=0)  # the same start for every method and seed
-    warm_up(policy, tok, steps=150, seed=0)
+    warm_up(policy, tok, seed=0)  # ppobr_trl.toy's default: past the modular-addition plateau
     before = accuracy(policy, tok)
     grpo = method.startswith("grpo")
     schedule = None if method in ("trl-ppo", "grpo") else PPOBRSchedule()
