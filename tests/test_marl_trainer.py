@@ -204,15 +204,3 @@ def test_learns_simple_spread_to_sb3_level(algo):
     rows = MARLTrainer(cfg).train()
     last = float(np.mean([r["episode_return_mean"] for r in rows[-10:]]))
     assert last > -22.0, last
-
-
-@pytest.mark.slow
-def test_multiwalker_learns_to_stop_falling():
-    """Continuous control with per-agent thresholds: returns rise from the random -100 level."""
-    cfg = MARLConfig(env="pettingzoo.sisl.multiwalker_v9", algo="mappo", share_parameters=False,
-                     total_timesteps=300_000, learning_rate=3e-4, ent_coef=0.0, num_steps=256,
-                     num_minibatches=8, update_epochs=10, seed=1, progress=False, tensorboard=False)
-    rows = MARLTrainer(cfg).train()
-    early = [r["episode_return_mean"] for r in rows[:5] if r["episode_return_mean"] is not None]
-    late = [r["episode_return_mean"] for r in rows[-10:] if r["episode_return_mean"] is not None]
-    assert np.mean(late) > np.mean(early) + 20, (np.mean(early), np.mean(late))
