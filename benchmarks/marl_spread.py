@@ -302,13 +302,16 @@ if __name__ == "__main__":
     main()
 
 
-def env_only(steps: int = 20_000) -> dict[str, float]:
-    """The ceiling: 8 copies of the env stepped with random actions, no learning at all.
+def env_only(steps: int = 20_000, lean: bool = False) -> dict[str, float]:
+    """The ceiling: 8 copies of the env stepped with random actions, no learning at all;
+    ``lean``: through ppobr's lean AEC step instead of the env's own ``step``.
 
     python -c "from benchmarks.marl_spread import env_only; print(env_only())"
     """
     import numpy as np
     from mpe2 import simple_spread_v3
+
+    from ppobr.marl.vecenv import _lean_aec_step
 
     envs = [simple_spread_v3.parallel_env() for _ in range(8)]
     for i, e in enumerate(envs):
@@ -318,9 +321,23 @@ def env_only(steps: int = 20_000) -> dict[str, float]:
     n = 0
     while n < steps:
         for e in envs:
-            e.step({a: int(rng.integers(5)) for a in e.agents})
+            acts = {a: int(rng.integers(5)) for a in e.agents}
+            _lean_aec_step(e, acts) if lean else e.step(acts)
             n += 1
             if not e.agents:
                 e.reset()
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     return {"env_steps_per_s": n / wall, "env_steps_per_cpu_s": n / cpu}
+
+
+def env_only_main() -> None:
+    """Both ceilings, alternating, 3 times each -> results/marl/env_only.json."""
+    runs: dict[str, list[dict[str, float]]] = {"parallel_env.step": [], "lean_aec_step": []}
+    for _ in range(3):
+        runs["parallel_env.step"].append(env_only(lean=False))
+        runs["lean_aec_step"].append(env_only(lean=True))
+    summary = {k: {"median_env_steps_per_s": statistics.median(r["env_steps_per_s"] for r in v),
+                   "median_env_steps_per_cpu_s": statistics.median(r["env_steps_per_cpu_s"] for r in v),
+                   "runs": v} for k, v in runs.items()}
+    (RESULTS / "env_only.json").write_text(json.dumps(summary, indent=1) + "\n")
+    print(json.dumps(summary, indent=1))
