@@ -50,6 +50,14 @@ __all__ = ["PPOTrainer", "TrainingDivergedError", "RunExistsError"]
 RESUME_IGNORED = ("resume", "progress", "tensorboard", "torch_threads", "run_dir")
 
 
+def clip_grad_norm(params: list[torch.Tensor], max_norm: float) -> None:
+    """Global grad-norm clip as torch.nn.utils.clip_grad_norm_, in four fused ops (it is a
+    noticeable share of a minibatch step on these small networks)."""
+    grads = [p.grad for p in params if p.grad is not None]
+    total = torch.linalg.vector_norm(torch.stack(torch._foreach_norm(grads)))
+    torch._foreach_mul_(grads, (max_norm / (total + 1e-6)).clamp(max=1.0))
+
+
 class RunExistsError(FileExistsError):
     """--run-dir already holds a run and --resume was not given."""
 
@@ -290,20 +298,25 @@ class PPOTrainer:
         stats: dict[str, list[torch.Tensor]] = {k: [] for k in
                                                ("policy_loss", "value_loss", "entropy_loss", "approx_kl", "clip_fraction")}
         vclip = cfg.clip_coef if cfg.clip_vloss else None
+        grads = [p for p in params if p.requires_grad]
+        mb = cfg.minibatch_size
         for _epoch in range(cfg.update_epochs):
             perm = torch.randperm(B)
+            # shuffle once per epoch, then every minibatch is a cheap contiguous slice
+            e_obs, e_act, e_logp, e_val, e_adv, e_ret = (
+                t[perm] for t in (b_obs, b_act, b_logp, b_val, b_adv, b_ret))
             epoch_kl = []
-            for start in range(0, B, cfg.minibatch_size):
-                idx = perm[start:start + cfg.minibatch_size]
-                newlogp, entropy, newv = self.net.evaluate(b_obs[idx], b_act[idx])
-                mb_adv = b_adv[idx]
+            for start in range(0, B, mb):
+                sl = slice(start, start + mb)
+                newlogp, entropy, newv = self.net.evaluate(e_obs[sl], e_act[sl])
+                mb_adv = e_adv[sl]
                 if cfg.norm_adv:
                     mb_adv = (mb_adv - mb_adv.mean()) / (mb_adv.std() + 1e-8)
                 if self.kl_penalty is not None:
-                    pg = self.kl_penalty.loss(newlogp, b_logp[idx], mb_adv)
+                    pg = self.kl_penalty.loss(newlogp, e_logp[sl], mb_adv)
                 else:
-                    pg = clipped_surrogate(newlogp, b_logp[idx], mb_adv, epsilon)
-                v_loss = value_loss(newv, b_ret[idx], b_val[idx], clip=vclip)
+                    pg = clipped_surrogate(newlogp, e_logp[sl], mb_adv, epsilon)
+                v_loss = value_loss(newv, e_ret[sl], e_val[sl], clip=vclip)
                 ent = entropy.mean()
                 loss = pg.loss - cfg.ent_coef * ent + cfg.vf_coef * v_loss
                 if not torch.isfinite(loss):
@@ -314,7 +327,7 @@ class PPOTrainer:
                     )
                 self.optimizer.zero_grad(set_to_none=True)
                 loss.backward()
-                torch.nn.utils.clip_grad_norm_(params, cfg.max_grad_norm, foreach=True)
+                clip_grad_norm(grads, cfg.max_grad_norm)
                 self.optimizer.step()
                 stats["policy_loss"].append(pg.loss.detach())
                 stats["value_loss"].append(v_loss.detach())
