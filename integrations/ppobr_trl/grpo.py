@@ -41,7 +41,7 @@ import torch
 
 from ppobr.schedules import EpsilonSchedule, PPOBRSchedule, TrainingSignals, as_schedule
 from ppobr_trl._compat import load_grpo
-from ppobr_trl.ppo import SCHEDULE_FILE, token_entropy  # noqa: F401  (token_entropy re-exported)
+from ppobr_trl.ppo import SCHEDULE_FILE, restore_schedule, token_entropy  # noqa: F401  (token_entropy re-exported)
 
 GRPOTrainer, GRPOConfig = load_grpo()
 
@@ -236,13 +236,5 @@ class GRPOBRTrainer(GRPOTrainer):  # type: ignore[misc,valid-type]
         super()._load_optimizer_and_scheduler(checkpoint)
         if checkpoint is None:
             return
-        path = os.path.join(checkpoint, SCHEDULE_FILE)
-        if not os.path.isfile(path):
-            raise FileNotFoundError(
-                f"{checkpoint} has no {SCHEDULE_FILE}: it was not written by GRPOBRTrainer, so the "
-                "schedule state cannot be restored; start a fresh run instead")
-        with open(path, encoding="utf-8") as f:
-            saved = json.load(f)
-        self.schedule.load_state_dict(saved["schedule"])
-        self.ppobr_iteration = int(saved["iteration"])
+        restore_schedule(self, checkpoint)
         self._set_scalar(self.schedule.value)

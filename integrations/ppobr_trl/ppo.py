@@ -75,6 +75,21 @@ def token_entropy(logits: torch.Tensor) -> torch.Tensor:
     return -torch.where(p > 0, p * logp, torch.zeros_like(p)).sum(-1)
 
 
+def restore_schedule(trainer: Any, checkpoint: str) -> dict[str, Any]:
+    """Load ``SCHEDULE_FILE`` from a checkpoint into ``trainer.schedule`` and its iteration
+    counter; return the saved dict. Shared by PPOBRTrainer and GRPOBRTrainer."""
+    path = os.path.join(checkpoint, SCHEDULE_FILE)
+    if not os.path.isfile(path):
+        raise FileNotFoundError(
+            f"{checkpoint} has no {SCHEDULE_FILE}: it was not written by {type(trainer).__name__}, "
+            "so the schedule state cannot be restored; start a fresh run instead")
+    with open(path, encoding="utf-8") as f:
+        saved = json.load(f)
+    trainer.schedule.load_state_dict(saved["schedule"])
+    trainer.ppobr_iteration = int(saved["iteration"])
+    return saved
+
+
 @dataclass
 class _Rollout:
     """One PPO iteration's samples; response tensors are ``[batch, response_length]``."""
@@ -416,15 +431,7 @@ class PPOBRTrainer(PPOTrainer):  # type: ignore[misc,valid-type]
 
     def _resume(self, checkpoint: str) -> int:
         """Restore schedule, counters, policy, critic, optimizer and LR schedule; return the step."""
-        path = os.path.join(checkpoint, SCHEDULE_FILE)
-        if not os.path.isfile(path):
-            raise FileNotFoundError(
-                f"{checkpoint} has no {SCHEDULE_FILE}: it was not written by PPOBRTrainer, so the "
-                "schedule state cannot be restored; start a fresh run instead")
-        with open(path, encoding="utf-8") as f:
-            saved = json.load(f)
-        self.schedule.load_state_dict(saved["schedule"])
-        self.ppobr_iteration = int(saved["iteration"])
+        saved = restore_schedule(self, checkpoint)
         trainer_state = type(self.state).load_from_json(os.path.join(checkpoint, "trainer_state.json"))
         self.state.global_step = trainer_state.global_step
         self.state.episode = int(saved["episode"])
