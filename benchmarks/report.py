@@ -278,12 +278,14 @@ def build_report(results: str | Path, out: str | Path | None = None) -> Path:
                                f"{ratio:.2f}x lower" if ratio >= 1 else
                                f"final-phase std {_fmt(r['phase_std'])} vs {_fmt(br['phase_std'])}: "
                                f"{1 / ratio:.2f}x higher",
-                               "win" if ratio >= 2.3 else ("partial" if ratio > 1 else "loss")))
+                               "win" if ratio >= 2.3 else ("tie" if abs(ratio - 1) < 0.005 else
+                                                          "partial" if ratio > 1 else "loss")))
             if br["conv_median"] is not None or r["conv_median"] is not None:
                 if r["conv_median"] is not None and br["conv_median"] is not None:
                     faster = (br["conv_median"] - r["conv_median"]) / br["conv_median"] * 100
                     text = f"{_steps(r['conv_median'])} vs {_steps(br['conv_median'])}: {faster:+.1f}% faster"
-                    verdict = "win" if faster >= 29.1 else ("partial" if faster > 0 else "loss")
+                    verdict = "win" if faster >= 29.1 else ("tie" if abs(faster) < 0.5 else
+                                                            "partial" if faster > 0 else "loss")
                 else:
                     text = (f"{_steps(r['conv_median'])} ({r['conv_reached']}/{r['n']}) vs "
                             f"{_steps(br['conv_median'])} ({br['conv_reached']}/{br['n']})")
