@@ -63,11 +63,27 @@ def _rows_from_logs(logs: list[dict[str, Any]], grpo: bool, t0: float) -> list[d
     return rows
 
 
-def run(method: str, iterations: int, seed: int, run_dir: str) -> dict[str, Any]:
+def run(method: str, iterations: int, seed: int, run_dir: str, warmup_steps: int = 900,
+        temperature: float | None = None, grpo_epochs: int = 2, grpo_minibatches: int = 1) -> dict[str, Any]:
+    """One run of ``iterations`` batches of 16 completions.
+
+    ``temperature=None`` keeps each trainer's default (TRL: 0.7 PPO, 1.0 GRPO). GRPO passes
+    ``grpo_epochs`` times over each batch in ``grpo_minibatches`` minibatches (PPO here: 4 x 2).
+    """
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; choose one of {METHODS}")
     if iterations < 1:
         raise ValueError(f"--iterations={iterations} must be >= 1")
+    if warmup_steps < 0:
+        raise ValueError(f"--warmup-steps={warmup_steps} must be >= 0")
+    for name, v in (("--grpo-epochs", grpo_epochs), ("--grpo-minibatches", grpo_minibatches)):
+        if v < 1:
+            raise ValueError(f"{name}={v} must be >= 1")
+    if BATCH % grpo_minibatches or (BATCH // grpo_minibatches) % 4:
+        raise ValueError(f"--grpo-minibatches={grpo_minibatches} must split {BATCH} completions into "
+                         "minibatches of whole groups of 4")
+    if temperature is not None and not (math.isfinite(temperature) and temperature > 0):
+        raise ValueError(f"--temperature={temperature} must be a positive number")
     import numpy as np
     import torch
     import transformers
@@ -82,27 +98,33 @@ def run(method: str, iterations: int, seed: int, run_dir: str) -> dict[str, Any]
     out = Path(run_dir)
     out.mkdir(parents=True, exist_ok=True)
     (out / "config.json").write_text(json.dumps({"kind": "lm", "method": method, "iterations": iterations,
-                                                 "seed": seed, "batch": BATCH}, indent=2) + "\n")
+                                                 "seed": seed, "batch": BATCH, "warmup_steps": warmup_steps,
+                                                 "temperature": temperature}, indent=2) + "\n")
     random.seed(seed)
     np.random.seed(seed)
     torch.manual_seed(seed)
     tok = char_tokenizer()
     policy = tiny_gpt2(tok, seed=0)  # the same start for every method and seed
-    warm_up(policy, tok, seed=0)  # ppobr_trl.toy's default: past the modular-addition plateau
+    # 900 (the lm-arith task) already answers every prompt right greedily; 500 (lm-arith-cold)
+    # stops on the climb out of the modular-addition plateau, right about half the time
+    warm_up(policy, tok, steps=warmup_steps, seed=0)
     before = accuracy(policy, tok)
     grpo = method.startswith("grpo")
     schedule = None if method in ("trl-ppo", "grpo") else PPOBRSchedule()
     token = method.endswith("-token")
+    sampling = {} if temperature is None else {"temperature": temperature}
     t0 = time.time()
     with tempfile.TemporaryDirectory() as tmp:
         if grpo:
             from trl import GRPOConfig
 
             ds = prompt_dataset(tok, 256, seed=seed).remove_columns(["input_ids"])
-            cfg = GRPOConfig(output_dir=tmp, per_device_train_batch_size=BATCH, num_generations=4,
-                             max_completion_length=3, num_iterations=2, max_steps=2 * iterations,
+            cfg = GRPOConfig(output_dir=tmp, per_device_train_batch_size=BATCH // grpo_minibatches,
+                             steps_per_generation=grpo_minibatches, num_generations=4,
+                             max_completion_length=3, num_iterations=grpo_epochs,
+                             max_steps=grpo_epochs * grpo_minibatches * iterations,
                              report_to="none", logging_steps=1, bf16=False, disable_tqdm=True,
-                             learning_rate=3e-4, seed=seed, beta=0.0, save_strategy="no")
+                             learning_rate=3e-4, seed=seed, beta=0.0, save_strategy="no", **sampling)
             trainer = GRPOBRTrainer(model=policy, reward_funcs=[grpo_reward(addition_reward)], args=cfg,
                                     train_dataset=ds, processing_class=tok, epsilon=schedule,
                                     token_level=token)
@@ -114,7 +136,7 @@ def run(method: str, iterations: int, seed: int, run_dir: str) -> dict[str, Any]
                             num_ppo_epochs=4, total_episodes=BATCH * iterations, response_length=3,
                             stop_token="eos", learning_rate=3e-4, kl_coef=0.02, report_to="none",
                             num_sample_generations=0, save_strategy="no", logging_steps=1, bf16=False,
-                            seed=seed, disable_tqdm=True)
+                            seed=seed, disable_tqdm=True, **sampling)
             trainer = PPOBRTrainer(args=cfg, processing_class=tok, model=policy,
                                    ref_model=copy.deepcopy(policy),
                                    reward_model=RewardFunctionModel(addition_reward, tok, prompts=train["input_ids"]),
@@ -147,8 +169,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--iterations", type=int, default=60)
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--run-dir", required=True)
+    p.add_argument("--warmup-steps", type=int, default=900,
+                   help="supervised warm-up steps before RL (greedy accuracy 1.0 at 900, 0.54 at 500)")
+    p.add_argument("--temperature", type=float, default=None,
+                   help="sampling temperature for both families (default: TRL's, 0.7 PPO / 1.0 GRPO)")
+    p.add_argument("--grpo-epochs", type=int, default=2, help="GRPO's num_iterations over each batch")
+    p.add_argument("--grpo-minibatches", type=int, default=1,
+                   help="GRPO optimizer steps per pass over a batch (steps_per_generation)")
     args = p.parse_args(argv)
-    print(json.dumps(run(args.method, args.iterations, args.seed, args.run_dir)))
+    print(json.dumps(run(args.method, args.iterations, args.seed, args.run_dir, args.warmup_steps,
+                         args.temperature, args.grpo_epochs, args.grpo_minibatches)))
     return 0
 
 

@@ -61,6 +61,12 @@ def _fmt(x: float | None, digits: int = 1) -> str:
     return f"{x:.{digits}f}"
 
 
+def _digits(*scale: float | None) -> int:
+    """Decimals that keep returns readable: 3 for rewards in [0, 1], 2 up to 50, else 1."""
+    big = max((abs(x) for x in scale if x is not None and np.isfinite(x)), default=0.0)
+    return 3 if big < 2 else 2 if big < 50 else 1
+
+
 def _steps(x: float | None) -> str:
     if x is None:
         return "n/c"
@@ -234,9 +240,10 @@ def build_report(results: str | Path, out: str | Path | None = None) -> Path:
     lines += ["## Table III, measured", ""]
     for task, ts in task_stats.items():
         methods = [m for m in method_order if m in ts.by_method]
+        dg = _digits(ts.r_low, ts.r_ref)
         lines += [f"### {task}", "",
-                  f"Convergence threshold: {_fmt(ts.threshold)} (initial {_fmt(ts.r_low)}, "
-                  f"baseline median final {_fmt(ts.r_ref)}).", "",
+                  f"Convergence threshold: {_fmt(ts.threshold, dg)} (initial {_fmt(ts.r_low, dg)}, "
+                  f"baseline median final {_fmt(ts.r_ref, dg)}).", "",
                   "| method | n | final return (mean ± std over seeds) | final-phase std | "
                   "convergence step (median, converged/n) | steps/s | time vs baseline |",
                   "|---|---|---|---|---|---|---|"]
@@ -248,8 +255,8 @@ def build_report(results: str | Path, out: str | Path | None = None) -> Path:
             if base and base["sps"] and row["sps"]:
                 overhead = f"{(base['sps'] / row['sps'] - 1) * 100:+.1f}%"
             lines.append(
-                f"| {m} | {row['n']} | {_fmt(row['final_mean'])} ± {_fmt(row['final_std'])} | "
-                f"{_fmt(row['phase_std'])} | {_steps(row['conv_median'])} ({row['conv_reached']}/{row['n']}) | "
+                f"| {m} | {row['n']} | {_fmt(row['final_mean'], dg)} ± {_fmt(row['final_std'], dg)} | "
+                f"{_fmt(row['phase_std'], dg)} | {_steps(row['conv_median'])} ({row['conv_reached']}/{row['n']}) | "
                 f"{_fmt(row['sps'], 0)} | {overhead} |")
             norm_scores[m][task] = [ts.norm(f) for f in row["finals"]]
         for cr in ts.crashed:
@@ -269,14 +276,14 @@ def build_report(results: str | Path, out: str | Path | None = None) -> Path:
                 verdict = "win" if d > 0 and p is not None and p < 0.05 else (
                     "loss" if d < 0 and p is not None and p < 0.05 else "tie (not significant)")
                 claims.append(("higher final return (Table III)", task, m,
-                               f"{_fmt(r['final_mean'])} vs {_fmt(br['final_mean'])} ({b}), "
+                               f"{_fmt(r['final_mean'], dg)} vs {_fmt(br['final_mean'], dg)} ({b}), "
                                f"Mann-Whitney p={_fmt(p, 3)}", verdict))
             if r["phase_std"] and br["phase_std"]:
                 ratio = br["phase_std"] / r["phase_std"]
                 claims.append(("2.3x lower reward variance", task, m,
-                               f"final-phase std {_fmt(r['phase_std'])} vs {_fmt(br['phase_std'])}: "
+                               f"final-phase std {_fmt(r['phase_std'], dg)} vs {_fmt(br['phase_std'], dg)}: "
                                f"{ratio:.2f}x lower" if ratio >= 1 else
-                               f"final-phase std {_fmt(r['phase_std'])} vs {_fmt(br['phase_std'])}: "
+                               f"final-phase std {_fmt(r['phase_std'], dg)} vs {_fmt(br['phase_std'], dg)}: "
                                f"{1 / ratio:.2f}x higher",
                                "win" if ratio >= 2.3 else ("tie" if abs(ratio - 1) < 0.005 else
                                                           "partial" if ratio > 1 else "loss")))

@@ -106,8 +106,14 @@ TASKS: dict[str, Task] = {t.name: t for t in [
     Task("multiwalker_v9", "marl", "pettingzoo.sisl.multiwalker_v9",
          {"smoke": 512, "small": 30_000, "paper": 2_000_000}, {"smoke": 1, "small": 3, "paper": 5},
          ("--no-share-parameters",), _SMOKE_MARL),
+    # lm-arith starts from a policy that is already right on every prompt greedily (900 warm-up
+    # steps) and samples at TRL's defaults (0.7 PPO, 1.0 GRPO): it saturates, kept as run.
     Task("lm-arith", "lm", "ppobr_trl.toy", {"smoke": 2, "small": 40, "paper": 300},
          {"smoke": 1, "small": 3, "paper": 5}),
+    # lm-arith-cold: 500 warm-up steps (greedy accuracy 0.54, sampled reward ~0.23) and both
+    # families sample at temperature 1.0, so there is room to learn and the families compare
+    Task("lm-arith-cold", "lm", "ppobr_trl.toy", {"smoke": 2, "small": 200, "paper": 600},
+         {"smoke": 1, "small": 5, "paper": 5}, ("--warmup-steps", "500", "--temperature", "1.0")),
 ]}
 
 
@@ -131,7 +137,7 @@ SUITES: dict[str, Suite] = {s.name: s for s in [
           "ppobr vs CleanRL's reference returns (use with --scale paper: 500k / 1M steps)"),
     Suite("marl", ("simple_spread_v3", "multiwalker_v9"), {"marl": tuple(MARL_METHODS)},
           "multi-agent: constant vs shared vs per-agent PPO-BR, IPPO and MAPPO"),
-    Suite("lm", ("lm-arith",), {"lm": tuple(LM_METHODS)},
+    Suite("lm", ("lm-arith", "lm-arith-cold"), {"lm": tuple(LM_METHODS)},
           "language models: TRL PPO vs PPO-BR PPO (scalar, token), GRPO vs GRPO + PPO-BR"),
 ]}
 SUITES["all"] = Suite("all", SUITES["paper"].tasks + SUITES["marl"].tasks + SUITES["lm"].tasks,

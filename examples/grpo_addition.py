@@ -29,7 +29,7 @@ def main() -> None:
     p.add_argument("--schedule", default="ppobr", help='e.g. "ppobr", "ppobr:window=5", "0.2"')
     p.add_argument("--token-level", action="store_true")
     p.add_argument("--steps", type=int, default=300)
-    p.add_argument("--warmup-steps", type=int, default=900)
+    p.add_argument("--warmup-steps", type=int, default=500)
     p.add_argument("--seed", type=int, default=0)
     args = p.parse_args()
     torch.set_num_threads(2)

@@ -4,7 +4,7 @@
     python examples/trl_ppo_addition.py --token-level   # one threshold per response token
     python examples/trl_ppo_addition.py --schedule 0.2  # plain PPO, for comparison
 
-A character tokenizer and a 2-layer GPT-2 are built locally, warmed up (900 supervised steps) on generated "a+b=c"
+A character tokenizer and a 2-layer GPT-2 are built locally, warmed up (500 supervised steps) on generated "a+b=c"
 lines, then fine-tuned with PPO against a programmatic reward (1 for the
 right digit mod 10). Prints greedy accuracy before and after, and the thresholds used.
 """
@@ -30,7 +30,7 @@ def main() -> None:
     p.add_argument("--schedule", default="ppobr", help='e.g. "ppobr", "ppobr:lambda1=0.7", "0.2"')
     p.add_argument("--token-level", action="store_true")
     p.add_argument("--iterations", type=int, default=60)
-    p.add_argument("--warmup-steps", type=int, default=900)
+    p.add_argument("--warmup-steps", type=int, default=500)
     p.add_argument("--seed", type=int, default=0)
     args = p.parse_args()
     torch.set_num_threads(2)

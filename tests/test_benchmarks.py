@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -58,6 +59,36 @@ def test_results_dir_of_another_suite_is_refused(tmp_path):
     other = suites.expand("learning", "smoke", tasks=["CartPole-v1"], methods=["ppo"])[0]
     with pytest.raises(ResultsMismatchError, match="another --results"):
         run_specs([other], tmp_path / "r")
+
+
+def test_lm_task_smoke_runs_with_its_task_settings(tmp_path):
+    pytest.importorskip("trl")
+    specs = suites.expand("lm", "smoke", tasks=["lm-arith-cold"], methods=["ppobr-ppo-token", "grpo-ppobr"])
+    out = run_specs(specs, tmp_path / "r", jobs=2)
+    assert [s["status"] for s in out] == ["ok", "ok"], [s.get("error") for s in out]
+    for s in out:
+        run_dir = tmp_path / "r" / "runs" / "lm-arith-cold" / s["method"] / "seed1"
+        cfg = json.loads((run_dir / "config.json").read_text())
+        assert (cfg["warmup_steps"], cfg["temperature"], cfg["iterations"]) == (500, 1.0, 2)
+        rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+        assert len(rows) == 2 and all(0.0 <= r["episode_return_mean"] <= 1.0 for r in rows)
+        assert all(r["epsilon"] is not None for r in rows)
+    assert "### lm-arith-cold" in build_report(tmp_path / "r").read_text()
+
+
+@pytest.mark.parametrize("kwargs, needle", [
+    ({"warmup_steps": -1}, "--warmup-steps=-1"),
+    ({"temperature": 0.0}, "--temperature=0.0"),
+    ({"temperature": float("nan")}, "--temperature=nan"),
+    ({"grpo_epochs": 0}, "--grpo-epochs=0"),
+    ({"grpo_minibatches": 3}, "--grpo-minibatches=3"),
+])
+def test_lm_task_bad_settings_are_clear_errors(tmp_path, kwargs, needle):
+    from benchmarks import lm_task
+
+    with pytest.raises(ValueError, match=re.escape(needle)):
+        lm_task.run("grpo", 2, 1, str(tmp_path / "x"), **kwargs)
+    assert not (tmp_path / "x").exists()
 
 
 @pytest.mark.parametrize("args, needle", [

@@ -91,14 +91,15 @@ def addition_reward(prompts: list[str], completions: list[str]) -> list[float]:
     return rewards
 
 
-def warm_up(model: Any, tokenizer: Any, steps: int = 900, batch_size: int = 64, lr: float = 1e-3,
+def warm_up(model: Any, tokenizer: Any, steps: int = 500, batch_size: int = 64, lr: float = 1e-3,
             seed: int = 0, label_noise: float = 0.0) -> float:
     """Supervised warm-up on generated ``a+b=c<eos>`` lines; returns the final loss.
 
-    Modular addition has a long loss plateau: the 2-layer, 64-wide GPT-2 stays at chance
-    (accuracy ~0.1) for about 700 steps of batch 64 at lr 1e-3, then climbs (measured here:
-    greedy accuracy 0.21 at 750 steps, 0.59 at 900, 0.79 at 1050, 0.99 at 1200). The default
-    900 steps stops on the climb, so RL starts from a policy that is right some of the time.
+    Modular addition has a loss plateau: the 2-layer, 64-wide GPT-2 stays at chance for about
+    400 steps of batch 64 at lr 1e-3, then climbs. Greedy accuracy on :func:`accuracy`'s 200
+    prompts (torch 2.13, CPU; seed 0): 0.125 at 400 steps, 0.54 at 500, 0.80 at 600, 0.86 at 700,
+    0.91 at 750, 0.97 at 800 and 1.0 at 900. The default 500 stops on the climb, so RL starts from
+    a policy that is right about half the time (sampled at temperature 1, about a quarter).
     ``label_noise`` replaces that fraction of answers by a random digit.
     """
     rng = random.Random(seed)
