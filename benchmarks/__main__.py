@@ -4,6 +4,7 @@
                              [--tasks T ...] [--methods M ...] [--seeds N]
                              [--backend local|ray] [--address ray://host:10001]
     python -m benchmarks report RESULTS_DIR
+    python -m benchmarks summary RESULTS_DIR [RESULTS_DIR ...]
     python -m benchmarks list
 """
 
@@ -33,6 +34,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     rep = sub.add_parser("report", help="write RESULTS/report.md and RESULTS/figures/")
     rep.add_argument("results")
     rep.add_argument("-o", "--output", default=None)
+    sm = sub.add_parser("summary", help="one Markdown table: each PPO-BR variant vs its baseline, over results dirs")
+    sm.add_argument("results", nargs="+")
     sub.add_parser("list", help="suites, tasks and methods")
     args = p.parse_args(list(sys.argv[1:] if argv is None else argv))
 
@@ -61,6 +64,11 @@ def main(argv: Sequence[str] | None = None) -> int:
 
                 print(f"report: {build_report(results)}")
             return 1 if crashed else 0
+        if args.cmd == "summary":
+            from benchmarks.report import summary_table
+
+            print(summary_table(args.results), end="")
+            return 0
         if args.cmd == "report":
             from benchmarks.report import build_report
 

@@ -28,7 +28,7 @@ import numpy as np
 
 from benchmarks import stats
 
-__all__ = ["load_summaries", "build_report", "BASELINE"]
+__all__ = ["load_summaries", "build_report", "summary_table", "BASELINE"]
 
 BASELINE = {
     "ppobr-plateau": "ppo", "ppobr-progress": "ppo", "entropy-only": "ppo", "reward-only": "ppo",
@@ -208,6 +208,90 @@ def _profile_figure(norm_scores: dict[str, dict[str, list[float]]], fig_dir: Pat
     return "performance_profiles.png"
 
 
+def _variants(methods: list[str], rows: dict[str, Any]) -> list[tuple[str, str]]:
+    """(PPO-BR-style method, its baseline) pairs present in ``rows``."""
+    return [(m, BASELINE[m]) for m in methods if "ppobr" in m and BASELINE.get(m) in rows]
+
+
+def _claims(r: dict[str, Any], br: dict[str, Any], b: str, dg: int) -> list[tuple[str, str, str]]:
+    """(claim, what we measured, verdict) for one method row ``r`` against its baseline ``br``."""
+    out = []
+    if r["final_mean"] is not None and br["final_mean"] is not None:
+        d = r["final_mean"] - br["final_mean"]
+        p = stats.mann_whitney(r["finals"], br["finals"])
+        verdict = "win" if d > 0 and p is not None and p < 0.05 else (
+            "loss" if d < 0 and p is not None and p < 0.05 else "tie (not significant)")
+        out.append(("higher final return (Table III)",
+                    f"{_fmt(r['final_mean'], dg)} vs {_fmt(br['final_mean'], dg)} ({b}), "
+                    f"Mann-Whitney p={_fmt(p, 3)}", verdict))
+    if r["phase_std"] and br["phase_std"]:
+        ratio = br["phase_std"] / r["phase_std"]
+        how = f"{ratio:.2f}x lower" if ratio >= 1 else f"{1 / ratio:.2f}x higher"
+        out.append(("2.3x lower reward variance",
+                    f"final-phase std {_fmt(r['phase_std'], dg)} vs {_fmt(br['phase_std'], dg)}: {how}",
+                    "win" if ratio >= 2.3 else ("tie" if abs(ratio - 1) < 0.005 else
+                                               "partial" if ratio > 1 else "loss")))
+    if br["conv_median"] is not None or r["conv_median"] is not None:
+        if r["conv_median"] is not None and br["conv_median"] is not None:
+            faster = (br["conv_median"] - r["conv_median"]) / br["conv_median"] * 100
+            text = f"{_steps(r['conv_median'])} vs {_steps(br['conv_median'])}: {faster:+.1f}% faster"
+            verdict = "win" if faster >= 29.1 else ("tie" if abs(faster) < 0.5 else
+                                                    "partial" if faster > 0 else "loss")
+        else:
+            text = (f"{_steps(r['conv_median'])} ({r['conv_reached']}/{r['n']}) vs "
+                    f"{_steps(br['conv_median'])} ({br['conv_reached']}/{br['n']})")
+            verdict = "win" if r["conv_median"] is not None else "loss"
+        out.append(("29.1% faster convergence", text, verdict))
+    if r["sps"] and br["sps"]:
+        ov = (br["sps"] / r["sps"] - 1) * 100
+        # runs of one suite share the machine at different times with different
+        # neighbours, so only a small difference is readable; benchmarks/speed.py
+        # measures the overhead properly (paired, interleaved, same conditions)
+        out.append(("< 2% runtime overhead", f"{ov:+.2f}% wall time per step "
+                    "(median steps/s over iterations, runs not paired)",
+                    "win" if abs(ov) < 2 else "inconclusive (timing noise; see benchmarks/speed.py)"))
+    return out
+
+
+def summary_table(results_dirs: list[str | Path]) -> str:
+    """One Markdown table over several results directories: each PPO-BR variant vs its baseline.
+
+    ``python -m benchmarks summary DIR [DIR ...]``; the README's results table is its output.
+    """
+    head = ["| suite / scale | task | steps | seeds | method vs baseline | final return | "
+            "Mann-Whitney p | convergence (median step) | final-phase std | verdicts: return · variance · "
+            "convergence |", "|---|---|---|---|---|---|---|---|---|---|"]
+    lines = []
+    for d in results_dirs:
+        manifest, rows = load_summaries(d)
+        by_task: dict[str, list[dict]] = defaultdict(list)
+        for r in rows:
+            by_task[r["task"]].append(r)
+        for task, runs in by_task.items():
+            ts = TaskStats(task, runs)
+            order = [m for m in BASELINE if m in ts.by_method] + [m for m in PRIMARY.values() if m in ts.by_method]
+            base_rows = {m: ts.method_row(m) for m in dict.fromkeys(order)}
+            dg = _digits(ts.r_low, ts.r_ref)
+            steps = statistics.median(r.get("global_step") or 0 for r in ts.ok) if ts.ok else 0
+            for m, b in _variants(list(base_rows), base_rows):
+                r, br = base_rows[m], base_rows[b]
+                got = {c: (x, v) for c, x, v in _claims(r, br, b, dg)}
+                p = stats.mann_whitney(r["finals"], br["finals"])
+                conv = got.get("29.1% faster convergence", ("–", "–"))
+                var = got.get("2.3x lower reward variance", ("–", "–"))
+                ret = got.get("higher final return (Table III)", ("–", "–"))
+                lines.append(
+                    f"| {manifest['suite']} / {manifest['scale']} | {task} | {_steps(steps)} | "
+                    f"{r['n']} vs {br['n']} | {m} vs {b} | "
+                    f"{_fmt(r['final_mean'], dg)} ± {_fmt(r['final_std'], dg)} vs "
+                    f"{_fmt(br['final_mean'], dg)} ± {_fmt(br['final_std'], dg)} | {_fmt(p, 2)} | "
+                    f"{conv[0].split(': ')[0]} | {var[0].replace('final-phase std ', '').split(': ')[-1]} | "
+                    f"{ret[1].split(' ')[0]} · {var[1]} · {conv[1]} |")
+    if not lines:
+        raise ValueError("no PPO-BR variant with its baseline in these results directories")
+    return "\n".join(head + lines) + "\n"
+
+
 def build_report(results: str | Path, out: str | Path | None = None) -> Path:
     results = Path(results)
     manifest, rows = load_summaries(results)
@@ -265,47 +349,8 @@ def build_report(results: str | Path, out: str | Path | None = None) -> Path:
         for fname in _plot_task(ts, methods, fig_dir):
             lines += [f"![{fname}](figures/{fname})", ""]
         # the paper's claims, task by task, for each PPO-BR-style variant against its baseline
-        for m in methods:
-            b = BASELINE.get(m)
-            if b not in base_rows or "ppobr" not in m:
-                continue
-            r, br = base_rows[m], base_rows[b]
-            if r["final_mean"] is not None and br["final_mean"] is not None:
-                d = r["final_mean"] - br["final_mean"]
-                p = stats.mann_whitney(r["finals"], br["finals"])
-                verdict = "win" if d > 0 and p is not None and p < 0.05 else (
-                    "loss" if d < 0 and p is not None and p < 0.05 else "tie (not significant)")
-                claims.append(("higher final return (Table III)", task, m,
-                               f"{_fmt(r['final_mean'], dg)} vs {_fmt(br['final_mean'], dg)} ({b}), "
-                               f"Mann-Whitney p={_fmt(p, 3)}", verdict))
-            if r["phase_std"] and br["phase_std"]:
-                ratio = br["phase_std"] / r["phase_std"]
-                claims.append(("2.3x lower reward variance", task, m,
-                               f"final-phase std {_fmt(r['phase_std'], dg)} vs {_fmt(br['phase_std'], dg)}: "
-                               f"{ratio:.2f}x lower" if ratio >= 1 else
-                               f"final-phase std {_fmt(r['phase_std'], dg)} vs {_fmt(br['phase_std'], dg)}: "
-                               f"{1 / ratio:.2f}x higher",
-                               "win" if ratio >= 2.3 else ("tie" if abs(ratio - 1) < 0.005 else
-                                                          "partial" if ratio > 1 else "loss")))
-            if br["conv_median"] is not None or r["conv_median"] is not None:
-                if r["conv_median"] is not None and br["conv_median"] is not None:
-                    faster = (br["conv_median"] - r["conv_median"]) / br["conv_median"] * 100
-                    text = f"{_steps(r['conv_median'])} vs {_steps(br['conv_median'])}: {faster:+.1f}% faster"
-                    verdict = "win" if faster >= 29.1 else ("tie" if abs(faster) < 0.5 else
-                                                            "partial" if faster > 0 else "loss")
-                else:
-                    text = (f"{_steps(r['conv_median'])} ({r['conv_reached']}/{r['n']}) vs "
-                            f"{_steps(br['conv_median'])} ({br['conv_reached']}/{br['n']})")
-                    verdict = "win" if r["conv_median"] is not None else "loss"
-                claims.append(("29.1% faster convergence", task, m, text, verdict))
-            if r["sps"] and br["sps"]:
-                ov = (br["sps"] / r["sps"] - 1) * 100
-                # runs of one suite share the machine at different times with different
-                # neighbours, so only a small difference is readable; benchmarks/speed.py
-                # measures the overhead properly (paired, interleaved, same conditions)
-                claims.append(("< 2% runtime overhead", task, m, f"{ov:+.2f}% wall time per step "
-                               "(median steps/s over iterations, runs not paired)",
-                               "win" if abs(ov) < 2 else "inconclusive (timing noise; see benchmarks/speed.py)"))
+        for m, b in _variants(methods, base_rows):
+            claims += [(c, task, m, x, v) for c, x, v in _claims(base_rows[m], base_rows[b], b, dg)]
 
     lines += ["## The paper's claims, one row per task and PPO-BR variant", "",
               "| claim | task | method | measured | verdict |", "|---|---|---|---|---|"]

@@ -33,6 +33,13 @@ def test_paper_suite_smoke_runs_and_reports(tmp_path):
         assert (results / "figures" / f"{task}_curves.png").is_file()
     assert "## The paper's claims" in report and "29.1% faster convergence" in report
     assert "IQM" in report and (results / "figures" / "performance_profiles.png").is_file()
+    table = subprocess.run([sys.executable, "-m", "benchmarks", "summary", str(results)],
+                           capture_output=True, text=True, cwd=ROOT, timeout=300)
+    assert table.returncode == 0, table.stderr[-2000:]
+    for task in suites.SUITES["paper"].tasks:  # one row per PPO-BR variant and task
+        for variant in ("ppobr-plateau vs ppo", "ppobr-progress vs ppo"):
+            assert f"| {task} |" in table.stdout and variant in table.stdout
+    assert table.stdout.count("\n") == 2 + 2 * len(suites.SUITES["paper"].tasks)
     # finished runs are skipped the second time
     again = subprocess.run(cmd + ["--no-report"], capture_output=True, text=True, cwd=ROOT, timeout=300)
     assert f"{expected} runs already finished, 0 to run" in again.stdout
@@ -125,3 +132,23 @@ def test_convergence_step_requires_staying_near_the_threshold():
     curve = [[0, 0], [10, 95], [20, 40], [30, 92], [40, 100]]
     assert stats.convergence_step(curve, 90) == 30  # the early spike to 95 falls back to 40
     assert stats.convergence_step(curve, 200) is None
+
+
+def test_claim_verdicts_equal_is_a_tie_and_direction_counts():
+    from benchmarks.report import _claims
+
+    def row(final, phase, conv, sps=100.0):
+        return {"final_mean": float(np.mean(final)), "finals": final, "phase_std": phase,
+                "conv_median": conv, "conv_reached": 3, "n": 3, "sps": sps}
+
+    same = {c: v for c, _, v in _claims(row([1, 2, 3], 1.0, 5000), row([1, 2, 3], 1.0, 5000), "ppo", 1)}
+    assert same["29.1% faster convergence"] == "tie" and same["2.3x lower reward variance"] == "tie"
+    assert same["higher final return (Table III)"].startswith("tie")
+    better = {c: v for c, _, v in _claims(row([10, 11, 12, 13, 14], 0.4, 3000),
+                                          row([1, 2, 3, 4, 5], 1.0, 5000), "ppo", 1)}
+    assert better == {"higher final return (Table III)": "win", "2.3x lower reward variance": "win",
+                      "29.1% faster convergence": "win", "< 2% runtime overhead": "win"}
+    worse = {c: v for c, _, v in _claims(row([1, 2, 3, 4, 5], 2.0, 6000),
+                                         row([10, 11, 12, 13, 14], 1.0, 5000), "ppo", 1)}
+    assert worse["higher final return (Table III)"] == "loss"
+    assert worse["2.3x lower reward variance"] == "loss" and worse["29.1% faster convergence"] == "loss"
