@@ -50,8 +50,22 @@ def git_commit() -> str:
 def machine_info() -> dict[str, Any]:
     import torch
 
-    return {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
-            "cpus": os.cpu_count(), "python": platform.python_version(), "torch": torch.__version__}
+    info: dict[str, Any] = {"platform": platform.platform(),
+                            "processor": platform.processor() or platform.machine(),
+                            "cpus": os.cpu_count(), "python": platform.python_version(),
+                            "torch": torch.__version__}
+    try:  # Linux: the CPU model and the memory, so a reader can compare machines
+        with open("/proc/cpuinfo") as fh:
+            model = next((ln.split(":", 1)[1].strip() for ln in fh if ln.startswith("model name")), None)
+        with open("/proc/meminfo") as fh:
+            kib = next((int(ln.split()[1]) for ln in fh if ln.startswith("MemTotal:")), None)
+        if model:
+            info["cpu_model"] = model
+        if kib:
+            info["memory_gib"] = round(kib / 2**20, 1)
+    except OSError:
+        pass
+    return info
 
 
 def summary_path(results: Path, spec: RunSpec) -> Path:
