@@ -67,6 +67,10 @@ def _digits(*scale: float | None) -> int:
     return 3 if big < 2 else 2 if big < 50 else 1
 
 
+def _p(p: float | None) -> str:
+    return "–" if p is None else "<0.001" if p < 0.001 else f"{p:.3f}"
+
+
 def _steps(x: float | None) -> str:
     if x is None:
         return "n/c"
@@ -223,7 +227,7 @@ def _claims(r: dict[str, Any], br: dict[str, Any], b: str, dg: int) -> list[tupl
             "loss" if d < 0 and p is not None and p < 0.05 else "tie (not significant)")
         out.append(("higher final return (Table III)",
                     f"{_fmt(r['final_mean'], dg)} vs {_fmt(br['final_mean'], dg)} ({b}), "
-                    f"Mann-Whitney p={_fmt(p, 3)}", verdict))
+                    f"Mann-Whitney p={_p(p)}", verdict))
     if r["phase_std"] and br["phase_std"]:
         ratio = br["phase_std"] / r["phase_std"]
         how = f"{ratio:.2f}x lower" if ratio >= 1 else f"{1 / ratio:.2f}x higher"
@@ -253,6 +257,35 @@ def _claims(r: dict[str, Any], br: dict[str, Any], b: str, dg: int) -> list[tupl
     return out
 
 
+def _aggregate_table(task_stats: dict[str, TaskStats], norm_scores: dict[str, dict[str, list[float]]],
+                     method_order: list[str]) -> list[str]:
+    """IQM with stratified-bootstrap CI, P(improvement) and paired Wilcoxon, one row per method."""
+    lines = ["| method | tasks | runs | IQM [95% stratified bootstrap CI] | P(method > baseline) | "
+             "Wilcoxon vs baseline (paired by task, seed) |", "|---|---|---|---|---|---|"]
+    for m in method_order:
+        if m not in norm_scores:
+            continue
+        sc = norm_scores[m]
+        point, lo, hi = stats.stratified_bootstrap_ci(sc)
+        b = BASELINE.get(m)
+        poi, wil = "–", "–"
+        if b in norm_scores:
+            poi = _fmt(stats.probability_of_improvement(sc, norm_scores[b]), 2)
+            pairs_x, pairs_y = [], []
+            for task in sc:
+                ts = task_stats[task]
+                xs = {r["seed"]: ts.norm(r["final_return"]) for r in ts.by_method.get(m, [])}
+                ys = {r["seed"]: ts.norm(r["final_return"]) for r in ts.by_method.get(b, [])}
+                for seed in sorted(set(xs) & set(ys)):
+                    pairs_x.append(xs[seed])
+                    pairs_y.append(ys[seed])
+            p, n = stats.paired_wilcoxon(pairs_x, pairs_y)
+            wil = f"p={_p(p)} (n={n})" if p is not None else f"n={n} too small"
+        lines.append(f"| {m} | {len(sc)} | {sum(len(v) for v in sc.values())} | "
+                     f"{_fmt(point, 2)} [{_fmt(lo, 2)}, {_fmt(hi, 2)}] | {poi} | {wil} |")
+    return lines
+
+
 def summary_table(results_dirs: list[str | Path]) -> str:
     """One Markdown table over several results directories: each PPO-BR variant vs its baseline.
 
@@ -262,6 +295,7 @@ def summary_table(results_dirs: list[str | Path]) -> str:
             "Mann-Whitney p | convergence (median step) | final-phase std | verdicts: return · variance · "
             "convergence |", "|---|---|---|---|---|---|---|---|---|---|"]
     lines = []
+    pooled: dict[str, TaskStats] = {}
     for d in results_dirs:
         manifest, rows = load_summaries(d)
         by_task: dict[str, list[dict]] = defaultdict(list)
@@ -269,6 +303,9 @@ def summary_table(results_dirs: list[str | Path]) -> str:
             by_task[r["task"]].append(r)
         for task, runs in by_task.items():
             ts = TaskStats(task, runs)
+            if task in pooled:
+                raise ValueError(f"task {task!r} appears in more than one results directory")
+            pooled[task] = ts
             order = [m for m in BASELINE if m in ts.by_method] + [m for m in PRIMARY.values() if m in ts.by_method]
             base_rows = {m: ts.method_row(m) for m in dict.fromkeys(order)}
             dg = _digits(ts.r_low, ts.r_ref)
@@ -289,7 +326,20 @@ def summary_table(results_dirs: list[str | Path]) -> str:
                     f"{ret[1].split(' ')[0]} · {var[1]} · {conv[1]} |")
     if not lines:
         raise ValueError("no PPO-BR variant with its baseline in these results directories")
-    return "\n".join(head + lines) + "\n"
+    out = head + lines
+    for kind in ("gym", "marl", "lm"):  # pooled over every directory given, per trainer family
+        family = {t: ts for t, ts in pooled.items() if ts.kind == kind}
+        if len(family) < 2:
+            continue
+        norm = defaultdict(dict)
+        for t, ts in family.items():
+            for m, runs in ts.by_method.items():
+                norm[m][t] = [ts.norm(r["final_return"]) for r in runs]
+        order = [m for m in [*PRIMARY.values(), *BASELINE] if m in norm]
+        out += ["", f"Pooled over the {len(family)} {kind} tasks above (normalised score per task; "
+                "IQM, probability of improvement, Wilcoxon):", ""]
+        out += _aggregate_table(family, norm, list(dict.fromkeys(order)))
+    return "\n".join(out) + "\n"
 
 
 def build_report(results: str | Path, out: str | Path | None = None) -> Path:
@@ -359,29 +409,8 @@ def build_report(results: str | Path, out: str | Path | None = None) -> Path:
               "smaller effect; *tie* = no significant difference at this n; *loss* = the opposite; "
               "*inconclusive* = the measurement cannot tell.", ""]
 
-    lines += ["## Aggregates over tasks (normalised scores)", "",
-              "| method | tasks | runs | IQM [95% stratified bootstrap CI] | P(method > baseline) | "
-              "Wilcoxon vs baseline (paired by task, seed) |", "|---|---|---|---|---|---|"]
-    for m in method_order:
-        if m not in norm_scores:
-            continue
-        sc = norm_scores[m]
-        point, lo, hi = stats.stratified_bootstrap_ci(sc)
-        b = BASELINE.get(m)
-        poi, wil = "–", "–"
-        if b in norm_scores:
-            poi = _fmt(stats.probability_of_improvement(sc, norm_scores[b]), 2)
-            pairs_x, pairs_y = [], []
-            for task in sc:
-                xs = {r["seed"]: task_stats[task].norm(r["final_return"]) for r in task_stats[task].by_method.get(m, [])}
-                ys = {r["seed"]: task_stats[task].norm(r["final_return"]) for r in task_stats[task].by_method.get(b, [])}
-                for s in sorted(set(xs) & set(ys)):
-                    pairs_x.append(xs[s])
-                    pairs_y.append(ys[s])
-            p, n = stats.paired_wilcoxon(pairs_x, pairs_y)
-            wil = f"p={_fmt(p, 3)} (n={n})" if p is not None else f"n={n} too small"
-        lines.append(f"| {m} | {len(sc)} | {sum(len(v) for v in sc.values())} | "
-                     f"{_fmt(point, 2)} [{_fmt(lo, 2)}, {_fmt(hi, 2)}] | {poi} | {wil} |")
+    lines += ["## Aggregates over tasks (normalised scores)", ""]
+    lines += _aggregate_table(task_stats, norm_scores, method_order)
     prof = _profile_figure(norm_scores, fig_dir)
     lines += ["", f"![performance profiles](figures/{prof})", ""]
     out_path = Path(out) if out else results / "report.md"

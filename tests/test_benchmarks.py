@@ -39,7 +39,9 @@ def test_paper_suite_smoke_runs_and_reports(tmp_path):
     for task in suites.SUITES["paper"].tasks:  # one row per PPO-BR variant and task
         for variant in ("ppobr-plateau vs ppo", "ppobr-progress vs ppo"):
             assert f"| {task} |" in table.stdout and variant in table.stdout
-    assert table.stdout.count("\n") == 2 + 2 * len(suites.SUITES["paper"].tasks)
+    rows = [ln for ln in table.stdout.splitlines() if ln.startswith("| paper / smoke |")]
+    assert len(rows) == 2 * len(suites.SUITES["paper"].tasks)
+    assert "Pooled over the 7 gym tasks" in table.stdout and "| anneal | 7 | 7 |" in table.stdout
     # finished runs are skipped the second time
     again = subprocess.run(cmd + ["--no-report"], capture_output=True, text=True, cwd=ROOT, timeout=300)
     assert f"{expected} runs already finished, 0 to run" in again.stdout
