@@ -31,7 +31,7 @@ from benchmarks import stats
 __all__ = ["load_summaries", "build_report", "summary_table", "BASELINE"]
 
 BASELINE = {
-    "ppobr-plateau": "ppo", "ppobr-progress": "ppo", "entropy-only": "ppo", "reward-only": "ppo",
+    "ppo-wide": "ppo", "ppobr-plateau": "ppo", "ppobr-progress": "ppo", "entropy-only": "ppo", "reward-only": "ppo",
     "anneal": "ppo", "kl-ppo": "ppo",
     "ippo-ppobr-shared": "ippo", "ippo-ppobr-per-agent": "ippo", "mappo": "ippo",
     "mappo-ppobr-shared": "mappo", "mappo-ppobr-per-agent": "mappo",
@@ -39,6 +39,8 @@ BASELINE = {
     "grpo-ppobr": "grpo", "grpo-ppobr-token": "grpo",
 }
 PRIMARY = {"gym": "ppo", "marl": "ippo", "lm": "trl-ppo"}
+CONTROL = {"ppobr-plateau": "ppo-wide", "ppobr-progress": "ppo-wide", "entropy-only": "ppo-wide"}
+"""Second comparisons: PPO-BR against a constant clip as wide as PPO-BR's starting threshold."""
 
 
 def load_summaries(results: str | Path) -> tuple[dict[str, Any], list[dict[str, Any]]]:
@@ -213,8 +215,9 @@ def _profile_figure(norm_scores: dict[str, dict[str, list[float]]], fig_dir: Pat
 
 
 def _variants(methods: list[str], rows: dict[str, Any]) -> list[tuple[str, str]]:
-    """(PPO-BR-style method, its baseline) pairs present in ``rows``."""
-    return [(m, BASELINE[m]) for m in methods if "ppobr" in m and BASELINE.get(m) in rows]
+    """(PPO-BR-style method, its baseline) pairs present in ``rows``, then the wide-clip controls."""
+    pairs = [(m, BASELINE[m]) for m in methods if "ppobr" in m and BASELINE.get(m) in rows]
+    return pairs + [(m, CONTROL[m]) for m in methods if m in CONTROL and CONTROL[m] in rows]
 
 
 def _claims(r: dict[str, Any], br: dict[str, Any], b: str, dg: int) -> list[tuple[str, str, str]]:

@@ -47,6 +47,11 @@ class Task:
 GYM_METHODS = {
     m.name: m for m in [
         Method("ppo", "gym", ("--schedule", "constant"), "PPO, constant epsilon = eps0"),
+        # PPO-BR starts at full entropy, eps0 (1 + lambda1 tanh 1) = 0.276 with the defaults,
+        # and on short budgets stays near it: this control asks whether PPO-BR is more than a
+        # wider constant clip
+        Method("ppo-wide", "gym", ("--schedule", "constant:epsilon=0.276"),
+               "control: PPO, constant epsilon = 0.276, PPO-BR's threshold at the start"),
         Method("ppobr-plateau", "gym", ("--schedule", "ppobr"),
                "PPO-BR, contracts as reward progress stalls (the paper's prose; our default)"),
         Method("ppobr-progress", "gym", ("--schedule", "ppobr:contraction=progress"),

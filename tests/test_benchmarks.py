@@ -36,11 +36,12 @@ def test_paper_suite_smoke_runs_and_reports(tmp_path):
     table = subprocess.run([sys.executable, "-m", "benchmarks", "summary", str(results)],
                            capture_output=True, text=True, cwd=ROOT, timeout=300)
     assert table.returncode == 0, table.stderr[-2000:]
-    for task in suites.SUITES["paper"].tasks:  # one row per PPO-BR variant and task
-        for variant in ("ppobr-plateau vs ppo", "ppobr-progress vs ppo"):
-            assert f"| {task} |" in table.stdout and variant in table.stdout
     rows = [ln for ln in table.stdout.splitlines() if ln.startswith("| paper / smoke |")]
-    assert len(rows) == 2 * len(suites.SUITES["paper"].tasks)
+    for task in suites.SUITES["paper"].tasks:  # one row per PPO-BR variant (and control) and task
+        for variant in ("ppobr-plateau vs ppo |", "ppobr-progress vs ppo |", "ppobr-plateau vs ppo-wide |",
+                        "ppobr-progress vs ppo-wide |", "entropy-only vs ppo-wide |"):
+            assert sum(f"| {task} |" in ln and f"| 1 vs 1 | {variant}" in ln for ln in rows) == 1
+    assert len(rows) == 5 * len(suites.SUITES["paper"].tasks)
     assert "Pooled over the 7 gym tasks" in table.stdout and "| anneal | 7 | 7 |" in table.stdout
     # finished runs are skipped the second time
     again = subprocess.run(cmd + ["--no-report"], capture_output=True, text=True, cwd=ROOT, timeout=300)
