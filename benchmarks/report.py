@@ -70,7 +70,7 @@ def _digits(*scale: float | None) -> int:
 
 
 def _p(p: float | None) -> str:
-    return "–" if p is None else "<0.001" if p < 0.001 else f"{p:.3f}"
+    return "p=–" if p is None else "p<0.001" if p < 0.001 else f"p={p:.3f}"
 
 
 def _steps(x: float | None) -> str:
@@ -230,7 +230,7 @@ def _claims(r: dict[str, Any], br: dict[str, Any], b: str, dg: int) -> list[tupl
             "loss" if d < 0 and p is not None and p < 0.05 else "tie (not significant)")
         out.append(("higher final return (Table III)",
                     f"{_fmt(r['final_mean'], dg)} vs {_fmt(br['final_mean'], dg)} ({b}), "
-                    f"Mann-Whitney p={_p(p)}", verdict))
+                    f"Mann-Whitney {_p(p)}", verdict))
     if r["phase_std"] and br["phase_std"]:
         ratio = br["phase_std"] / r["phase_std"]
         how = f"{ratio:.2f}x lower" if ratio >= 1 else f"{1 / ratio:.2f}x higher"
@@ -265,12 +265,12 @@ def _aggregate_table(task_stats: dict[str, TaskStats], norm_scores: dict[str, di
     """IQM with stratified-bootstrap CI, P(improvement) and paired Wilcoxon, one row per method."""
     lines = ["| method | tasks | runs | IQM [95% stratified bootstrap CI] | P(method > baseline) | "
              "Wilcoxon vs baseline (paired by task, seed) |", "|---|---|---|---|---|---|"]
-    for m in method_order:
-        if m not in norm_scores:
-            continue
+    rows = [(m, BASELINE.get(m), m) for m in method_order if m in norm_scores]
+    rows += [(m, CONTROL[m], f"{m} vs {CONTROL[m]}") for m in method_order
+             if m in norm_scores and CONTROL.get(m) in norm_scores]
+    for m, b, label in rows:
         sc = norm_scores[m]
         point, lo, hi = stats.stratified_bootstrap_ci(sc)
-        b = BASELINE.get(m)
         poi, wil = "–", "–"
         if b in norm_scores:
             poi = _fmt(stats.probability_of_improvement(sc, norm_scores[b]), 2)
@@ -283,8 +283,8 @@ def _aggregate_table(task_stats: dict[str, TaskStats], norm_scores: dict[str, di
                     pairs_x.append(xs[seed])
                     pairs_y.append(ys[seed])
             p, n = stats.paired_wilcoxon(pairs_x, pairs_y)
-            wil = f"p={_p(p)} (n={n})" if p is not None else f"n={n} too small"
-        lines.append(f"| {m} | {len(sc)} | {sum(len(v) for v in sc.values())} | "
+            wil = f"{_p(p)} (n={n})" if p is not None else f"n={n} too small"
+        lines.append(f"| {label} | {len(sc)} | {sum(len(v) for v in sc.values())} | "
                      f"{_fmt(point, 2)} [{_fmt(lo, 2)}, {_fmt(hi, 2)}] | {poi} | {wil} |")
     return lines
 
