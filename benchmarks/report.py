@@ -76,6 +76,8 @@ def _p(p: float | None) -> str:
 def _steps(x: float | None) -> str:
     if x is None:
         return "n/c"
+    if x < 1e3:
+        return f"{x:.0f}"
     return f"{x / 1e3:.0f}k" if x < 1e6 else f"{x / 1e6:.2f}M"
 
 
@@ -312,7 +314,12 @@ def summary_table(results_dirs: list[str | Path]) -> str:
             order = [m for m in BASELINE if m in ts.by_method] + [m for m in PRIMARY.values() if m in ts.by_method]
             base_rows = {m: ts.method_row(m) for m in dict.fromkeys(order)}
             dg = _digits(ts.r_low, ts.r_ref)
-            steps = statistics.median(r.get("global_step") or 0 for r in ts.ok) if ts.ok else 0
+            steps = statistics.median(r.get("global_step") or 0 for r in (ts.ok or runs))
+            if ts.crashed:  # never silently dropped: say how many runs have no result to compare
+                crashed = sum(r["status"] != "ok" for r in ts.crashed)
+                lines.append(f"| {manifest['suite']} / {manifest['scale']} | {task} | {_steps(steps)} | "
+                             f"{len(ts.crashed)} of {len(runs)} runs | without a result: {crashed} crashed, "
+                             f"{len(ts.crashed) - crashed} finished no episode | – | – | – | – | – |")
             for m, b in _variants(list(base_rows), base_rows):
                 r, br = base_rows[m], base_rows[b]
                 got = {c: (x, v) for c, x, v in _claims(r, br, b, dg)}
@@ -331,7 +338,7 @@ def summary_table(results_dirs: list[str | Path]) -> str:
         raise ValueError("no PPO-BR variant with its baseline in these results directories")
     out = head + lines
     for kind in ("gym", "marl", "lm"):  # pooled over every directory given, per trainer family
-        family = {t: ts for t, ts in pooled.items() if ts.kind == kind}
+        family = {t: ts for t, ts in pooled.items() if ts.kind == kind and ts.ok}
         if len(family) < 2:
             continue
         norm = defaultdict(dict)

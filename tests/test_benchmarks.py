@@ -37,12 +37,18 @@ def test_paper_suite_smoke_runs_and_reports(tmp_path):
                            capture_output=True, text=True, cwd=ROOT, timeout=300)
     assert table.returncode == 0, table.stderr[-2000:]
     rows = [ln for ln in table.stdout.splitlines() if ln.startswith("| paper / smoke |")]
-    for task in suites.SUITES["paper"].tasks:  # one row per PPO-BR variant (and control) and task
+    # Pong's smoke runs (64 steps) end no episode: one row says so instead of dropping the task
+    n_methods = len(suites.GYM_METHODS)
+    assert [ln for ln in rows if "| Pong |" in ln] == [
+        f"| paper / smoke | Pong | 64 | {n_methods} of {n_methods} runs | without a result: 0 crashed, "
+        f"{n_methods} finished no episode | – | – | – | – | – |"]
+    others = [t for t in suites.SUITES["paper"].tasks if t != "Pong"]
+    for task in others:  # one row per PPO-BR variant (and control) and task
         for variant in ("ppobr-plateau vs ppo |", "ppobr-progress vs ppo |", "ppobr-plateau vs ppo-wide |",
                         "ppobr-progress vs ppo-wide |", "entropy-only vs ppo-wide |"):
             assert sum(f"| {task} |" in ln and f"| 1 vs 1 | {variant}" in ln for ln in rows) == 1
-    assert len(rows) == 5 * len(suites.SUITES["paper"].tasks)
-    assert "Pooled over the 7 gym tasks" in table.stdout and "| anneal | 7 | 7 |" in table.stdout
+    assert len(rows) == 5 * len(others) + 1
+    assert "Pooled over the 6 gym tasks" in table.stdout and "| anneal | 6 | 6 |" in table.stdout
     # finished runs are skipped the second time
     again = subprocess.run(cmd + ["--no-report"], capture_output=True, text=True, cwd=ROOT, timeout=300)
     assert f"{expected} runs already finished, 0 to run" in again.stdout
