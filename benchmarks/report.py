@@ -22,7 +22,7 @@ import json
 import statistics
 from collections import defaultdict
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -222,43 +222,55 @@ def _variants(methods: list[str], rows: dict[str, Any]) -> list[tuple[str, str]]
     return pairs + [(m, CONTROL[m]) for m in methods if m in CONTROL and CONTROL[m] in rows]
 
 
-def _claims(r: dict[str, Any], br: dict[str, Any], b: str, dg: int) -> list[tuple[str, str, str]]:
-    """(claim, what we measured, verdict) for one method row ``r`` against its baseline ``br``."""
+class Claim(NamedTuple):
+    name: str
+    text: str
+    """What we measured, in words (the report's column)."""
+    verdict: str
+    cell: str
+    """The measurement in a few characters (the summary table's column)."""
+
+
+def _claims(r: dict[str, Any], br: dict[str, Any], b: str, dg: int) -> list[Claim]:
+    """The paper's claims for one method row ``r`` against its baseline ``br``."""
     out = []
     if r["final_mean"] is not None and br["final_mean"] is not None:
         d = r["final_mean"] - br["final_mean"]
         p = stats.mann_whitney(r["finals"], br["finals"])
         verdict = "win" if d > 0 and p is not None and p < 0.05 else (
             "loss" if d < 0 and p is not None and p < 0.05 else "tie (not significant)")
-        out.append(("higher final return (Table III)",
-                    f"{_fmt(r['final_mean'], dg)} vs {_fmt(br['final_mean'], dg)} ({b}), "
-                    f"Mann-Whitney {_p(p)}", verdict))
+        out.append(Claim("higher final return (Table III)",
+                         f"{_fmt(r['final_mean'], dg)} vs {_fmt(br['final_mean'], dg)} ({b}), "
+                         f"Mann-Whitney {_p(p)}", verdict, _fmt(p, 2)))
     if r["phase_std"] and br["phase_std"]:
         ratio = br["phase_std"] / r["phase_std"]
         how = f"{ratio:.2f}x lower" if ratio >= 1 else f"{1 / ratio:.2f}x higher"
-        out.append(("2.3x lower reward variance",
-                    f"final-phase std {_fmt(r['phase_std'], dg)} vs {_fmt(br['phase_std'], dg)}: {how}",
-                    "win" if ratio >= 2.3 else ("tie" if abs(ratio - 1) < 0.005 else
-                                               "partial" if ratio > 1 else "loss")))
+        out.append(Claim("2.3x lower reward variance",
+                         f"final-phase std {_fmt(r['phase_std'], dg)} vs {_fmt(br['phase_std'], dg)}: {how}",
+                         "win" if ratio >= 2.3 else ("tie" if abs(ratio - 1) < 0.005 else
+                                                    "partial" if ratio > 1 else "loss"), how))
     if br["conv_median"] is not None or r["conv_median"] is not None:
         if r["conv_median"] is not None and br["conv_median"] is not None:
             faster = (br["conv_median"] - r["conv_median"]) / br["conv_median"] * 100
-            text = f"{_steps(r['conv_median'])} vs {_steps(br['conv_median'])}: {faster:+.1f}% faster"
+            cell = f"{_steps(r['conv_median'])} vs {_steps(br['conv_median'])}"
+            text = f"{cell}: {faster:+.1f}% faster"
             verdict = "win" if faster >= 29.1 else ("tie" if abs(faster) < 0.5 else
                                                     "partial" if faster > 0 else "loss")
         else:
             text = (f"{_steps(r['conv_median'])} ({r['conv_reached']}/{r['n']}) vs "
                     f"{_steps(br['conv_median'])} ({br['conv_reached']}/{br['n']})")
+            cell = text
             verdict = "win" if r["conv_median"] is not None else "loss"
-        out.append(("29.1% faster convergence", text, verdict))
+        out.append(Claim("29.1% faster convergence", text, verdict, cell))
     if r["sps"] and br["sps"]:
         ov = (br["sps"] / r["sps"] - 1) * 100
         # runs of one suite share the machine at different times with different
         # neighbours, so only a small difference is readable; benchmarks/speed.py
         # measures the overhead properly (paired, interleaved, same conditions)
-        out.append(("< 2% runtime overhead", f"{ov:+.2f}% wall time per step "
-                    "(median steps/s over iterations, runs not paired)",
-                    "win" if abs(ov) < 2 else "inconclusive (timing noise; see benchmarks/speed.py)"))
+        out.append(Claim("< 2% runtime overhead", f"{ov:+.2f}% wall time per step "
+                         "(median steps/s over iterations, runs not paired)",
+                         "win" if abs(ov) < 2 else "inconclusive (timing noise; see benchmarks/speed.py)",
+                         f"{ov:+.2f}%"))
     return out
 
 
@@ -322,18 +334,17 @@ def summary_table(results_dirs: list[str | Path]) -> str:
                              f"{len(ts.crashed) - crashed} finished no episode | – | – | – | – | – |")
             for m, b in _variants(list(base_rows), base_rows):
                 r, br = base_rows[m], base_rows[b]
-                got = {c: (x, v) for c, x, v in _claims(r, br, b, dg)}
-                p = stats.mann_whitney(r["finals"], br["finals"])
-                conv = got.get("29.1% faster convergence", ("–", "–"))
-                var = got.get("2.3x lower reward variance", ("–", "–"))
-                ret = got.get("higher final return (Table III)", ("–", "–"))
+                none = Claim("", "–", "–", "–")
+                got = {c.name: c for c in _claims(r, br, b, dg)}
+                ret = got.get("higher final return (Table III)", none)
+                var = got.get("2.3x lower reward variance", none)
+                conv = got.get("29.1% faster convergence", none)
                 lines.append(
                     f"| {manifest['suite']} / {manifest['scale']} | {task} | {_steps(steps)} | "
                     f"{r['n']} vs {br['n']} | {m} vs {b} | "
                     f"{_fmt(r['final_mean'], dg)} ± {_fmt(r['final_std'], dg)} vs "
-                    f"{_fmt(br['final_mean'], dg)} ± {_fmt(br['final_std'], dg)} | {_fmt(p, 2)} | "
-                    f"{conv[0].split(': ')[0]} | {var[0].replace('final-phase std ', '').split(': ')[-1]} | "
-                    f"{ret[1].split(' ')[0]} · {var[1]} · {conv[1]} |")
+                    f"{_fmt(br['final_mean'], dg)} ± {_fmt(br['final_std'], dg)} | {ret.cell} | "
+                    f"{conv.cell} | {var.cell} | {ret.verdict.split(' ')[0]} · {var.verdict} · {conv.verdict} |")
     if not lines:
         raise ValueError("no PPO-BR variant with its baseline in these results directories")
     out = head + lines
@@ -410,7 +421,7 @@ def build_report(results: str | Path, out: str | Path | None = None) -> Path:
             lines += [f"![{fname}](figures/{fname})", ""]
         # the paper's claims, task by task, for each PPO-BR-style variant against its baseline
         for m, b in _variants(methods, base_rows):
-            claims += [(c, task, m, x, v) for c, x, v in _claims(base_rows[m], base_rows[b], b, dg)]
+            claims += [(c.name, task, m, c.text, c.verdict) for c in _claims(base_rows[m], base_rows[b], b, dg)]
 
     lines += ["## The paper's claims, one row per task and PPO-BR variant", "",
               "| claim | task | method | measured | verdict |", "|---|---|---|---|---|"]

@@ -150,14 +150,14 @@ def test_claim_verdicts_equal_is_a_tie_and_direction_counts():
         return {"final_mean": float(np.mean(final)), "finals": final, "phase_std": phase,
                 "conv_median": conv, "conv_reached": 3, "n": 3, "sps": sps}
 
-    same = {c: v for c, _, v in _claims(row([1, 2, 3], 1.0, 5000), row([1, 2, 3], 1.0, 5000), "ppo", 1)}
+    same = {c.name: c.verdict for c in _claims(row([1, 2, 3], 1.0, 5000), row([1, 2, 3], 1.0, 5000), "ppo", 1)}
     assert same["29.1% faster convergence"] == "tie" and same["2.3x lower reward variance"] == "tie"
     assert same["higher final return (Table III)"].startswith("tie")
-    better = {c: v for c, _, v in _claims(row([10, 11, 12, 13, 14], 0.4, 3000),
-                                          row([1, 2, 3, 4, 5], 1.0, 5000), "ppo", 1)}
+    better = {c.name: c.verdict for c in _claims(row([10, 11, 12, 13, 14], 0.4, 3000),
+                                                 row([1, 2, 3, 4, 5], 1.0, 5000), "ppo", 1)}
     assert better == {"higher final return (Table III)": "win", "2.3x lower reward variance": "win",
                       "29.1% faster convergence": "win", "< 2% runtime overhead": "win"}
-    worse = {c: v for c, _, v in _claims(row([1, 2, 3, 4, 5], 2.0, 6000),
-                                         row([10, 11, 12, 13, 14], 1.0, 5000), "ppo", 1)}
+    worse = {c.name: c.verdict for c in _claims(row([1, 2, 3, 4, 5], 2.0, 6000),
+                                                row([10, 11, 12, 13, 14], 1.0, 5000), "ppo", 1)}
     assert worse["higher final return (Table III)"] == "loss"
     assert worse["2.3x lower reward variance"] == "loss" and worse["29.1% faster convergence"] == "loss"
