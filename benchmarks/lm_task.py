@@ -150,15 +150,19 @@ def run(method: str, iterations: int, seed: int, run_dir: str, warmup_steps: int
     rows = _rows_from_logs(logs, grpo, t0)
     # GRPO logs every optimizer step, but only a generation step carries the batch's reward:
     # rows without a reward were dropped above, so one row = one generation batch, as for PPO
+    # PPO-BR's own work (schedule updates, per-token thresholds), timed inside the trainer; TRL
+    # logs no per-step wall time, so both are spread evenly over the rows and only sums are exact
+    own = float(getattr(trainer, "ppobr_seconds", 0.0))
     for r in rows:
         r["time_s"] = wall * r["iteration"] / max(1, len(rows))
         r["steps_per_second"] = BATCH * len(rows) / wall
+        r["schedule_time_s"] = own / max(1, len(rows))
     with open(out / "metrics.jsonl", "w") as fh:
         for r in rows:
             fh.write(json.dumps({k: (None if isinstance(v, float) and not math.isfinite(v) else v)
                                  for k, v in r.items()}) + "\n")
     result = {"method": method, "seed": seed, "accuracy_before": before, "accuracy_after": after,
-              "wall_s": wall, "iterations": len(rows)}
+              "wall_s": wall, "ppobr_seconds": own, "iterations": len(rows)}
     (out / "result.json").write_text(json.dumps(result, indent=2) + "\n")
     return result
 

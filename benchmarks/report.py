@@ -14,6 +14,13 @@ Definitions (the same for every method):
   and shown as such (k/n converged), never dropped.
 * **normalised score** — ``(R - R_low) / (R_high - R_low)``, ``R_high`` the best final return of
   any run of the task; aggregates (IQM, probability of improvement, profiles) use it.
+* **runtime overhead** — every run times the threshold rule's own code inside the run
+  (``schedule_time_s`` per iteration: the schedule's ``update()``, KL-PPO's penalty step, the
+  TRL trainers' per-token thresholds); with ``share`` its fraction of the run's training time,
+  the overhead is ``(share_m - share_base) / (1 - share_m)``, the extra time per iteration over
+  the baseline. The methods' iterations are otherwise the same code, so this is immune to what
+  else the machine was doing. Steps/s of runs that shared the machine at different times are
+  shown too, but are not paired; runs from before the trainers timed the rule fall back to them.
 """
 
 from __future__ import annotations
@@ -120,8 +127,16 @@ class TaskStats:
             "conv_median": statistics.median(reached) if reached else None,
             "conv_reached": len(reached),
             "sps": statistics.median(r["steps_per_second"] for r in runs) if runs else None,
+            # share of training time in the threshold rule's own code, timed inside each run;
+            # None unless every run recorded it (runs from before the trainers timed it do not)
+            "share": (statistics.median(r["schedule_share"] for r in runs)
+                      if runs and all(r.get("schedule_share") is not None for r in runs) else None),
             "finals": finals,
         }
+
+
+def _share(x: float | None) -> str:
+    return "–" if x is None else f"{x * 100:.3f}%"
 
 
 def _plot_task(ts: TaskStats, methods: list[str], fig_dir: Path) -> list[str]:
@@ -262,7 +277,14 @@ def _claims(r: dict[str, Any], br: dict[str, Any], b: str, dg: int) -> list[Clai
             cell = text
             verdict = "win" if r["conv_median"] is not None else "loss"
         out.append(Claim("29.1% faster convergence", text, verdict, cell))
-    if r["sps"] and br["sps"]:
+    if r.get("share") is not None and br.get("share") is not None:
+        # the methods' iterations differ only in the threshold rule, so its in-run time is the
+        # overhead: extra time over the baseline's iteration, immune to machine load
+        ov = (r["share"] - br["share"]) / max(1e-12, 1 - r["share"]) * 100
+        out.append(Claim("< 2% runtime overhead", f"{ov:+.3f}% time per iteration (threshold rule timed "
+                         f"inside each run: {r['share'] * 100:.3f}% of training time vs "
+                         f"{br['share'] * 100:.3f}%)", "win" if ov < 2 else "loss", f"{ov:+.3f}%"))
+    elif r["sps"] and br["sps"]:
         ov = (br["sps"] / r["sps"] - 1) * 100
         # runs of one suite share the machine at different times with different
         # neighbours, so only a small difference is readable; benchmarks/speed.py
@@ -400,8 +422,9 @@ def build_report(results: str | Path, out: str | Path | None = None) -> Path:
                   f"Convergence threshold: {_fmt(ts.threshold, dg)} (initial {_fmt(ts.r_low, dg)}, "
                   f"baseline median final {_fmt(ts.r_ref, dg)}).", "",
                   "| method | n | final return (mean ± std over seeds) | final-phase std | "
-                  "convergence step (median, converged/n) | steps/s | time vs baseline |",
-                  "|---|---|---|---|---|---|---|"]
+                  "convergence step (median, converged/n) | steps/s | time vs baseline | "
+                  "threshold rule's share of time (in-run) |",
+                  "|---|---|---|---|---|---|---|---|"]
         base_rows = {m: ts.method_row(m) for m in methods}
         for m in methods:
             row = base_rows[m]
@@ -412,10 +435,10 @@ def build_report(results: str | Path, out: str | Path | None = None) -> Path:
             lines.append(
                 f"| {m} | {row['n']} | {_fmt(row['final_mean'], dg)} ± {_fmt(row['final_std'], dg)} | "
                 f"{_fmt(row['phase_std'], dg)} | {_steps(row['conv_median'])} ({row['conv_reached']}/{row['n']}) | "
-                f"{_fmt(row['sps'], 0)} | {overhead} |")
+                f"{_fmt(row['sps'], 0)} | {overhead} | {_share(row['share'])} |")
             norm_scores[m][task] = [ts.norm(f) for f in row["finals"]]
         for cr in ts.crashed:
-            lines.append(f"| {cr['method']} seed {cr['seed']} | **crashed** | {cr.get('error', '')[:150]} | | | | |")
+            lines.append(f"| {cr['method']} seed {cr['seed']} | **crashed** | {cr.get('error', '')[:150]} | | | | | |")
         lines += [""]
         for fname in _plot_task(ts, methods, fig_dir):
             lines += [f"![{fname}](figures/{fname})", ""]

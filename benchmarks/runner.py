@@ -100,12 +100,17 @@ def summarize_run(run_dir: Path) -> dict[str, Any]:
         vals = [c[1] for c in curve]
         curve = [[c[0], statistics.fmean(vals[max(0, i - w + 1): i + 1])] for i, c in enumerate(curve)]
     tail = raw[-max(1, len(raw) // 5):]
+    sched = [r["schedule_time_s"] for r in rows if r.get("schedule_time_s") is not None]
+    total = rows[-1].get("time_s")
     eps_keys = sorted({k for r in rows for k in r if k == "epsilon" or k.startswith("epsilon/")})
     return {
         "iterations": len(rows),
         "global_step": rows[-1]["global_step"],
         "time_s": rows[-1].get("time_s"),
         "steps_per_second": statistics.median(r["steps_per_second"] for r in rows if r.get("steps_per_second")),
+        # the clip-threshold rule's own time over the run's training time, both timed in the run
+        "schedule_time_s": sum(sched) if sched else None,
+        "schedule_share": sum(sched) / total if sched and total else None,
         "initial_return": curve[0][1] if curve else None,
         "final_return": curve[-1][1] if curve else None,
         "final_return_key": smooth_key,

@@ -161,3 +161,24 @@ def test_claim_verdicts_equal_is_a_tie_and_direction_counts():
                                                 row([10, 11, 12, 13, 14], 1.0, 5000), "ppo", 1)}
     assert worse["higher final return (Table III)"] == "loss"
     assert worse["2.3x lower reward variance"] == "loss" and worse["29.1% faster convergence"] == "loss"
+
+
+def test_overhead_claim_uses_the_in_run_timing_when_every_run_has_it():
+    from benchmarks.report import _claims
+
+    def row(share, sps):
+        return {"final_mean": 1.0, "finals": [1.0, 1.0], "phase_std": 1.0, "conv_median": None,
+                "conv_reached": 0, "n": 2, "sps": sps, "share": share}
+
+    def overhead(r, b):
+        return next(c for c in _claims(r, b, "ppo", 1) if c.name == "< 2% runtime overhead")
+
+    # wildly different steps/s (the runs shared the machine with different neighbours) do not
+    # matter once the rule's own time is known: 0.1% of the time vs none is a 0.1% overhead
+    c = overhead(row(0.001, 100.0), row(0.0, 1000.0))
+    assert c.verdict == "win" and c.cell == "+0.100%"
+    c = overhead(row(0.05, 1000.0), row(0.0, 1000.0))
+    assert c.verdict == "loss" and c.cell == "+5.263%"
+    # a baseline without the timing falls back to unpaired steps/s, and says so
+    c = overhead(row(0.001, 100.0), row(None, 1000.0))
+    assert c.verdict.startswith("inconclusive") and "not paired" in c.text

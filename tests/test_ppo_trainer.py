@@ -23,7 +23,7 @@ from ppobr.runlog import ConfigMismatchError, read_metrics
 from ppobr.schedules import ConstantSchedule, PPOBRSchedule
 
 QUIET = dict(progress=False, tensorboard=False)
-TIME_KEYS = ("time_s", "steps_per_second")
+TIME_KEYS = ("time_s", "steps_per_second", "schedule_time_s")
 
 
 def tiny(tmp_path, name="run", **kw) -> PPOConfig:
@@ -150,7 +150,7 @@ def test_metrics_have_the_published_keys(tmp_path):
     rows = read_metrics(tmp_path / "run")
     for key in ("iteration", "global_step", "time_s", "epsilon", "entropy", "episode_return_mean",
                 "episodes", "approx_kl", "clip_fraction", "policy_loss", "value_loss",
-                "explained_variance", "steps_per_second"):
+                "explained_variance", "steps_per_second", "schedule_time_s"):
         assert key in rows[0], key
     assert [r["iteration"] for r in rows] == list(range(1, 9))
     assert rows[-1]["global_step"] == 1024

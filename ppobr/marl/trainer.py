@@ -46,7 +46,7 @@ from ppobr.schedules import EpsilonSchedule, TrainingSignals, schedule_from_stat
 __all__ = ["MARLTrainer", "train"]
 
 # metrics that depend on the wall clock, so they differ between otherwise identical runs
-TIMING_KEYS = ("time_s", "steps_per_second")
+TIMING_KEYS = ("time_s", "steps_per_second", "schedule_time_s")
 
 
 class MARLTrainer:
@@ -173,6 +173,7 @@ class MARLTrainer:
         alive_f = alive_buf.float()
         agent_steps = alive_f.sum((0, 1))  # [A]
         ent_agent = (ent_buf * alive_f).sum((0, 1)) / agent_steps.clamp(min=1)
+        t_sched = time.perf_counter()
         progress = self.iteration / cfg.num_iterations
         returns_by_agent = {a: [ep.returns[a] for ep in episodes if a in ep.returns] for a in spec.agents}
         if cfg.per_agent:
@@ -191,6 +192,7 @@ class MARLTrainer:
                 action_dims=spec.max_action_dim,
                 episode_returns=tuple(ep.team_mean for ep in episodes), **self.last_diag))
         eps = self.epsilons()
+        sched_s = time.perf_counter() - t_sched  # the schedules' own cost, timed inside the run
 
         # ---- 3. advantages (in return units; the critic works in normalised units)
         values = self.value_norm.denormalize(vnorm_buf) * alive_f
@@ -254,6 +256,7 @@ class MARLTrainer:
             "agent_steps": int(agent_steps.sum()),
             "time_s": self.elapsed,
             "steps_per_second": T * E / dt,
+            "schedule_time_s": sched_s,
             "episodes": len(episodes),
             "episode_return_mean": _mean([ep.team_mean for ep in episodes]),
             "episode_return_last100": _mean(list(self.recent_returns)),

@@ -242,6 +242,7 @@ class PPOTrainer:
 
         # Algorithm 1: the threshold for this iteration's epochs, from this rollout's signals
         mean_entropy = buf.entropy_sum / cfg.batch_size
+        t_sched = time.perf_counter()
         epsilon = self.schedule.update(TrainingSignals(
             iteration=self.iteration,
             progress=self.iteration / cfg.num_iterations,
@@ -252,10 +253,14 @@ class PPOTrainer:
             approx_kl=self.last_diag.get("approx_kl"),
             clip_fraction=self.last_diag.get("clip_fraction"),
         ))
+        # the only code a clip-threshold rule adds to an iteration: timed inside the run, so
+        # its share of the iteration is immune to what else the machine is doing
+        method_s = time.perf_counter() - t_sched
 
         adv, ret = compute_gae(buf.rewards, buf.values, buf.next_values, buf.terminated,
                                buf.truncated, cfg.gamma, cfg.gae_lambda)
         diag = self.update(buf, adv.astype(np.float32), ret.astype(np.float32), epsilon)
+        method_s += diag.pop("_method_s", 0.0)
 
         var_y = float(np.var(ret))
         explained = float("nan") if var_y == 0 else 1.0 - float(np.var(ret - buf.values)) / var_y
@@ -274,6 +279,7 @@ class PPOTrainer:
             "episodes": len(episodes),
             "explained_variance": explained,
             "steps_per_second": cfg.batch_size / dt,
+            "schedule_time_s": method_s,
             "learning_rate": self.optimizer.param_groups[0]["lr"],
             **diag,
         }
@@ -339,12 +345,14 @@ class PPOTrainer:
                 break
         out = {k: float(torch.stack(v).mean()) for k, v in stats.items()}
         if self.kl_penalty is not None:
+            t_kl = time.perf_counter()
             with torch.no_grad():
                 newlogp, _, _ = self.net.evaluate(b_obs, b_act)
                 lr_ = newlogp - b_logp
                 kl = float(((lr_.exp() - 1) - lr_).mean())
             out["kl_after_update"] = kl
             self.kl_penalty.update(kl)
+            out["_method_s"] = time.perf_counter() - t_kl  # KL-PPO's extra forward pass and beta update
         return out
 
     # ---- the loop --------------------------------------------------------------------
