@@ -331,8 +331,8 @@ def summary_table(results_dirs: list[str | Path]) -> str:
     ``python -m benchmarks summary DIR [DIR ...]``; the README's results table is its output.
     """
     head = ["| suite / scale | task | steps | seeds | method vs baseline | final return | "
-            "Mann-Whitney p | convergence (median step) | final-phase std | verdicts: return · variance · "
-            "convergence |", "|---|---|---|---|---|---|---|---|---|---|"]
+            "Mann-Whitney p | convergence (median step) | final-phase std | overhead (in-run) | "
+            "verdicts: return · variance · convergence · overhead |", "|---|---|---|---|---|---|---|---|---|---|---|"]
     lines = []
     pooled: dict[str, TaskStats] = {}
     for d in results_dirs:
@@ -353,7 +353,7 @@ def summary_table(results_dirs: list[str | Path]) -> str:
                 crashed = sum(r["status"] != "ok" for r in ts.crashed)
                 lines.append(f"| {manifest['suite']} / {manifest['scale']} | {task} | {_steps(steps)} | "
                              f"{len(ts.crashed)} of {len(runs)} runs | without a result: {crashed} crashed, "
-                             f"{len(ts.crashed) - crashed} finished no episode | – | – | – | – | – |")
+                             f"{len(ts.crashed) - crashed} finished no episode | – | – | – | – | – | – |")
             for m, b in _variants(list(base_rows), base_rows):
                 r, br = base_rows[m], base_rows[b]
                 none = Claim("", "–", "–", "–")
@@ -361,12 +361,16 @@ def summary_table(results_dirs: list[str | Path]) -> str:
                 ret = got.get("higher final return (Table III)", none)
                 var = got.get("2.3x lower reward variance", none)
                 conv = got.get("29.1% faster convergence", none)
+                ovh = got.get("< 2% runtime overhead", none)
+                if "not paired" in ovh.text:  # unpaired steps/s cannot tell; the report has them
+                    ovh = Claim(ovh.name, ovh.text, "inconclusive", "not timed in-run")
                 lines.append(
                     f"| {manifest['suite']} / {manifest['scale']} | {task} | {_steps(steps)} | "
                     f"{r['n']} vs {br['n']} | {m} vs {b} | "
                     f"{_fmt(r['final_mean'], dg)} ± {_fmt(r['final_std'], dg)} vs "
                     f"{_fmt(br['final_mean'], dg)} ± {_fmt(br['final_std'], dg)} | {ret.cell} | "
-                    f"{conv.cell} | {var.cell} | {ret.verdict.split(' ')[0]} · {var.verdict} · {conv.verdict} |")
+                    f"{conv.cell} | {var.cell} | {ovh.cell} | "
+                    f"{ret.verdict.split(' ')[0]} · {var.verdict} · {conv.verdict} · {ovh.verdict} |")
     if not lines:
         raise ValueError("no PPO-BR variant with its baseline in these results directories")
     out = head + lines

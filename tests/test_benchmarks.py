@@ -41,13 +41,17 @@ def test_paper_suite_smoke_runs_and_reports(tmp_path):
     n_methods = len(suites.GYM_METHODS)
     assert [ln for ln in rows if "| Pong |" in ln] == [
         f"| paper / smoke | Pong | 64 | {n_methods} of {n_methods} runs | without a result: 0 crashed, "
-        f"{n_methods} finished no episode | – | – | – | – | – |"]
+        f"{n_methods} finished no episode | – | – | – | – | – | – |"]
     others = [t for t in suites.SUITES["paper"].tasks if t != "Pong"]
     for task in others:  # one row per PPO-BR variant (and control) and task
         for variant in ("ppobr-plateau vs ppo |", "ppobr-progress vs ppo |", "ppobr-plateau vs ppo-wide |",
                         "ppobr-progress vs ppo-wide |", "entropy-only vs ppo-wide |"):
             assert sum(f"| {task} |" in ln and f"| 1 vs 1 | {variant}" in ln for ln in rows) == 1
     assert len(rows) == 5 * len(others) + 1
+    # every run timed its threshold rule, so each row's overhead is the in-run figure
+    overhead_cells = [ln.split(" | ")[-2] for ln in rows if "| Pong |" not in ln]
+    assert all(c.endswith("%") and c[0] in "+-" for c in overhead_cells), overhead_cells
+    assert all(s.get("schedule_share") is not None and 0 <= s["schedule_share"] < 1 for s in summaries)
     assert "Pooled over the 6 gym tasks" in table.stdout and "| anneal | 6 | 6 |" in table.stdout
     # finished runs are skipped the second time
     again = subprocess.run(cmd + ["--no-report"], capture_output=True, text=True, cwd=ROOT, timeout=300)
