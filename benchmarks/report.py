@@ -404,7 +404,8 @@ def build_report(results: str | Path, out: str | Path | None = None) -> Path:
         "",
         f"- command: `{manifest.get('command', '')}`",
         f"- commit: `{manifest.get('commit', 'unknown')}`"
-        + "".join(f", resumed at `{r['commit']}`" for r in manifest.get("resumed", [])),
+        + "".join(f", resumed at `{r['commit']}`" + (f" with `{r['command']}`" if r.get("command") else "")
+                  for r in manifest.get("resumed", [])),
         f"- machine: {manifest.get('machine', {})}",
         f"- runs: {sum(r['status'] == 'ok' for r in rows)} finished, "
         f"{sum(r['status'] != 'ok' for r in rows)} crashed, over {len(by_task)} tasks",

@@ -243,15 +243,19 @@ def _check_manifest(results: Path, suite: str, scale: str) -> None:
             )
         # a resumed suite may run on newer code: keep every (commit, time) it ran under
         old.setdefault("resumed", []).append({"time": time.strftime("%Y-%m-%d %H:%M:%S"),
-                                              "commit": git_commit()})
+                                              "commit": git_commit(), "command": _command()})
         manifest.write_text(json.dumps(old, indent=2) + "\n")
     else:
         results.mkdir(parents=True, exist_ok=True)
         manifest.write_text(json.dumps({
             "suite": suite, "scale": scale, "started": time.strftime("%Y-%m-%d %H:%M:%S"),
             "commit": git_commit(), "machine": machine_info(),
-            "command": " ".join(["python", "-m", "benchmarks", *sys.argv[1:]]),
+            "command": _command(),
         }, indent=2) + "\n")
+
+
+def _command() -> str:
+    return " ".join(["python", "-m", "benchmarks", *sys.argv[1:]])
 
 
 def run_specs(specs: list[RunSpec], results: str | os.PathLike[str], *, jobs: int = 2,
