@@ -292,6 +292,9 @@ def run_specs(specs: list[RunSpec], results: str | os.PathLike[str], *, jobs: in
             import ray
         except ImportError:
             raise ImportError("--backend ray needs ray: pip install -e '.[ray]'") from None
+        # Ray workers do not share the driver's working directory: give them absolute paths
+        # (on a multi-node cluster, RESULTS must be on a filesystem every node mounts)
+        results = results.resolve()
         ray.init(address=address)
         remote = ray.remote(num_cpus=1)(_execute)
         futures = {remote.remote(s, results, timeout): s for s in todo}

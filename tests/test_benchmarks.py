@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import re
 import subprocess
 import sys
@@ -186,3 +187,19 @@ def test_overhead_claim_uses_the_in_run_timing_when_every_run_has_it():
     # a baseline without the timing falls back to unpaired steps/s, and says so
     c = overhead(row(0.001, 100.0), row(None, 1000.0))
     assert c.verdict.startswith("inconclusive") and "not paired" in c.text
+
+
+def test_ray_backend_runs_a_suite_and_skips_finished_runs(tmp_path):
+    pytest.importorskip("ray")
+    # a relative --results from another working directory: Ray's workers must still write there
+    cmd = [sys.executable, "-m", "benchmarks", "run", "--suite", "control", "--scale", "smoke",
+           "--tasks", "CartPole-v1", "--methods", "ppobr-plateau", "--backend", "ray",
+           "--results", "res", "--no-report"]
+    env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0", "PYTHONPATH": str(ROOT)}
+    res = subprocess.run(cmd, capture_output=True, text=True, cwd=tmp_path, timeout=900, env=env)
+    assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-2000:]
+    summary = json.loads((tmp_path / "res" / "summaries" / "CartPole-v1__ppobr-plateau__seed1.json").read_text())
+    assert summary["status"] == "ok" and summary["global_step"] == 1024
+    assert (tmp_path / "res" / "runs" / "CartPole-v1" / "ppobr-plateau" / "seed1" / "metrics.jsonl").is_file()
+    again = subprocess.run(cmd, capture_output=True, text=True, cwd=tmp_path, timeout=300, env=env)
+    assert "1 runs already finished, 0 to run" in again.stdout
