@@ -135,6 +135,10 @@ class TaskStats:
         }
 
 
+UNTIMED = "not timed in-run"
+"""The overhead cell of runs that predate the in-run timing (their unpaired steps/s cannot tell)."""
+
+
 def _share(x: float | None) -> str:
     return "–" if x is None else f"{x * 100:.3f}%"
 
@@ -282,8 +286,8 @@ def _claims(r: dict[str, Any], br: dict[str, Any], b: str, dg: int) -> list[Clai
         # overhead: extra time over the baseline's iteration, immune to machine load
         ov = (r["share"] - br["share"]) / max(1e-12, 1 - r["share"]) * 100
         out.append(Claim("< 2% runtime overhead", f"{ov:+.3f}% time per iteration (threshold rule timed "
-                         f"inside each run: {r['share'] * 100:.3f}% of training time vs "
-                         f"{br['share'] * 100:.3f}%)", "win" if ov < 2 else "loss", f"{ov:+.3f}%"))
+                         f"inside each run: {_share(r['share'])} of training time vs "
+                         f"{_share(br['share'])})", "win" if ov < 2 else "loss", f"{ov:+.3f}%"))
     elif r["sps"] and br["sps"]:
         ov = (br["sps"] / r["sps"] - 1) * 100
         # runs of one suite share the machine at different times with different
@@ -292,7 +296,7 @@ def _claims(r: dict[str, Any], br: dict[str, Any], b: str, dg: int) -> list[Clai
         out.append(Claim("< 2% runtime overhead", f"{ov:+.2f}% wall time per step "
                          "(median steps/s over iterations, runs not paired)",
                          "win" if abs(ov) < 2 else "inconclusive (timing noise; see benchmarks/speed.py)",
-                         f"{ov:+.2f}%"))
+                         UNTIMED))
     return out
 
 
@@ -362,15 +366,14 @@ def summary_table(results_dirs: list[str | Path]) -> str:
                 var = got.get("2.3x lower reward variance", none)
                 conv = got.get("29.1% faster convergence", none)
                 ovh = got.get("< 2% runtime overhead", none)
-                if "not paired" in ovh.text:  # unpaired steps/s cannot tell; the report has them
-                    ovh = Claim(ovh.name, ovh.text, "inconclusive", "not timed in-run")
+                ovh_verdict = "inconclusive" if ovh.cell == UNTIMED else ovh.verdict
                 lines.append(
                     f"| {manifest['suite']} / {manifest['scale']} | {task} | {_steps(steps)} | "
                     f"{r['n']} vs {br['n']} | {m} vs {b} | "
                     f"{_fmt(r['final_mean'], dg)} ± {_fmt(r['final_std'], dg)} vs "
                     f"{_fmt(br['final_mean'], dg)} ± {_fmt(br['final_std'], dg)} | {ret.cell} | "
                     f"{conv.cell} | {var.cell} | {ovh.cell} | "
-                    f"{ret.verdict.split(' ')[0]} · {var.verdict} · {conv.verdict} · {ovh.verdict} |")
+                    f"{ret.verdict.split(' ')[0]} · {var.verdict} · {conv.verdict} · {ovh_verdict} |")
     if not lines:
         raise ValueError("no PPO-BR variant with its baseline in these results directories")
     out = head + lines

@@ -108,7 +108,7 @@ def summarize_run(run_dir: Path) -> dict[str, Any]:
     return {
         "iterations": len(rows),
         "global_step": rows[-1]["global_step"],
-        "time_s": rows[-1].get("time_s"),
+        "time_s": total,
         "steps_per_second": statistics.median(r["steps_per_second"] for r in rows if r.get("steps_per_second")),
         # the clip-threshold rule's own time over the run's training time, both timed in the run
         "schedule_time_s": sum(sched) if sched else None,
