@@ -50,7 +50,7 @@ def main(argv: list[str] | None = None) -> None:
 
     experiments = [
         ("knights_archers_zombies_v11 (IPPO, separate policies)",
-         "pettingzoo.butterfly.knights_archers_zombies_v11", {}, args.kaz_steps,
+         "pettingzoo.butterfly.knights_archers_zombies", {}, args.kaz_steps,
          dict(num_envs=8, num_steps=128, learning_rate=3e-4, gamma=0.99)),
         ("toy cue env, 2 / 6 / 16 classes (IPPO, separate policies)",
          "ppobr.marl.toy", {"n_actions": [2, 6, 16], "max_cycles": 25}, args.toy_steps,

@@ -1,4 +1,4 @@
-"""simple_spread_v3 (N=3, 25 steps): ppobr's IPPO/MAPPO x {constant, shared PPO-BR, per-agent
+"""simple_spread (the newest installed version; the committed run used v3; N=3, 25 steps): ppobr's IPPO/MAPPO x {constant, shared PPO-BR, per-agent
 PPO-BR} next to a random policy and Stable-Baselines3 PPO with parameter sharing via SuperSuit.
 
     python -m benchmarks.marl_spread grid  --steps 150000 --seeds 1 2 3   # learning runs (2 at once)
@@ -26,7 +26,7 @@ from typing import Any
 
 RESULTS = Path(__file__).resolve().parent / "results" / "marl"
 RUNS = RESULTS / "per_run"  # (results/*/runs/ is git-ignored: that name is for scratch runs)
-ENV = "mpe2.simple_spread_v3"
+ENV = "mpe2.simple_spread"  # the newest installed simple_spread_vN
 EVAL_EPISODES = 50
 EVAL_SEED = 100_000
 
@@ -52,9 +52,9 @@ SB3 = {
 def evaluate(act_fn, episodes: int = EVAL_EPISODES, seed: int = EVAL_SEED) -> dict[str, Any]:
     """Mean per-agent return of ``act_fn(obs_dict) -> action_dict`` on fixed env seeds."""
     import numpy as np
-    from mpe2 import simple_spread_v3
+    from ppobr.marl.envs import load_env_factory
 
-    env = simple_spread_v3.parallel_env()
+    env = load_env_factory(ENV)()
     team, per_agent = [], {a: [] for a in env.possible_agents}
     for ep in range(episodes):
         obs, _ = env.reset(seed=seed + ep)
@@ -100,7 +100,7 @@ def run_sb3(name: str, seed: int, steps: int, threads: int | None = 1) -> dict[s
     import numpy as np
     import supersuit as ss
     import torch
-    from mpe2 import simple_spread_v3
+    from ppobr.marl.envs import load_env_factory
     from stable_baselines3 import PPO
     from stable_baselines3.common.utils import set_random_seed
 
@@ -108,7 +108,7 @@ def run_sb3(name: str, seed: int, steps: int, threads: int | None = 1) -> dict[s
         # the grid runs two processes on two cores: one torch thread each, as ours uses
         torch.set_num_threads(threads)
     set_random_seed(seed)  # SuperSuit's vector env has no seed(): seed the libraries by hand
-    env = ss.pettingzoo_env_to_vec_env_v1(simple_spread_v3.parallel_env())
+    env = ss.pettingzoo_env_to_vec_env_v1(load_env_factory(ENV)())
     env = ss.concat_vec_envs_v1(env, COMMON["num_envs"], num_cpus=0, base_class="stable_baselines3")
     model = PPO("MlpPolicy", env, n_steps=COMMON["num_steps"], batch_size=256,
                 n_epochs=COMMON["update_epochs"], learning_rate=COMMON["learning_rate"],
@@ -136,9 +136,9 @@ def run_sb3(name: str, seed: int, steps: int, threads: int | None = 1) -> dict[s
 
 def run_random(seed: int) -> dict[str, Any]:
     import numpy as np
-    from mpe2 import simple_spread_v3
+    from ppobr.marl.envs import load_env_factory
 
-    env = simple_spread_v3.parallel_env()
+    env = load_env_factory(ENV)()
     rng = np.random.default_rng(seed)
     ev = evaluate(lambda obs: {a: int(rng.integers(env.action_space(a).n)) for a in obs})
     return {"name": "random", "seed": seed, "env_steps": 0, **ev}
@@ -232,6 +232,8 @@ def speed(args: argparse.Namespace) -> None:
 def table(args: argparse.Namespace) -> None:
     import numpy as np
 
+    from ppobr.marl.envs import resolve_env_path
+
     rows = [json.loads(p.read_text()) for p in sorted(RUNS.glob("*.json"))]
     by: dict[str, list[dict]] = {}
     for r in rows:
@@ -254,7 +256,7 @@ def table(args: argparse.Namespace) -> None:
                      f"{f'{np.mean(tr):.2f}' if tr else '–'} | "
                      f"{f'{np.median(sps):.0f}' if sps else '–'} |")
     steps = {r["env_steps"] for r in rows if r["name"] != "random"}
-    text = [f"simple_spread_v3 (N=3, 25 steps), budget {sorted(steps)} env steps per run, "
+    text = [f"{resolve_env_path(ENV)} (N=3, 25 steps), budget {sorted(steps)} env steps per run, "
             f"eval: {EVAL_EPISODES} episodes of the sampled policy on env seeds {EVAL_SEED}+.", "",
             *lines]
     for speed_path in sorted(RESULTS.glob("speed*.json")):
@@ -309,11 +311,11 @@ def env_only(steps: int = 20_000, lean: bool = False) -> dict[str, float]:
     python -c "from benchmarks.marl_spread import env_only; print(env_only())"
     """
     import numpy as np
-    from mpe2 import simple_spread_v3
+    from ppobr.marl.envs import load_env_factory
 
     from ppobr.marl.vecenv import _lean_aec_step
 
-    envs = [simple_spread_v3.parallel_env() for _ in range(8)]
+    envs = [load_env_factory(ENV)() for _ in range(8)]
     for i, e in enumerate(envs):
         e.reset(seed=i)
     rng = np.random.default_rng(0)

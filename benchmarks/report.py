@@ -392,6 +392,26 @@ def summary_table(results_dirs: list[str | Path]) -> str:
     return "\n".join(out) + "\n"
 
 
+def _version_lines(manifest: dict[str, Any], rows: list[dict[str, Any]]) -> list[str]:
+    """The env each task ran and the package versions, as the manifest and summaries record them."""
+    envs = dict(manifest.get("envs", {}))  # written by hand into manifests that predate `env`
+    for r in rows:
+        if r.get("env"):
+            envs.setdefault(r["task"], r["env"])
+    lines = []
+    if envs:
+        lines.append("- envs: " + ", ".join(f"{t} = `{e}`" for t, e in sorted(envs.items())))
+    if manifest.get("packages"):
+        lines.append("- packages: " + ", ".join(f"{k} {v}" for k, v in manifest["packages"].items() if v))
+    elif manifest.get("packages_note"):
+        lines.append(f"- packages: {manifest['packages_note']}")
+    for r in manifest.get("resumed", []):
+        if r.get("packages"):
+            lines.append(f"- packages from the resumption at `{r['commit']}`: "
+                         + ", ".join(f"{k} {v}" for k, v in r["packages"].items() if v))
+    return lines
+
+
 def build_report(results: str | Path, out: str | Path | None = None) -> Path:
     results = Path(results)
     manifest, rows = load_summaries(results)
@@ -410,6 +430,7 @@ def build_report(results: str | Path, out: str | Path | None = None) -> Path:
         + "".join(f", resumed at `{r['commit']}`" + (f" with `{r['command']}`" if r.get("command") else "")
                   for r in manifest.get("resumed", [])),
         f"- machine: {manifest.get('machine', {})}",
+        *_version_lines(manifest, rows),
         f"- runs: {sum(r['status'] == 'ok' for r in rows)} finished, "
         f"{sum(r['status'] != 'ok' for r in rows)} crashed, over {len(by_task)} tasks",
         "",

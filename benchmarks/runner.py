@@ -3,7 +3,7 @@
 Layout of a results directory::
 
     RESULTS/
-      suite.json                     which suite and scale, commit, machine
+      suite.json                     which suite and scale, commit, machine, package versions
       runs/<task>/<method>/seed<k>/  the ordinary ppobr run directory (+ output.log)
       summaries/<task>__<method>__seed<k>.json   what the report reads
 
@@ -26,6 +26,7 @@ from pathlib import Path
 from typing import Any
 
 from benchmarks.suites import RunSpec
+from ppobr.versions import package_versions
 
 __all__ = ["run_specs", "summarize_run", "summary_path", "machine_info", "ResultsMismatchError"]
 
@@ -105,7 +106,11 @@ def summarize_run(run_dir: Path) -> dict[str, Any]:
     sched = [r["schedule_time_s"] for r in rows if r.get("schedule_time_s") is not None]
     total = rows[-1].get("time_s")
     eps_keys = sorted({k for r in rows for k in r if k == "epsilon" or k.startswith("epsilon/")})
+    env = None  # the env the run actually used (a multi-agent name resolves to its newest _vN)
+    if (Path(run_dir) / "config.json").is_file():
+        env = json.loads((Path(run_dir) / "config.json").read_text()).get("env")
     return {
+        "env": env,
         "iterations": len(rows),
         "global_step": rows[-1]["global_step"],
         "time_s": total,
@@ -244,15 +249,18 @@ def _check_manifest(results: Path, suite: str, scale: str) -> None:
                 f"not {suite!r} at {scale!r}; use another --results directory"
             )
         # a resumed suite may run on newer code: keep every (commit, time) it ran under
-        old.setdefault("resumed", []).append({"time": time.strftime("%Y-%m-%d %H:%M:%S"),
-                                              "commit": git_commit(), "command": _command()})
+        entry = {"time": time.strftime("%Y-%m-%d %H:%M:%S"), "commit": git_commit(),
+                 "command": _command()}
+        if package_versions() != old.get("packages"):
+            entry["packages"] = package_versions()  # runs from here on used these
+        old.setdefault("resumed", []).append(entry)
         manifest.write_text(json.dumps(old, indent=2) + "\n")
     else:
         results.mkdir(parents=True, exist_ok=True)
         manifest.write_text(json.dumps({
             "suite": suite, "scale": scale, "started": time.strftime("%Y-%m-%d %H:%M:%S"),
             "commit": git_commit(), "machine": machine_info(),
-            "command": _command(),
+            "packages": package_versions(), "command": _command(),
         }, indent=2) + "\n")
 
 

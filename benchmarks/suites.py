@@ -105,10 +105,12 @@ TASKS: dict[str, Task] = {t.name: t for t in [
     _gym("Walker2d-v5", "Walker2d-v5", small=200_000, paper=1_000_000),
     _gym("Humanoid-v5", "Humanoid-v5", small=200_000, paper=1_000_000),
     _gym("Pong", "ALE/Pong-v5", small=1_000_000, paper=10_000_000, smoke=64, smoke_args=_SMOKE_ATARI),
-    Task("simple_spread_v3", "marl", "mpe2.simple_spread_v3",
+    # multi-agent envs are named without their _vN: each run resolves the newest installed
+    # version and records it (config.json, the summary); the manifest records package versions
+    Task("simple_spread", "marl", "mpe2.simple_spread",
          {"smoke": 512, "small": 60_000, "paper": 2_000_000}, {"smoke": 1, "small": 3, "paper": 5},
          ("--env-kwargs", '{"N": 3, "max_cycles": 25}', "--gamma", "0.95"), _SMOKE_MARL),
-    Task("multiwalker_v9", "marl", "pettingzoo.sisl.multiwalker_v9",
+    Task("multiwalker", "marl", "pettingzoo.sisl.multiwalker",
          {"smoke": 512, "small": 30_000, "paper": 2_000_000}, {"smoke": 1, "small": 3, "paper": 5},
          ("--no-share-parameters",), _SMOKE_MARL),
     # lm-arith starts from a policy that is already right on every prompt greedily (900 warm-up
@@ -140,7 +142,7 @@ SUITES: dict[str, Suite] = {s.name: s for s in [
           "the control tasks that fit a 2-core machine at the small scale"),
     Suite("learning", ("CartPole-v1", "Hopper-v5"), {"gym": ("ppo", "ppobr-plateau")},
           "ppobr vs CleanRL's reference returns (use with --scale paper: 500k / 1M steps)"),
-    Suite("marl", ("simple_spread_v3", "multiwalker_v9"), {"marl": tuple(MARL_METHODS)},
+    Suite("marl", ("simple_spread", "multiwalker"), {"marl": tuple(MARL_METHODS)},
           "multi-agent: constant vs shared vs per-agent PPO-BR, IPPO and MAPPO"),
     Suite("lm", ("lm-arith", "lm-arith-cold"), {"lm": tuple(LM_METHODS)},
           "language models: TRL PPO vs PPO-BR PPO (scalar, token), GRPO vs GRPO + PPO-BR"),

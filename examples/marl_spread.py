@@ -9,7 +9,7 @@ from ppobr.marl.evaluate import evaluate_policy
 from ppobr.marl.envs import load_env_factory
 
 config = MARLConfig(
-    env="mpe2.simple_spread_v3",
+    env="mpe2.simple_spread",
     env_kwargs='{"N": 3}',
     algo="mappo",             # centralised critic on env.state(), value normalisation
     share_parameters=True,    # one policy with an agent-id input

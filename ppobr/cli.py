@@ -1,7 +1,7 @@
 """The ``ppobr`` command.
 
     ppobr train        [--env CartPole-v1 --schedule ppobr ...]   single-agent PPO (Gymnasium)
-    ppobr train-marl   --env mpe2.simple_spread_v3 ...            multi-agent PPO (PettingZoo)
+    ppobr train-marl   --env mpe2.simple_spread ...            multi-agent PPO (PettingZoo)
     ppobr evaluate     RUN_DIR [--episodes 10] [--video DIR]      mean +- std return as JSON
     ppobr plot         RUN_DIR [RUN_DIR ...] -o out.png           return and epsilon vs steps
     ppobr bench        ...                                        the benchmark suite

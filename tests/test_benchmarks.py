@@ -19,6 +19,7 @@ from benchmarks.runner import ResultsMismatchError, run_specs
 ROOT = Path(__file__).resolve().parent.parent
 
 
+@pytest.mark.smoke
 def test_paper_suite_smoke_runs_and_reports(tmp_path):
     results = tmp_path / "res"
     cmd = [sys.executable, "-m", "benchmarks", "run", "--suite", "paper", "--scale", "smoke",
@@ -34,6 +35,12 @@ def test_paper_suite_smoke_runs_and_reports(tmp_path):
         assert (results / "figures" / f"{task}_curves.png").is_file()
     assert "## The paper's claims" in report and "29.1% faster convergence" in report
     assert "IQM" in report and (results / "figures" / "performance_profiles.png").is_file()
+    # the manifest and the report say which package versions and env ids the runs used
+    manifest = json.loads((results / "suite.json").read_text())
+    for pkg in ("torch", "gymnasium", "mujoco", "pettingzoo", "mpe2", "ale-py", "trl", "transformers"):
+        assert pkg in manifest["packages"]
+    assert manifest["packages"]["gymnasium"] and f"gymnasium {manifest['packages']['gymnasium']}" in report
+    assert all(s["env"] for s in summaries) and "Hopper-v5 = `Hopper-v5`" in report
     table = subprocess.run([sys.executable, "-m", "benchmarks", "summary", str(results)],
                            capture_output=True, text=True, cwd=ROOT, timeout=300)
     assert table.returncode == 0, table.stderr[-2000:]
@@ -203,3 +210,16 @@ def test_ray_backend_runs_a_suite_and_skips_finished_runs(tmp_path):
     assert (tmp_path / "res" / "runs" / "CartPole-v1" / "ppobr-plateau" / "seed1" / "metrics.jsonl").is_file()
     again = subprocess.run(cmd, capture_output=True, text=True, cwd=tmp_path, timeout=300, env=env)
     assert "1 runs already finished, 0 to run" in again.stdout
+
+
+def test_marl_suite_records_the_env_version_each_run_resolved(tmp_path):
+    from ppobr.marl.envs import resolve_env_path
+
+    results = tmp_path / "res"
+    cmd = [sys.executable, "-m", "benchmarks", "run", "--suite", "marl", "--scale", "smoke",
+           "--tasks", "simple_spread", "--methods", "ippo", "--results", str(results), "--jobs", "1"]
+    res = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=600)
+    assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-2000:]
+    (summary,) = [json.loads(p.read_text()) for p in (results / "summaries").glob("*.json")]
+    assert summary["status"] == "ok" and summary["env"] == resolve_env_path("mpe2.simple_spread")
+    assert f"simple_spread = `{summary['env']}`" in (results / "report.md").read_text()

@@ -25,12 +25,12 @@ def small(**kw):
 
 
 CASES = {
-    "spread-ippo-shared": dict(env="mpe2.simple_spread_v3", algo="ippo"),
-    "spread-mappo-separate-sharedsched": dict(env="mpe2.simple_spread_v3", algo="mappo",
+    "spread-ippo-shared": dict(env="mpe2.simple_spread", algo="ippo"),
+    "spread-mappo-separate-sharedsched": dict(env="mpe2.simple_spread", algo="mappo",
                                               share_parameters=False, per_agent=False),
-    "multiwalker-mappo-separate": dict(env="pettingzoo.sisl.multiwalker_v9", algo="mappo",
+    "multiwalker-mappo-separate": dict(env="pettingzoo.sisl.multiwalker", algo="mappo",
                                        share_parameters=False),
-    "kaz-mappo-shared": dict(env="pettingzoo.butterfly.knights_archers_zombies_v11", algo="mappo",
+    "kaz-mappo-shared": dict(env="pettingzoo.butterfly.knights_archers_zombies", algo="mappo",
                              env_kwargs='{"max_cycles": 40}'),
     "toy-mappo-no-state": dict(env="ppobr.marl.toy", algo="mappo",
                                env_kwargs='{"n_actions": [2, 3], "has_state": false}'),
@@ -40,6 +40,7 @@ CASES = {
 }
 
 
+@pytest.mark.smoke
 @pytest.mark.parametrize("name", CASES)
 def test_smoke_every_env_and_mode(name):
     cfg = small(total_timesteps=2 * 64, **CASES[name])
@@ -111,9 +112,9 @@ def test_per_agent_thresholds_follow_each_agents_entropy():
 
 
 RESUME_CASES = {
-    "spread-mappo": dict(env="mpe2.simple_spread_v3", algo="mappo"),
-    "multiwalker-ippo-separate": dict(env="pettingzoo.sisl.multiwalker_v9", share_parameters=False),
-    "kaz-ippo-deaths": dict(env="pettingzoo.butterfly.knights_archers_zombies_v11",
+    "spread-mappo": dict(env="mpe2.simple_spread", algo="mappo"),
+    "multiwalker-ippo-separate": dict(env="pettingzoo.sisl.multiwalker", share_parameters=False),
+    "kaz-ippo-deaths": dict(env="pettingzoo.butterfly.knights_archers_zombies",
                             env_kwargs='{"max_cycles": 50}'),
 }
 
@@ -148,9 +149,10 @@ def test_resume_with_another_config_is_refused(tmp_path, capsys):
     assert "another config" in capsys.readouterr().err
 
 
+@pytest.mark.smoke
 def test_cli_train_evaluate_and_plot(tmp_path, capsys):
     run = tmp_path / "spread"
-    rc = ppobr_main(["train-marl", "--env", "mpe2.simple_spread_v3", "--schedule", "ppobr", "--per-agent",
+    rc = ppobr_main(["train-marl", "--env", "mpe2.simple_spread", "--schedule", "ppobr", "--per-agent",
                      "--algo", "mappo", "--no-share-parameters", "--total-timesteps", "256",
                      "--num-envs", "2", "--num-steps", "64", "--no-progress", "--run-dir", str(run),
                      "--env-kwargs", '{"N": 3}'])
@@ -186,7 +188,7 @@ def test_evaluate_a_missing_checkpoint_is_a_clear_error(tmp_path, capsys):
 
 def test_learns_simple_spread_quickly():
     """Fixed seed, 24k env steps (~12 s): clearly better than random (about -27 per agent)."""
-    cfg = MARLConfig(env="mpe2.simple_spread_v3", total_timesteps=24 * 1024, gamma=0.95, seed=1,
+    cfg = MARLConfig(env="mpe2.simple_spread", total_timesteps=24 * 1024, gamma=0.95, seed=1,
                      progress=False, tensorboard=False)
     rows = MARLTrainer(cfg).train()
     first = rows[0]["episode_return_mean"]
@@ -199,7 +201,7 @@ def test_learns_simple_spread_quickly():
 @pytest.mark.parametrize("algo", ["ippo", "mappo"])
 def test_learns_simple_spread_to_sb3_level(algo):
     """200k env steps: at least as good as SB3 + SuperSuit's -22 per agent (ANCHORS.md)."""
-    cfg = MARLConfig(env="mpe2.simple_spread_v3", algo=algo, total_timesteps=200_000, gamma=0.95,
+    cfg = MARLConfig(env="mpe2.simple_spread", algo=algo, total_timesteps=200_000, gamma=0.95,
                      seed=1, progress=False, tensorboard=False)
     rows = MARLTrainer(cfg).train()
     last = float(np.mean([r["episode_return_mean"] for r in rows[-10:]]))

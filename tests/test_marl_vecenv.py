@@ -60,7 +60,7 @@ def test_dead_agents_get_zero_observations():
 
 
 def test_centralised_state_and_fallback_to_concatenated_observations():
-    make = load_env_factory("mpe2.simple_spread_v3")
+    make = load_env_factory("mpe2.simple_spread")
     spec = describe_env(make())
     vec = MultiAgentVecEnv(make, 2, spec, seed=0, with_state=True)
     s = vec.reset()
@@ -79,7 +79,7 @@ def test_env_without_state_gives_the_critic_all_observations():
 
 
 def kaz_vec(seed=0):
-    make = load_env_factory("pettingzoo.butterfly.knights_archers_zombies_v11", {"max_cycles": 120})
+    make = load_env_factory("pettingzoo.butterfly.knights_archers_zombies", {"max_cycles": 120})
     spec = describe_env(make())
     return MultiAgentVecEnv(make, 2, spec, seed=seed, with_state=True), spec
 
@@ -117,9 +117,9 @@ def test_restore_refuses_a_snapshot_that_does_not_replay():
 
 
 @pytest.mark.parametrize("path,kwargs", [
-    ("mpe2.simple_spread_v3", {}),
-    ("pettingzoo.sisl.multiwalker_v9", {"max_cycles": 60}),
-    ("pettingzoo.butterfly.knights_archers_zombies_v11", {"max_cycles": 150}),
+    ("mpe2.simple_spread", {}),
+    ("pettingzoo.sisl.multiwalker", {"max_cycles": 60}),
+    ("pettingzoo.butterfly.knights_archers_zombies", {"max_cycles": 150}),
 ])
 def test_lean_aec_step_gives_the_wrappers_transitions(path, kwargs):
     """The lean step must reproduce PettingZoo's aec_to_parallel wrapper exactly."""

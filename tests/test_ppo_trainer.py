@@ -177,6 +177,7 @@ def test_nan_loss_stops_and_keeps_last_checkpoint(tmp_path):
     assert ckpt.read_bytes() == before
 
 
+@pytest.mark.smoke
 def test_mujoco_and_atari_smoke(tmp_path):
     t = PPOTrainer(tiny(tmp_path, "hop", env="Hopper-v5", num_envs=1, num_steps=64, total_timesteps=128))
     assert t.cfg.preset == "mujoco" and t.cfg.normalize_obs and t.cfg.normalize_reward
@@ -247,6 +248,7 @@ def test_cli_bad_input_is_one_line_and_exit_2(tmp_path, args, needle):
     assert len(lines) == 1 and lines[0].startswith("error:") and needle in lines[0], res.stderr
 
 
+@pytest.mark.smoke
 def test_cli_train_evaluate_plot_and_corrupt_resume(tmp_path):
     run = tmp_path / "r"
     res = _cli("train", "--num-envs", "2", "--num-steps", "64", "--num-minibatches", "2",

@@ -32,6 +32,7 @@ def sig(i=0, h=0.5, hmax=math.log(2), rets=(), dims=1):
                            action_dims=dims, episode_returns=tuple(rets))
 
 
+@pytest.mark.smoke
 def test_import_without_torch():
     code = "import sys; sys.modules['torch'] = None; import ppobr.schedules, ppobr; print('ok')"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)

@@ -1,7 +1,7 @@
 """Multi-agent PPO over PettingZoo's Parallel API, with one PPO-BR threshold per agent.
 
     from ppobr.marl import MARLConfig, train
-    trainer = train(MARLConfig(env="mpe2.simple_spread_v3", algo="mappo", per_agent=True,
+    trainer = train(MARLConfig(env="mpe2.simple_spread", algo="mappo", per_agent=True,
                                total_timesteps=200_000, run_dir="runs/spread"))
 
 Pieces: :mod:`~ppobr.marl.config` (the dataclass and CLI flags), :mod:`~ppobr.marl.envs`

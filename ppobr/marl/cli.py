@@ -1,6 +1,6 @@
 """``ppobr train-marl``: the multi-agent trainer's command line (tyro over :class:`MARLConfig`).
 
-    ppobr train-marl --env mpe2.simple_spread_v3 --schedule ppobr --per-agent \
+    ppobr train-marl --env mpe2.simple_spread --schedule ppobr --per-agent \
         --algo mappo --total-timesteps 200000 --run-dir runs/spread
 
 Bad input raises ValueError / ImportError / CheckpointError, which ``ppobr.cli`` turns into one

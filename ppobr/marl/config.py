@@ -23,9 +23,9 @@ _defer_validation: contextvars.ContextVar[bool] = contextvars.ContextVar("_defer
 class MARLConfig:
     """Multi-agent PPO (IPPO / MAPPO) with PPO-BR clipping thresholds over a PettingZoo Parallel env."""
 
-    env: str = "mpe2.simple_spread_v3"
-    """Import path of a module with ``parallel_env`` (e.g. ``mpe2.simple_spread_v3``,
-    ``pettingzoo.sisl.multiwalker_v9``), or ``module:function`` returning a ParallelEnv."""
+    env: str = "mpe2.simple_spread"
+    """Import path of a module with ``parallel_env`` (e.g. ``mpe2.simple_spread``,
+    ``pettingzoo.sisl.multiwalker``), or ``module:function`` returning a ParallelEnv."""
     env_kwargs: str = "{}"
     """Keyword arguments for the env constructor, as a JSON object string (e.g. '{"N": 3}')."""
     algo: Literal["ippo", "mappo"] = "ippo"
@@ -105,7 +105,7 @@ class MARLConfig:
             return ValueError(f"{name}={getattr(self, name)!r} is invalid: {fix}")
 
         if not isinstance(self.env, str) or not self.env.strip():
-            raise bad("env", "name a module with parallel_env, e.g. --env mpe2.simple_spread_v3")
+            raise bad("env", "name a module with parallel_env, e.g. --env mpe2.simple_spread")
         kwargs = self.env_kwargs_dict()
         if not isinstance(kwargs, dict):
             raise bad("env_kwargs", "pass a JSON object, e.g. --env-kwargs '{\"N\": 3}'")

@@ -1,7 +1,10 @@
 """Finding a PettingZoo Parallel env by import path, and describing its agents' spaces.
 
-``--env mpe2.simple_spread_v3`` imports the module and calls its ``parallel_env(**kwargs)``;
-``--env package.module:factory`` calls ``factory(**kwargs)``. What the trainer needs to know
+``--env mpe2.simple_spread_v4`` imports the module and calls its ``parallel_env(**kwargs)``;
+``--env package.module:factory`` calls ``factory(**kwargs)``. A name without its ``_vN`` suffix
+(``--env mpe2.simple_spread``) resolves to the newest ``simple_spread_vN`` the installed package
+ships (:func:`resolve_env_path`): upstream bumps env versions often, and a run records the
+resolved name so that resuming or evaluating it uses the same env. What the trainer needs to know
 about the agents (their fixed order, observation sizes, action spaces, whether the env has a
 global state) is read once into an :class:`EnvSpec`, and anything the trainer cannot handle is
 rejected there with a message that says what is supported.
@@ -10,14 +13,20 @@ rejected there with a message that says what is supported.
 from __future__ import annotations
 
 import importlib
+import importlib.util
 import math
+import pkgutil
+import re
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-__all__ = ["EnvSpec", "load_env_factory", "describe_env", "check_parallel_api"]
+__all__ = ["EnvSpec", "load_env_factory", "resolve_env_path", "env_versions", "same_env_family",
+           "describe_env", "check_parallel_api"]
+
+_VERSIONED = re.compile(r"^(?P<base>.+)_v(?P<n>\d+)$")
 
 
 @dataclass(frozen=True)
@@ -58,16 +67,76 @@ class EnvSpec:
         return math.log(self.action_dims[i]) if self.discrete else None
 
 
+def env_versions(package: str, base: str) -> list[str]:
+    """Names ``<base>_vN`` that ``package`` ships, oldest first (empty if it is not installed)."""
+    try:
+        pkg = importlib.import_module(package)
+    except ImportError:
+        return []
+    names = {n for _, n, _ in pkgutil.iter_modules(getattr(pkg, "__path__", []))}
+    names |= set(vars(pkg))  # some packages expose versioned modules as attributes only
+    found = []
+    for name in names:
+        m = _VERSIONED.match(name)
+        if m and m.group("base") == base:
+            found.append((int(m.group("n")), name))
+    return [name for _, name in sorted(found)]
+
+
+def resolve_env_path(path: str) -> str:
+    """The env ``path`` names, with the newest installed ``_vN`` filled in when it has none.
+
+    ``mpe2.simple_spread`` -> ``mpe2.simple_spread_v4`` (whatever is newest here); a versioned
+    name is returned as given if it imports, and refused naming the versions that exist if not;
+    a name with no versioned siblings (a user's own module) is returned unchanged.
+    """
+    mod_name, sep, attr = path.partition(":")
+    package, _, leaf = mod_name.rpartition(".")
+    suffix = sep + attr
+    m = _VERSIONED.match(leaf)
+    if not package:
+        return path
+    if m is None:
+        versions = env_versions(package, leaf)
+        return f"{package}.{versions[-1]}{suffix}" if versions else path
+    try:
+        present = importlib.util.find_spec(mod_name) is not None or \
+            hasattr(importlib.import_module(package), leaf)
+    except ImportError:
+        return path  # the package itself is missing or broken: load_env_factory says so
+    if not present:
+        versions = env_versions(package, m.group("base"))
+        if versions:
+            raise ValueError(
+                f"{mod_name} is not installed: {package} has {', '.join(versions)} "
+                f"(--env {package}.{m.group('base')} picks the newest)")
+    return path
+
+
+def same_env_family(requested: str, resolved: str) -> bool:
+    """True when ``requested`` is the unversioned name of which ``resolved`` is a version."""
+    req_mod, _, req_attr = requested.partition(":")
+    res_mod, _, res_attr = resolved.partition(":")
+    package, _, leaf = res_mod.rpartition(".")
+    m = _VERSIONED.match(leaf)
+    return bool(m) and req_attr == res_attr and req_mod == f"{package}.{m.group('base')}"
+
+
 def load_env_factory(path: str, kwargs: dict[str, Any] | None = None) -> Callable[[], Any]:
-    """Return a zero-argument function that builds the Parallel env named by ``path``."""
+    """Return a zero-argument function that builds the Parallel env named by ``path``.
+
+    ``path`` may leave out the ``_vN`` suffix (see :func:`resolve_env_path`).
+    """
     kwargs = dict(kwargs or {})
+    path = resolve_env_path(path)
     mod_name, _, attr = path.partition(":")
     try:
         module = importlib.import_module(mod_name)
     except ImportError as exc:
         raise ImportError(
             f"cannot import env module {mod_name!r} ({exc}); name a module that has "
-            "parallel_env, e.g. --env mpe2.simple_spread_v3 or --env pettingzoo.sisl.multiwalker_v9"
+            "parallel_env, e.g. --env mpe2.simple_spread or --env pettingzoo.sisl.multiwalker "
+            "(installed with pip install -e '.[marl]')"
         ) from None
     name = attr or "parallel_env"
     fn = getattr(module, name, None)

@@ -20,6 +20,7 @@ import math
 import time
 from collections import deque
 from collections.abc import Callable
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -37,7 +38,8 @@ from ppobr.checkpoint import (
 from ppobr.gae import compute_gae
 from ppobr.losses import clipped_surrogate, masked_mean, value_loss
 from ppobr.marl.config import RESUME_IGNORED, MARLConfig
-from ppobr.marl.envs import EnvSpec, check_parallel_api, describe_env, load_env_factory
+from ppobr.marl.envs import (EnvSpec, check_parallel_api, describe_env, load_env_factory,
+                             resolve_env_path, same_env_family)
 from ppobr.marl.networks import ActorCritic, ValueNorm
 from ppobr.marl.vecenv import MultiAgentVecEnv, VecStep
 from ppobr.runlog import MetricsLogger, RunDir
@@ -54,7 +56,7 @@ class MARLTrainer:
 
     def __init__(self, config: MARLConfig, make_env: Callable[[], Any] | None = None) -> None:
         torch.set_num_threads(1)  # small MLPs: thread hand-offs cost more than they save
-        self.cfg = cfg = config
+        self.cfg = cfg = replace(config, env=self._resolved_env(config))
         self.make_env = make_env or load_env_factory(cfg.env, cfg.env_kwargs_dict())
         probe = self.make_env()
         try:
@@ -100,6 +102,17 @@ class MARLTrainer:
                 resume_step=self.global_step, tensorboard=cfg.tensorboard, progress=cfg.progress)
 
     # ------------------------------------------------------------------ helpers
+    @staticmethod
+    def _resolved_env(cfg: MARLConfig) -> str:
+        """The versioned env the run uses: on resume, the one it was started with."""
+        if cfg.resume and cfg.run_dir and RunDir(cfg.run_dir).config_path.is_file():
+            saved = RunDir(cfg.run_dir).read_config().get("env")
+            # `--env mpe2.simple_spread --resume` continues on the version the run began with,
+            # even if a newer one has been installed since
+            if isinstance(saved, str) and (saved == cfg.env or same_env_family(cfg.env, saved)):
+                return saved
+        return resolve_env_path(cfg.env)
+
     def config_record(self) -> dict[str, Any]:
         rec = self.cfg.to_dict()
         rec["agents"] = list(self.spec.agents)
