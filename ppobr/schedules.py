@@ -44,6 +44,13 @@ from ppobr.signals import (
 __all__ = [
     "TrainingSignals",
     "EpsilonSchedule",
+    "ElementwiseSchedule",
+    "Schedule",
+    "ScheduleSpec",
+    "ScheduleError",
+    "checked_update",
+    "schedule_diagnostics",
+    "register_schedule",
     "ConstantSchedule",
     "PPOBRSchedule",
     "EntropyOnlySchedule",
@@ -83,7 +90,21 @@ class TrainingSignals:
 
 @runtime_checkable
 class EpsilonSchedule(Protocol):
-    """Turns training signals into the clipping threshold of the next PPO update."""
+    """Turns training signals into the clipping threshold of the next PPO update.
+
+    What every trainer (``ppobr train``, ``ppobr train-marl``, the TRL and SB3 adapters) does
+    with a schedule:
+
+    * builds a registry schedule with ``eps0`` = its base clip threshold (``--clip-coef``), so a
+      registry schedule's constructor accepts ``eps0`` (ConstantSchedule reads it as its value);
+    * calls ``update`` once per PPO iteration, after the rollout and before the update epochs,
+      through :func:`checked_update`, which refuses a returned threshold that is not a finite
+      number > 0; the threshold then stays fixed for the iteration's epochs;
+    * logs ``value`` as ``train/epsilon`` and :meth:`Schedule.diagnostics` as ``epsilon_<key>``;
+    * checkpoints ``state_dict()`` (plain JSON numbers) and resumes with ``load_state_dict``.
+
+    Per-token (per-state) thresholds additionally need :class:`ElementwiseSchedule`.
+    """
 
     @property
     def value(self) -> float:
@@ -103,13 +124,57 @@ class EpsilonSchedule(Protocol):
         ...
 
 
+@runtime_checkable
+class ElementwiseSchedule(Protocol):
+    """A schedule that can also give one threshold per element (token, state) of a tensor."""
+
+    def elementwise(self, entropy: Any, max_entropy: float | None = None, action_dims: int = 1) -> Any:
+        """Thresholds of the shape of ``entropy`` (numpy or torch), from per-element entropies."""
+        ...
+
+
+class ScheduleError(ValueError):
+    """A schedule returned a threshold that cannot be used (NaN, inf, or <= 0)."""
+
+
+def checked_update(schedule: EpsilonSchedule, signals: TrainingSignals) -> float:
+    """``schedule.update(signals)``, refusing a threshold that is not a finite number > 0.
+
+    The one call every driver makes, so a user's schedule that returns garbage stops training
+    with its name in the message instead of silently clipping at NaN.
+    """
+    eps = schedule.update(signals)
+    try:
+        value = float(eps)
+    except (TypeError, ValueError):
+        raise ScheduleError(f"{type(schedule).__name__}.update returned {eps!r}, not a number") from None
+    if not (math.isfinite(value) and value > 0):
+        raise ScheduleError(f"{type(schedule).__name__}.update returned epsilon={value}; a clipping "
+                            "threshold must be a finite number > 0")
+    return value
+
+
+def schedule_diagnostics(schedule: EpsilonSchedule) -> dict[str, float]:
+    """The schedule's own signals (PPO-BR: phi, rho), or nothing for a schedule without any."""
+    diag = getattr(schedule, "diagnostics", None)
+    return dict(diag()) if callable(diag) else {}
+
+
 def _require(cond: bool, field_name: str, value: Any, allowed: str) -> None:
     if not cond:
         raise ValueError(f"{field_name}={value!r} is invalid: {field_name} must be {allowed}")
 
 
-class _Schedule:
-    """Shared plumbing: a registry name, params for reconstruction, and the current value."""
+class Schedule:
+    """Base class of ppobr's schedules: a registry name, params, state, and the current value.
+
+    A new schedule is a subclass that sets ``name``, takes ``eps0`` (and its own parameters) in
+    ``__init__``, and implements ``params()`` (what rebuilds it) and ``update()``; dynamic state
+    goes through ``_dynamic_state`` / ``_load_dynamic_state``. Register it in :data:`SCHEDULES`
+    (or with :func:`register_schedule`) and ``--schedule <name>:key=value`` builds it.
+    ``update`` must validate its signals before changing any state, so a bad signal leaves the
+    schedule as it was.
+    """
 
     name: ClassVar[str] = ""
 
@@ -119,6 +184,17 @@ class _Schedule:
     @property
     def value(self) -> float:
         return self._value
+
+    def update(self, signals: TrainingSignals) -> float:
+        raise NotImplementedError
+
+    def diagnostics(self) -> dict[str, float]:
+        """Named internal signals to log next to the threshold (none by default)."""
+        return {}
+
+    def elementwise(self, entropy: Any, max_entropy: float | None = None, action_dims: int = 1) -> Any:
+        """One threshold per element; a schedule that ignores entropy gives its value everywhere."""
+        return entropy * 0.0 + self._value
 
     def params(self) -> dict[str, Any]:
         raise NotImplementedError
@@ -155,13 +231,18 @@ class _Schedule:
         return f"{type(self).__name__}({args})"
 
 
-class ConstantSchedule(_Schedule):
+_Schedule = Schedule  # the name before the base class was public
+
+
+class ConstantSchedule(Schedule):
     """Plain PPO: the threshold never changes."""
 
     name = "constant"
 
-    def __init__(self, epsilon: float = 0.2) -> None:
+    def __init__(self, epsilon: float | None = None, eps0: float = 0.2) -> None:
+        """``epsilon`` is the threshold; left out, it is the trainer's ``eps0``."""
         super().__init__()
+        epsilon = eps0 if epsilon is None else epsilon
         _require(math.isfinite(epsilon) and epsilon > 0, "epsilon", epsilon, "a finite number > 0")
         self.epsilon = float(epsilon)
         self._value = self.epsilon
@@ -173,7 +254,7 @@ class ConstantSchedule(_Schedule):
         return self._value
 
 
-class LinearAnnealSchedule(_Schedule):
+class LinearAnnealSchedule(Schedule):
     """Annealed PPO: epsilon decays linearly with training progress from ``eps0`` to ``eps_end``.
 
     The default ``eps_end=0`` is the PPO paper's Atari rule (``eps = 0.1 * alpha``, alpha 1 -> 0).
@@ -227,7 +308,7 @@ def ppobr_threshold(
     return np.clip(eps, eps_min, eps_max)
 
 
-class PPOBRSchedule(_Schedule):
+class PPOBRSchedule(Schedule):
     """PPO-BR's dual-signal threshold (Eq. 6) with Lemma 1's bounds as defaults.
 
     Args:
@@ -318,12 +399,14 @@ class PPOBRSchedule(_Schedule):
         return psi if self.contraction == "progress" else 1.0 - psi
 
     def update(self, signals: TrainingSignals) -> float:
+        # every signal is checked before any state changes: a bad one leaves the schedule as it was
         h = check_finite("entropy", signals.entropy)
         if signals.max_entropy is not None:
             check_finite("max_entropy", signals.max_entropy)
-        elif self.reference_entropy is None:
+        returns = [check_finite("episode_return", r) for r in signals.episode_returns]
+        if signals.max_entropy is None and self.reference_entropy is None:
             self.reference_entropy = h
-        self.rewards.push(signals.episode_returns)
+        self.rewards.push(returns)
         self.phi = normalized_entropy(
             h,
             max_entropy=signals.max_entropy,
@@ -333,6 +416,9 @@ class PPOBRSchedule(_Schedule):
         self.rho = self.contraction_signal()
         self._value = ppobr_threshold(self.phi, self.rho, **self._formula())
         return self._value
+
+    def diagnostics(self) -> dict[str, float]:
+        return {"phi": float(self.phi), "rho": float(self.rho)}
 
     def _formula(self) -> dict[str, float]:
         return {
@@ -350,19 +436,8 @@ class PPOBRSchedule(_Schedule):
         shares the schedule's current reward term rho_t. The result lies in
         ``[eps_min, eps_max]`` and has the shape of ``entropy``.
         """
-        mod = type(entropy).__module__
-        if max_entropy is not None:
-            phi = entropy / max_entropy if max_entropy > 0 else entropy * 0.0
-            phi = phi.clamp(0.0, 1.0) if mod.startswith("torch") else _np().clip(phi, 0.0, 1.0)
-        else:
-            ref = self.reference_entropy
-            if ref is None:
-                phi = entropy * 0.0 + 1.0
-            elif mod.startswith("torch"):
-                phi = ((entropy - ref) / max(1, action_dims)).clamp(max=0.0).exp()
-            else:
-                np = _np()
-                phi = np.exp(np.minimum((entropy - ref) / max(1, action_dims), 0.0))
+        phi = normalized_entropy(entropy, max_entropy=max_entropy,
+                                 reference_entropy=self.reference_entropy, action_dims=action_dims)
         return ppobr_threshold(phi, self.rho, **self._formula())
 
     def _dynamic_state(self) -> dict[str, Any]:
@@ -379,12 +454,6 @@ class PPOBRSchedule(_Schedule):
         self.reference_entropy = None if ref is None else float(ref)
         self.phi = float(state["phi"])
         self.rho = float(state["rho"])
-
-
-def _np() -> Any:
-    import numpy
-
-    return numpy
 
 
 class EntropyOnlySchedule(PPOBRSchedule):
@@ -411,13 +480,21 @@ class RewardOnlySchedule(PPOBRSchedule):
         super().__init__(eps0=eps0, lambda1=0.0, lambda2=lambda2, **kwargs)
 
 
-SCHEDULES: dict[str, type[_Schedule]] = {
+SCHEDULES: dict[str, type[Schedule]] = {
     "ppobr": PPOBRSchedule,
     "constant": ConstantSchedule,
     "entropy": EntropyOnlySchedule,
     "reward": RewardOnlySchedule,
     "anneal": LinearAnnealSchedule,
 }
+
+
+def register_schedule(cls: type[Schedule]) -> type[Schedule]:
+    """Class decorator: make ``cls`` buildable as ``--schedule <cls.name>``."""
+    if not cls.name:
+        raise ValueError(f"{cls.__name__} needs a class attribute `name` to be registered")
+    SCHEDULES[cls.name] = cls
+    return cls
 
 
 def make_schedule(name: str, **params: Any) -> EpsilonSchedule:
@@ -443,30 +520,61 @@ def _parse_value(text: str) -> Any:
     return text.strip()
 
 
+KL_SHORTCUTS = ("kl", "klppo", "kl-ppo")
+"""``--schedule kl`` is a shortcut for ``--objective kl`` (KL-PPO), not a schedule."""
+
+
+@dataclass(frozen=True)
+class ScheduleSpec:
+    """A ``--schedule`` string, parsed once: ``name`` and its ``key=value`` parameters."""
+
+    name: str
+    params: dict[str, Any] = field(default_factory=dict)
+
+    @classmethod
+    def parse(cls, spec: str) -> ScheduleSpec:
+        """``"ppobr"``, ``"ppobr:lambda1=0.7,contraction=progress"``, or a number (constant)."""
+        if not isinstance(spec, str) or not spec.strip():
+            raise ValueError(f"schedule {spec!r} is empty; name one of {sorted(SCHEDULES)} or a number")
+        spec = spec.strip()
+        try:
+            return cls("constant", {"epsilon": float(spec)})
+        except ValueError:
+            pass
+        name, _, rest = spec.partition(":")
+        params: dict[str, Any] = {}
+        if rest:
+            for item in rest.split(","):
+                key, eq, val = item.partition("=")
+                if not eq or not key.strip():
+                    raise ValueError(f"bad schedule parameter {item!r} in {spec!r}; expected key=value")
+                params[key.strip()] = _parse_value(val)
+        return cls(name.strip().lower(), params)
+
+    @property
+    def is_kl_shortcut(self) -> bool:
+        return self.name in KL_SHORTCUTS
+
+    def build(self, **defaults: Any) -> EpsilonSchedule:
+        """The schedule, with ``defaults`` (a trainer's ``eps0``, a preset's ``lambda1``) applied
+        unless the spec sets them. Defaults a schedule does not take are dropped only if they
+        are preset suggestions; ``eps0`` is part of the contract."""
+        if self.is_kl_shortcut:
+            raise ValueError("'kl' selects the KL-PPO objective (--objective kl), not a schedule")
+        cls = SCHEDULES.get(self.name)
+        if cls is None:
+            raise ValueError(f"unknown schedule {self.name!r}; choose one of {sorted(SCHEDULES)}, "
+                             "a number, or kl (the KL-PPO objective)")
+        return make_schedule(self.name, **{**defaults, **self.params})
+
+
 def parse_schedule(spec: str, **defaults: Any) -> EpsilonSchedule:
     """Parse ``"name"`` or ``"name:key=value,key=value"``, e.g. ``"ppobr:lambda1=0.7"``.
 
     ``defaults`` (e.g. ``eps0`` from a trainer config) apply unless the spec overrides them.
     A bare number (``"0.2"``) means a constant schedule.
     """
-    spec = spec.strip()
-    try:
-        return ConstantSchedule(float(spec))
-    except ValueError:
-        pass
-    name, _, rest = spec.partition(":")
-    params = dict(defaults)
-    if rest:
-        for item in rest.split(","):
-            key, eq, val = item.partition("=")
-            if not eq or not key.strip():
-                raise ValueError(f"bad schedule parameter {item!r} in {spec!r}; expected key=value")
-            params[key.strip()] = _parse_value(val)
-    name = name.strip()
-    if name == "constant" and "eps0" in params:
-        eps0 = params.pop("eps0")
-        params.setdefault("epsilon", eps0)
-    return make_schedule(name, **params)
+    return ScheduleSpec.parse(spec).build(**defaults)
 
 
 def as_schedule(epsilon: float | EpsilonSchedule) -> EpsilonSchedule:

@@ -1,7 +1,8 @@
 """The two behavioural signals PPO-BR reads: normalised entropy (phi) and reward progress (psi).
 
-Pure Python, no torch: these are scalars computed once per PPO iteration. The element-wise
-entropy normaliser used for per-token thresholds lives in :mod:`ppobr.schedules`.
+Pure Python, no torch at import: the signals are scalars computed once per PPO iteration, and
+the same ``normalized_entropy`` maps a numpy array or torch tensor of per-token (per-state)
+entropies element-wise for token-level thresholds.
 
 Choices the paper leaves open, and what ppobr does
 --------------------------------------------------
@@ -17,8 +18,9 @@ phi (entropy -> [0, 1])
       dimension. ``H_ref`` is part of the schedule state, so resume keeps it.
 
 psi (reward progress -> [0, 1])
-    ``r_t`` is the mean return of the episodes that ended during iteration ``t`` (iterations
-    where none ended repeat the previous value). The paper asks for a *smoothed* change over a
+    ``r_t`` is the mean return of the episodes that ended during iteration ``t``; an iteration
+    in which none ended adds no evidence (the window then spans the last ``2k`` iterations that
+    did end episodes). The paper asks for a *smoothed* change over a
     window of ``k``: ppobr smooths with a moving average, ``R_t = mean(r_{t-k+1} .. r_t)``, and
     takes ``dR_t = R_t - R_{t-k}`` (the last ``k`` iterations against the ``k`` before them),
     because per-iteration means are too noisy to difference directly.
@@ -56,22 +58,51 @@ def check_finite(name: str, value: float) -> float:
 
 
 def normalized_entropy(
-    entropy: float,
+    entropy: Any,
     *,
     max_entropy: float | None,
     reference_entropy: float | None,
     action_dims: int = 1,
-) -> float:
-    """phi(H) in [0, 1]; see the module docstring for the two cases."""
+) -> Any:
+    """phi(H) in [0, 1]; see the module docstring for the two cases.
+
+    ``entropy`` is a float (one PPO iteration's mean entropy) or a numpy array / torch tensor
+    (per-token or per-state entropies, for element-wise thresholds): the same formula either way,
+    and a float in gives a float out.
+    """
     if max_entropy is not None:
         if max_entropy <= 0:
-            return 0.0  # a one-action space is always deterministic
-        return min(1.0, max(0.0, entropy / max_entropy))
+            return _like(entropy, 0.0)  # a one-action space is always deterministic
+        return _clip(entropy / max_entropy, 0.0, 1.0)
     if reference_entropy is None:
-        return 1.0
-    d = max(1, int(action_dims))
-    z = (entropy - reference_entropy) / d
-    return 1.0 if z >= 0 else math.exp(z)
+        return _like(entropy, 1.0)
+    z = (entropy - reference_entropy) / max(1, int(action_dims))
+    return _exp_nonpositive(z)
+
+
+def _like(x: Any, value: float) -> Any:
+    return value if isinstance(x, (int, float)) else x * 0.0 + value
+
+
+def _clip(x: Any, lo: float, hi: float) -> Any:
+    if isinstance(x, (int, float)):
+        return min(hi, max(lo, x))
+    if type(x).__module__.startswith("torch"):
+        return x.clamp(lo, hi)
+    import numpy as np
+
+    return np.clip(x, lo, hi)
+
+
+def _exp_nonpositive(z: Any) -> Any:
+    """exp(min(z, 0)): 1 while the entropy is at or above the reference, shrinking below it."""
+    if isinstance(z, (int, float)):
+        return 1.0 if z >= 0 else math.exp(z)
+    if type(z).__module__.startswith("torch"):
+        return z.clamp(max=0.0).exp()
+    import numpy as np
+
+    return np.exp(np.minimum(z, 0.0))
 
 
 def reward_progress(x: float, temperature: float) -> float:
@@ -96,13 +127,17 @@ class RewardTracker:
         self.high: float | None = None
 
     def push(self, returns: Iterable[float]) -> None:
+        """Add one iteration's evidence: the mean of the returns of the episodes that ended.
+
+        An iteration in which no episode ended adds nothing. (Repeating the last mean instead
+        would, after ``2 * window`` such iterations, read as dR = 0: a plateau seen with no
+        evidence at all, which fully contracts the threshold on every env whose episodes
+        outlast a rollout.)
+        """
         vals = [check_finite("episode_return", r) for r in returns]
-        if vals:
-            mean = sum(vals) / len(vals)
-        elif self.history:
-            mean = self.history[-1]
-        else:
-            return  # nothing has finished yet: no history to extend
+        if not vals:
+            return
+        mean = sum(vals) / len(vals)
         self.history.append(mean)
         self.low = mean if self.low is None else min(self.low, mean)
         self.high = mean if self.high is None else max(self.high, mean)

@@ -173,7 +173,7 @@ def test_resume_keeps_the_version_a_run_started_with(tmp_path, monkeypatch):
     _fake_env_package(tmp_path, "fakezoo2", [1])
     monkeypatch.syspath_prepend(str(tmp_path))
     kw = dict(env="fakezoo2.game", num_envs=2, num_steps=16, num_minibatches=2, update_epochs=1,
-              total_timesteps=128, checkpoint_interval=1, run_dir=str(tmp_path / "run"),
+              total_timesteps=128, checkpoint_every=1, run_dir=str(tmp_path / "run"),
               progress=False, tensorboard=False)
     tr = MARLTrainer(MARLConfig(**kw))
     tr.train(max_iterations=2)

@@ -121,7 +121,7 @@ RESUME_CASES = {
 
 @pytest.mark.parametrize("name", RESUME_CASES)
 def test_stop_and_resume_gives_identical_metrics(name, tmp_path):
-    kw = dict(total_timesteps=4 * 64, checkpoint_interval=1, **RESUME_CASES[name])
+    kw = dict(total_timesteps=4 * 64, checkpoint_every=1, **RESUME_CASES[name])
     full = small(run_dir=str(tmp_path / "full"), **kw)
     tr = MARLTrainer(full)
     tr.train()

@@ -87,15 +87,37 @@ def test_modes_disagree_at_plateau_and_during_progress():
     assert plateau.value > progress.value
 
 
-def test_iterations_without_finished_episodes_repeat_last_return():
+def test_iterations_without_finished_episodes_add_no_reward_evidence():
     s = PPOBRSchedule(window=2)
     s.update(sig(rets=[1.0]))
     s.update(sig(rets=[]))
     s.update(sig(rets=[]))
-    assert list(s.rewards.history) == [1.0, 1.0, 1.0]
+    assert list(s.rewards.history) == [1.0]
     s2 = PPOBRSchedule(window=2)
     s2.update(sig(rets=[]))
     assert list(s2.rewards.history) == []
+
+
+def test_one_episode_then_thirty_iterations_without_one_do_not_contract():
+    # episodes that outlast a rollout (Atari, long MuJoCo episodes): silence is not a plateau
+    s = PPOBRSchedule()  # window 10, plateau mode
+    s.update(sig(h=0.3, rets=[50.0]))
+    start = s.value
+    for _ in range(30):
+        s.update(sig(h=0.3, rets=[]))
+        assert s.rho == 0.0
+    assert s.value == start == pytest.approx(0.2 * (1 + 0.5 * math.tanh(0.3 / math.log(2))))
+
+
+def test_a_bad_signal_leaves_the_schedule_unchanged():
+    s = PPOBRSchedule()
+    before = json.dumps(s.state_dict())
+    with pytest.raises(NonFiniteSignalError, match="episode_return"):
+        s.update(TrainingSignals(iteration=0, progress=0.0, entropy=1.5, max_entropy=None,
+                                 action_dims=3, episode_returns=(1.0, float("nan"))))
+    assert json.dumps(s.state_dict()) == before and s.reference_entropy is None
+    s.update(TrainingSignals(iteration=0, progress=0.0, entropy=1.5, max_entropy=None, action_dims=3))
+    assert s.reference_entropy == 1.5
 
 
 def test_continuous_entropy_uses_reference_per_dimension():
@@ -257,3 +279,84 @@ def test_load_state_rejects_other_type_or_params():
         PPOBRSchedule().load_state_dict(ConstantSchedule().state_dict())
     with pytest.raises(ValueError, match="params"):
         PPOBRSchedule(lambda1=0.7).load_state_dict(PPOBRSchedule().state_dict())
+
+
+# ---- the schedule contract -------------------------------------------------------------
+def test_a_new_schedule_is_a_subclass_plus_a_registry_entry(monkeypatch):
+    from ppobr import schedules
+
+    class Halving(schedules.Schedule):
+        """Halves eps0 once training is half done (an example user schedule)."""
+
+        name = "halving"
+
+        def __init__(self, eps0: float = 0.2) -> None:
+            super().__init__()
+            self.eps0 = float(eps0)
+            self._value = self.eps0
+
+        def params(self):
+            return {"eps0": self.eps0}
+
+        def update(self, signals):
+            self._value = self.eps0 * (0.5 if signals.progress >= 0.5 else 1.0)
+            return self._value
+
+    monkeypatch.setitem(schedules.SCHEDULES, "halving", Halving)
+    s = schedules.parse_schedule("halving", eps0=0.3)  # what a trainer does with --schedule halving
+    assert isinstance(s, schedules.EpsilonSchedule) and isinstance(s, schedules.ElementwiseSchedule)
+    assert schedules.checked_update(s, sig()) == 0.3
+    assert schedules.checked_update(s, TrainingSignals(iteration=5, progress=0.6, entropy=0.1)) == 0.15
+    assert s.diagnostics() == {} and np.all(s.elementwise(np.ones(3)) == 0.15)
+    clone = schedules.schedule_from_state(json.loads(json.dumps(s.state_dict())))
+    assert clone.value == 0.15 and clone.params() == {"eps0": 0.3}
+
+
+@pytest.mark.parametrize("bad", [float("nan"), 0.0, -0.1, float("inf"), "wide"])
+def test_checked_update_refuses_an_unusable_threshold(bad):
+    from ppobr.schedules import ScheduleError, checked_update
+
+    class Broken:
+        value = 0.2
+
+        def update(self, signals):
+            return bad
+
+        def state_dict(self):
+            return {}
+
+        def load_state_dict(self, state):
+            pass
+
+    with pytest.raises(ScheduleError, match="Broken.update returned"):
+        checked_update(Broken(), sig())
+
+
+def test_spec_is_parsed_once_and_kl_is_the_objective_shortcut():
+    from ppobr.schedules import ScheduleSpec
+
+    spec = ScheduleSpec.parse("PPOBR:lambda1=0.7,contraction=progress")
+    assert spec == ScheduleSpec("ppobr", {"lambda1": 0.7, "contraction": "progress"})
+    assert ScheduleSpec.parse("0.25") == ScheduleSpec("constant", {"epsilon": 0.25})
+    assert ScheduleSpec.parse("kl").is_kl_shortcut
+    with pytest.raises(ValueError, match="KL-PPO objective"):
+        ScheduleSpec.parse("kl").build(eps0=0.2)
+    # the spec's own parameters win over a trainer's defaults; eps0 reaches every schedule
+    s = ScheduleSpec.parse("ppobr:lambda1=0.6").build(eps0=0.1, lambda1=0.7)
+    assert (s.eps0, s.lambda1) == (0.1, 0.6)
+    assert ScheduleSpec.parse("constant").build(eps0=0.15).value == 0.15
+
+
+def test_phi_is_one_formula_for_floats_arrays_and_tensors():
+    import torch
+
+    from ppobr.signals import normalized_entropy
+
+    hs = [0.0, 0.3, 0.69, 2.0]
+    for kw in (dict(max_entropy=math.log(2), reference_entropy=None),
+               dict(max_entropy=None, reference_entropy=0.5, action_dims=2),
+               dict(max_entropy=None, reference_entropy=None)):
+        scalars = [normalized_entropy(h, **kw) for h in hs]
+        assert all(isinstance(x, float) for x in scalars)
+        assert np.allclose(normalized_entropy(np.array(hs), **kw), scalars)
+        assert np.allclose(normalized_entropy(torch.tensor(hs, dtype=torch.float64), **kw).numpy(), scalars)

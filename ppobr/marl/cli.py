@@ -1,7 +1,7 @@
 """``ppobr train-marl``: the multi-agent trainer's command line (tyro over :class:`MARLConfig`).
 
     ppobr train-marl --env mpe2.simple_spread --schedule ppobr --per-agent \
-        --algo mappo --total-timesteps 200000 --run-dir runs/spread
+        --algo mappo --total-timesteps 200000 --run-dir runs/spread --checkpoint-every 10
 
 Bad input raises ValueError / ImportError / CheckpointError, which ``ppobr.cli`` turns into one
 ``error:`` line and exit status 2.
@@ -16,18 +16,19 @@ from collections.abc import Sequence
 __all__ = ["train_main", "parse_config"]
 
 
+ALIASES = {"--checkpoint-interval": "--checkpoint-every"}
+"""Old flag names that still work (the multi-agent CLI's names before both CLIs shared them)."""
+
+
 def parse_config(argv: Sequence[str]):
-    import tyro
+    from ppobr.config import cli_config
+    from ppobr.marl.config import MARLConfig
 
-    from ppobr.marl.config import MARLConfig, _defer_validation
-
-    token = _defer_validation.set(True)
-    try:
-        cfg = tyro.cli(MARLConfig, args=list(argv), prog="ppobr train-marl")
-    finally:
-        _defer_validation.reset(token)
-    cfg.validate()
-    return cfg
+    args = []
+    for a in argv:
+        flag, eq, val = a.partition("=")
+        args.append(ALIASES.get(flag, flag) + eq + val)
+    return cli_config(MARLConfig, args, prog="ppobr train-marl")
 
 
 def train_main(argv: Sequence[str]) -> int:

@@ -15,6 +15,7 @@ import numpy as np
 import torch
 
 from ppobr.checkpoint import CheckpointError, load_checkpoint
+from ppobr.core import upgrade_checkpoint
 from ppobr.marl.config import MARLConfig
 from ppobr.marl.envs import describe_env, load_env_factory
 from ppobr.marl.networks import ActorCritic
@@ -57,7 +58,7 @@ def load_policy(run_dir: str | Path) -> tuple[MARLPolicy, MARLConfig]:
     if data.get("kind") != "marl":
         raise ValueError(f"{run_dir} is not a multi-agent run (config kind {data.get('kind')!r})")
     cfg = MARLConfig.from_dict({**data, "resume": False})
-    ck = load_checkpoint(rd.latest_checkpoint)
+    ck = upgrade_checkpoint(load_checkpoint(rd.latest_checkpoint))
     if ck.get("kind") != "marl":
         raise CheckpointError(f"{rd.latest_checkpoint} is not a multi-agent checkpoint")
     env = load_env_factory(cfg.env, cfg.env_kwargs_dict())()

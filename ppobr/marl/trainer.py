@@ -1,6 +1,7 @@
 """Multi-agent PPO (IPPO / MAPPO) over a PettingZoo Parallel env, one clipping threshold per agent.
 
-One iteration, as in :meth:`MARLTrainer.iterate`:
+One iteration, as in :meth:`MARLTrainer.iteration_step` (the epochs, the threshold step, the
+loop and checkpoints are the shared core, :mod:`ppobr.core`):
 
 1. **collect** ``num_steps`` lock-step env steps from ``num_envs`` copies; every array has the
    agent axis in ``possible_agents`` order and an ``alive`` mask;
@@ -18,32 +19,28 @@ from __future__ import annotations
 
 import math
 import time
-from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import replace
-from typing import Any
+from typing import Any, Union
 
 import numpy as np
 import torch
 
-from ppobr.checkpoint import (
-    CheckpointError,
-    load_checkpoint,
-    numpy_rng_from_json,
-    numpy_rng_to_json,
-    rng_state,
-    save_checkpoint,
-    set_rng_state,
-)
+from ppobr.checkpoint import CheckpointError
+from ppobr.config import RESUME_EXTENDABLE
+from ppobr.core import BaseTrainer, LossSettings, batch_kl, explained_variance, make_objective, update_epochs
 from ppobr.gae import compute_gae
-from ppobr.losses import clipped_surrogate, masked_mean, value_loss
 from ppobr.marl.config import RESUME_IGNORED, MARLConfig
 from ppobr.marl.envs import (EnvSpec, check_parallel_api, describe_env, load_env_factory,
                              resolve_env_path, same_env_family)
 from ppobr.marl.networks import ActorCritic, ValueNorm
 from ppobr.marl.vecenv import MultiAgentVecEnv, VecStep
-from ppobr.runlog import MetricsLogger, RunDir
-from ppobr.schedules import EpsilonSchedule, TrainingSignals, schedule_from_state
+from ppobr.ppo.trainer import extend_if_asked
+from ppobr.runlog import RunDir
+from ppobr.schedules import EpsilonSchedule, TrainingSignals, as_schedule
+
+SchedulesArg = Union[float, EpsilonSchedule, Sequence[EpsilonSchedule], Mapping[str, EpsilonSchedule],
+                     Callable[[], EpsilonSchedule], None]
 
 __all__ = ["MARLTrainer", "train"]
 
@@ -51,12 +48,21 @@ __all__ = ["MARLTrainer", "train"]
 TIMING_KEYS = ("time_s", "steps_per_second", "schedule_time_s")
 
 
-class MARLTrainer:
-    """Owns the env copies, the networks, the optimiser and the schedules of one run."""
+class MARLTrainer(BaseTrainer):
+    """Owns the env copies, the networks, the optimiser and the schedules of one run.
 
-    def __init__(self, config: MARLConfig, make_env: Callable[[], Any] | None = None) -> None:
-        torch.set_num_threads(1)  # small MLPs: thread hand-offs cost more than they save
-        self.cfg = cfg = replace(config, env=self._resolved_env(config))
+    ``schedule`` (optional) overrides ``config.schedule``: a float or one schedule (shared by
+    the team, so ``per_agent=False``), a sequence or a ``{agent: schedule}`` mapping with one
+    per agent in ``possible_agents`` order, or a zero-argument factory called once per schedule.
+    Live schedule objects are resumed in place, so user-defined schedules resume exactly.
+    """
+
+    kind = "marl"
+
+    def __init__(self, config: MARLConfig, make_env: Callable[[], Any] | None = None,
+                 schedule: SchedulesArg = None) -> None:
+        self.cfg = cfg = replace(config, env=self._resolved_env(config)).resolved()
+        torch.set_num_threads(cfg.torch_threads)
         self.make_env = make_env or load_env_factory(cfg.env, cfg.env_kwargs_dict())
         probe = self.make_env()
         try:
@@ -73,33 +79,56 @@ class MARLTrainer:
                                     with_state=self.centralized,
                                     fresh_env_per_episode=cfg.fresh_env_per_episode,
                                     lean_aec_step=cfg.lean_aec_step)
-        self.agent = ActorCritic(self.spec, centralized=self.centralized,
-                                 share=cfg.share_parameters, hidden=cfg.hidden_size)
+        self.model = self.agent = ActorCritic(self.spec, centralized=self.centralized,
+                                              share=cfg.share_parameters, hidden=cfg.hidden_size)
         self.optimizer = torch.optim.Adam(self.agent.parameters(), lr=cfg.learning_rate, eps=1e-5)
         self.value_norm = ValueNorm(A, shared=cfg.share_parameters, enabled=cfg.value_norm)
-        n_sched = A if cfg.per_agent else 1
-        self.schedules: list[EpsilonSchedule] = [cfg.build_schedule() for _ in range(n_sched)]
-        self.iteration = 0
-        self.global_step = 0
-        self.elapsed = 0.0  # wall seconds of earlier sessions of this run (resume)
-        self.last_diag: dict[str, float | None] = {"approx_kl": None, "clip_fraction": None}
-        self.recent_returns: deque[float] = deque(maxlen=100)  # team means of recent episodes
-        self.run_dir = RunDir(cfg.run_dir) if cfg.run_dir else None
-        resumed = False
+        self.objective = make_objective(cfg.objective, kl_target=cfg.kl_target, kl_beta=cfg.kl_beta)
+        self.schedules: list[EpsilonSchedule] = self._build_schedules(schedule)
+        self._init_counters()
+        self.run = RunDir(cfg.run_dir) if cfg.run_dir else None
         if cfg.resume:
-            assert self.run_dir is not None
-            self._load(self.run_dir)
-            resumed = True
+            assert self.run is not None
+            if not self.run.latest_checkpoint.is_file():
+                raise CheckpointError(f"cannot resume: {self.run.latest_checkpoint} does not exist")
+            self.cfg = cfg = extend_if_asked(self.run, cfg)
+            self.run.check_resume_config(self.config_record(), ignore=RESUME_IGNORED + RESUME_EXTENDABLE)
+            self.load_for_resume(self.run.latest_checkpoint)
+            self.run.write_config(self.config_record())
         else:
             self.current = self.vec.reset()
-            if self.run_dir is not None:
-                self.run_dir.write_config(self.config_record())
-        self.logger: MetricsLogger | None = None
-        if self.run_dir is not None:
-            self.logger = MetricsLogger(
-                self.run_dir, total_steps=cfg.num_iterations * cfg.batch_steps,
-                resume_iteration=self.iteration if resumed else None,
-                resume_step=self.global_step, tensorboard=cfg.tensorboard, progress=cfg.progress)
+            if self.run is not None:
+                self.run.write_config(self.config_record())
+
+    def _build_schedules(self, schedule: SchedulesArg) -> list[EpsilonSchedule]:
+        cfg, agents = self.cfg, self.spec.agents
+        n = len(agents) if cfg.per_agent else 1
+        if schedule is None:
+            return [cfg.build_schedule() for _ in range(n)]
+        if isinstance(schedule, (int, float)) and not isinstance(schedule, bool):
+            return [as_schedule(float(schedule)) for _ in range(n)]
+        if isinstance(schedule, EpsilonSchedule):
+            if n != 1:
+                raise ValueError("one schedule object cannot follow every agent's own signals: with "
+                                 "per_agent=True pass one per agent (a list, a {agent: schedule} dict) "
+                                 "or a factory, or set per_agent=False")
+            return [schedule]
+        if isinstance(schedule, Mapping):
+            missing = [a for a in agents if a not in schedule]
+            if n == 1 or missing:
+                raise ValueError(f"a schedule mapping needs per_agent=True and one entry per agent "
+                                 f"of {list(agents)} (missing {missing})")
+            return [as_schedule(schedule[a]) for a in agents]
+        if callable(schedule):
+            made = [schedule() for _ in range(n)]
+            if len({id(s) for s in made}) != n:
+                raise ValueError("the schedule factory returned the same object twice; it must build a new one per call")
+            return [as_schedule(s) for s in made]
+        items = list(schedule)
+        if len(items) != n:
+            raise ValueError(f"got {len(items)} schedules for {n} threshold(s) "
+                             f"({'one per agent' if cfg.per_agent else 'one shared'})")
+        return [as_schedule(s) for s in items]
 
     # ------------------------------------------------------------------ helpers
     @staticmethod
@@ -133,13 +162,11 @@ class MARLTrainer:
         return None if x is None else torch.from_numpy(x)
 
     # ------------------------------------------------------------------ one iteration
-    def iterate(self) -> dict[str, Any]:
+    def iteration_step(self) -> dict[str, Any]:
         cfg, spec, agent = self.cfg, self.spec, self.agent
         T, E, A = cfg.num_steps, cfg.num_envs, spec.num_agents
         t_start = time.perf_counter()
-        if cfg.anneal_lr:
-            frac = 1.0 - self.iteration / cfg.num_iterations
-            self.optimizer.param_groups[0]["lr"] = frac * cfg.learning_rate
+        self.anneal_learning_rate()
 
         # ---- 1. collect
         obs_buf = torch.zeros(T, E, A, spec.max_obs_dim)
@@ -186,26 +213,24 @@ class MARLTrainer:
         alive_f = alive_buf.float()
         agent_steps = alive_f.sum((0, 1))  # [A]
         ent_agent = (ent_buf * alive_f).sum((0, 1)) / agent_steps.clamp(min=1)
-        t_sched = time.perf_counter()
         progress = self.iteration / cfg.num_iterations
         returns_by_agent = {a: [ep.returns[a] for ep in episodes if a in ep.returns] for a in spec.agents}
+        diag = {"approx_kl": self.last_diag.get("approx_kl"), "clip_fraction": self.last_diag.get("clip_fraction")}
         if cfg.per_agent:
-            for i, a in enumerate(spec.agents):
-                if agent_steps[i] == 0:
-                    continue  # absent for the whole rollout: it keeps its threshold
-                self.schedules[i].update(TrainingSignals(
-                    iteration=self.iteration, progress=progress, entropy=float(ent_agent[i]),
-                    max_entropy=spec.max_entropy(i), action_dims=spec.action_dims[i],
-                    episode_returns=tuple(returns_by_agent[a]), **self.last_diag))
+            # an agent absent for the whole rollout gets None: it keeps its threshold
+            signals = [None if agent_steps[i] == 0 else TrainingSignals(
+                iteration=self.iteration, progress=progress, entropy=float(ent_agent[i]),
+                max_entropy=spec.max_entropy(i), action_dims=spec.action_dims[i],
+                episode_returns=tuple(returns_by_agent[a]), **diag) for i, a in enumerate(spec.agents)]
         else:
             team_ent = float((ent_buf * alive_f).sum() / alive_f.sum().clamp(min=1))
-            self.schedules[0].update(TrainingSignals(
+            signals = [TrainingSignals(
                 iteration=self.iteration, progress=progress, entropy=team_ent,
                 max_entropy=math.log(spec.max_action_dim) if spec.discrete else None,
                 action_dims=spec.max_action_dim,
-                episode_returns=tuple(ep.team_mean for ep in episodes), **self.last_diag))
+                episode_returns=tuple(ep.team_mean for ep in episodes), **diag)]
+        sched_s = self.step_schedules(signals)
         eps = self.epsilons()
-        sched_s = time.perf_counter() - t_sched  # the schedules' own cost, timed inside the run
 
         # ---- 3. advantages (in return units; the critic works in normalised units)
         values = self.value_norm.denormalize(vnorm_buf) * alive_f
@@ -217,50 +242,39 @@ class MARLTrainer:
         self.value_norm.update(ret, alive_buf)
         ret_norm = self.value_norm.normalize(ret)
 
-        # ---- 4. epochs x minibatches
+        # ---- 4. epochs x minibatches (the shared core; a sample is one env-time step, all its agents)
         B = T * E
-        b_obs = obs_buf.reshape(B, A, -1)
-        b_state = state_buf.reshape(B, -1) if state_buf is not None else None
-        b_act = act_buf.reshape(B, A, *act_buf.shape[3:])
-        b_logp, b_adv, b_ret, b_oldv = (x.reshape(B, A) for x in (logp_buf, adv, ret_norm, vnorm_buf))
-        b_alive = alive_buf.reshape(B, A)
-        mb_size = B // cfg.num_minibatches
-        stats: dict[str, list[float]] = {k: [] for k in ("policy_loss", "value_loss", "entropy_loss",
-                                                          "approx_kl", "clip_fraction")}
-        for _ in range(cfg.update_epochs):
-            perm = torch.from_numpy(self.np_rng.permutation(B))
-            for start in range(0, mb_size * cfg.num_minibatches, mb_size):
-                idx = perm[start:start + mb_size]
-                mask = b_alive[idx]
-                if not mask.any():
-                    continue
-                new_logp, new_ent = agent.evaluate_actions(b_obs[idx], b_act[idx])
-                new_v = agent.value(self._critic_in(b_obs[idx], None if b_state is None else b_state[idx]))
-                mb_adv = b_adv[idx]
-                if cfg.norm_adv:
-                    mean = masked_mean(mb_adv, mask)
-                    std = masked_mean((mb_adv - mean) ** 2, mask).sqrt()
-                    mb_adv = (mb_adv - mean) / (std + 1e-8)
-                pg = clipped_surrogate(new_logp, b_logp[idx], mb_adv, eps, mask=mask)
-                v_loss = value_loss(new_v, b_ret[idx], b_oldv[idx],
-                                    clip=cfg.clip_coef if cfg.clip_vloss else None, mask=mask)
-                ent_loss = masked_mean(new_ent, mask)
-                loss = pg.loss - cfg.ent_coef * ent_loss + cfg.vf_coef * v_loss
-                self.optimizer.zero_grad()
-                loss.backward()
-                torch.nn.utils.clip_grad_norm_(agent.parameters(), cfg.max_grad_norm)
-                self.optimizer.step()
-                for k, v in (("policy_loss", pg.loss), ("value_loss", v_loss), ("entropy_loss", ent_loss),
-                             ("approx_kl", pg.approx_kl), ("clip_fraction", pg.clip_fraction)):
-                    stats[k].append(float(v.detach()))
+        batch = {
+            "obs": obs_buf.reshape(B, A, -1),
+            "act": act_buf.reshape(B, A, *act_buf.shape[3:]),
+            "logp": logp_buf.reshape(B, A), "adv": adv.reshape(B, A), "ret": ret_norm.reshape(B, A),
+            "value": vnorm_buf.reshape(B, A), "mask": alive_buf.reshape(B, A),
+        }
+        if state_buf is not None:
+            batch["state"] = state_buf.reshape(B, -1)
+
+        def forward(mb: dict[str, torch.Tensor]):
+            new_logp, new_ent = agent.evaluate_actions(mb["obs"], mb["act"])
+            return new_logp, new_ent, agent.value(self._critic_in(mb["obs"], mb.get("state")))
+
+        stats = update_epochs(
+            batch, forward, objective=self.objective, epsilon=eps, optimizer=self.optimizer,
+            settings=LossSettings.from_config(cfg, B // cfg.num_minibatches),
+            permutation=lambda n: torch.from_numpy(self.np_rng.permutation(n)),
+            on_nonfinite=self.loss_diverged)
+        if self.objective.needs_kl_after_update:
+            t_kl = time.perf_counter()
+            with torch.no_grad():
+                new_logp, _ = agent.evaluate_actions(batch["obs"], batch["act"])
+            stats.update(self.objective.after_update(batch_kl(new_logp, batch["logp"], batch["mask"])))
+            sched_s += time.perf_counter() - t_kl  # KL-PPO's extra forward pass and beta update
         self.iteration += 1
-        self.last_diag = {"approx_kl": _mean(stats["approx_kl"]), "clip_fraction": _mean(stats["clip_fraction"])}
+        self.total_episodes += len(episodes)
+        self.last_diag = {"approx_kl": stats["approx_kl"], "clip_fraction": stats["clip_fraction"]}
 
         # ---- 5. the metrics row
         self.recent_returns.extend(ep.team_mean for ep in episodes)
-        live_ret, live_val = ret[alive_buf], values[alive_buf]
-        var_ret = float(live_ret.var()) if live_ret.numel() > 1 else float("nan")
-        explained = float("nan") if not var_ret > 0 else 1.0 - float((live_ret - live_val).var()) / var_ret
+        explained = explained_variance(ret[alive_buf], values[alive_buf])
         dt = time.perf_counter() - t_start
         self.elapsed += dt
         row: dict[str, Any] = {
@@ -275,101 +289,45 @@ class MARLTrainer:
             "episode_return_last100": _mean(list(self.recent_returns)),
             "episode_length_mean": _mean([ep.length for ep in episodes]),
             "entropy": float((ent_buf * alive_f).sum() / alive_f.sum().clamp(min=1)),
-            "epsilon": float(eps.mean()),
+            "epsilon": float(eps.mean()) if self.objective.uses_epsilon else None,
             "learning_rate": self.optimizer.param_groups[0]["lr"],
-            "policy_loss": _mean(stats["policy_loss"]),
-            "value_loss": _mean(stats["value_loss"]),
-            "entropy_loss": _mean(stats["entropy_loss"]),
-            "approx_kl": self.last_diag["approx_kl"],
-            "clip_fraction": self.last_diag["clip_fraction"],
+            **stats,
             "explained_variance": explained,
+            **self.schedule_metrics(spec.agents if cfg.per_agent else None),
         }
-        for name, sched in zip(spec.agents if cfg.per_agent else ("",), self.schedules):
-            for k in ("phi", "rho"):  # PPO-BR's two signals, to see why a threshold moved
-                if hasattr(sched, k):
-                    row[f"epsilon_{k}/{name}" if name else f"epsilon_{k}"] = float(getattr(sched, k))
+        if self.kl_penalty is not None:
+            row["kl_beta"] = self.kl_penalty.beta
         for i, a in enumerate(spec.agents):
-            row[f"epsilon/{a}"] = float(eps[i])
+            row[f"epsilon/{a}"] = float(eps[i]) if self.objective.uses_epsilon else None
             row[f"entropy/{a}"] = float(ent_agent[i]) if agent_steps[i] > 0 else None
             row[f"episode_return_mean/{a}"] = _mean(returns_by_agent[a])
         return row
 
-    # ------------------------------------------------------------------ the loop
-    def train(self, max_iterations: int | None = None) -> list[dict[str, Any]]:
-        """Run to the budget (or ``max_iterations`` more iterations); return the metrics rows."""
-        rows = []
-        stop = self.cfg.num_iterations
-        if max_iterations is not None:
-            stop = min(stop, self.iteration + max_iterations)
-        try:
-            while self.iteration < stop:
-                row = self.iterate()
-                rows.append(row)
-                if self.logger is not None:
-                    self.logger.log(row)
-                    done = self.iteration == self.cfg.num_iterations
-                    if self.iteration % self.cfg.checkpoint_interval == 0 or done or self.iteration == stop:
-                        self.logger.sync()
-                        self.save(self.run_dir.latest_checkpoint)
-        finally:
-            if self.logger is not None:
-                self.logger.close()
-                self.logger = None
-        return rows
+    @property
+    def kl_penalty(self):
+        """KL-PPO's adaptive penalty (None unless ``--objective kl``)."""
+        return getattr(self.objective, "penalty", None)
 
     def close(self) -> None:
         self.vec.close()
 
     # ------------------------------------------------------------------ checkpoints
-    def state(self) -> dict[str, Any]:
-        return {
-            "kind": "marl",
-            "config": self.config_record(),
-            "iteration": self.iteration,
-            "global_step": self.global_step,
-            "elapsed": self.elapsed,
-            "model": self.agent.state_dict(),
-            "optimizer": self.optimizer.state_dict(),
-            "value_norm": self.value_norm.state_dict(),
-            "schedules": [s.state_dict() for s in self.schedules],
-            "last_diag": dict(self.last_diag),
-            "recent_returns": list(self.recent_returns),
-            "rng": rng_state(),
-            "np_rng": numpy_rng_to_json(self.np_rng),
-            "envs": self.vec.snapshot(),
-        }
+    def _extra_state(self) -> dict[str, Any]:
+        return {"value_norm": self.value_norm.state_dict(), "envs": self.vec.snapshot()}
 
-    def save(self, path) -> None:
-        save_checkpoint(path, self.state())
-
-    def _load(self, run_dir: RunDir) -> None:
-        run_dir.check_resume_config(self.config_record(), ignore=RESUME_IGNORED)
-        ck = load_checkpoint(run_dir.latest_checkpoint)
-        if ck.get("kind") != "marl":
-            raise CheckpointError(f"{run_dir.latest_checkpoint} is not a multi-agent checkpoint")
-        self.agent.load_state_dict(ck["model"])
-        self.optimizer.load_state_dict(ck["optimizer"])
-        self.value_norm.load_state_dict(ck["value_norm"])
-        if len(ck["schedules"]) != len(self.schedules):
-            raise CheckpointError("checkpoint has a different number of schedules than this config")
-        self.schedules = [schedule_from_state(s) for s in ck["schedules"]]
-        self.iteration = int(ck["iteration"])
-        self.global_step = int(ck["global_step"])
-        self.elapsed = float(ck["elapsed"])
-        self.last_diag = dict(ck["last_diag"])
-        self.recent_returns = deque((float(x) for x in ck["recent_returns"]), maxlen=100)
-        self.np_rng = numpy_rng_from_json(ck["np_rng"])
-        self.current = self.vec.restore(ck["envs"])
-        set_rng_state(ck["rng"])  # last: replaying the envs must not disturb it
+    def _load_extra_state(self, extra: dict[str, Any]) -> None:
+        self.value_norm.load_state_dict(extra["value_norm"])
+        self.current = self.vec.restore(extra["envs"])
 
 
 def _mean(xs: list[float]) -> float | None:
     return float(np.mean(xs)) if len(xs) else None
 
 
-def train(config: MARLConfig, make_env: Callable[[], Any] | None = None) -> MARLTrainer:
+def train(config: MARLConfig, make_env: Callable[[], Any] | None = None,
+          schedule: SchedulesArg = None) -> MARLTrainer:
     """Build a trainer from ``config``, train it to its budget, and return it."""
-    trainer = MARLTrainer(config, make_env)
+    trainer = MARLTrainer(config, make_env, schedule)
     try:
         trainer.train()
     finally:

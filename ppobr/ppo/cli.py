@@ -4,14 +4,13 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
-import tyro
-
+from ppobr.config import cli_config
 from ppobr.ppo.config import PPOConfig
 
 
 def train_main(argv: Sequence[str]) -> int:
-    config = tyro.cli(PPOConfig, args=list(argv), prog="ppobr train",
-                      description="Train PPO / PPO-BR on a Gymnasium environment.")
+    config = cli_config(PPOConfig, argv, prog="ppobr train",
+                        description="Train PPO / PPO-BR on a Gymnasium environment.")
     from ppobr.ppo.trainer import PPOTrainer
 
     trainer = PPOTrainer(config)

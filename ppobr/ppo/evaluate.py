@@ -12,6 +12,7 @@ import torch
 from gymnasium import spaces
 
 from ppobr.checkpoint import CheckpointError, load_checkpoint
+from ppobr.core import upgrade_checkpoint
 from ppobr.normalize import ObsNormalizer
 from ppobr.ppo.config import PPOConfig
 from ppobr.ppo.envs import is_atari, make_env
@@ -55,22 +56,22 @@ def _checkpoint_path(path: str | os.PathLike[str]) -> Path:
 def load_policy(path: str | os.PathLike[str]) -> Policy:
     """Load the policy from a run directory or a checkpoint file."""
     ckpt_path = _checkpoint_path(path)
-    ckpt = load_checkpoint(ckpt_path)
+    ckpt = upgrade_checkpoint(load_checkpoint(ckpt_path))
     if ckpt.get("kind") != "ppo":
         raise CheckpointError(f"{ckpt_path} is not a single-agent ppobr checkpoint")
-    cfg = PPOConfig.from_dict(json.loads(ckpt["config"]))
+    cfg = PPOConfig.from_dict(ckpt["config"])
     env = make_env(cfg.env, cfg.env_kwargs_dict())
     obs_space, act_space = env.observation_space, env.action_space
     env.close()
     net = build_actor_critic(obs_space, act_space, atari=is_atari(cfg.env), hidden=tuple(cfg.hidden_sizes))
     try:
-        net.load_state_dict(ckpt["net"])
+        net.load_state_dict(ckpt["model"])
     except RuntimeError as exc:
         raise CheckpointError(f"{ckpt_path}: network weights do not fit ({str(exc).splitlines()[0]})") from None
     obs_norm = None
-    if ckpt.get("obs_norm"):
+    if ckpt["extra"].get("obs_norm"):
         obs_norm = ObsNormalizer(obs_space.shape, cfg.obs_clip)
-        obs_norm.load_state_dict(json.loads(ckpt["obs_norm"]))
+        obs_norm.load_state_dict(ckpt["extra"]["obs_norm"])
     return Policy(net, cfg, obs_space, act_space, obs_norm)
 
 

@@ -12,50 +12,35 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import random
 import time
-from collections import deque
-from dataclasses import dataclass
-from pathlib import Path
+import warnings
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
 import torch
 from gymnasium import spaces
 
-from ppobr.checkpoint import (
-    CheckpointError,
-    load_checkpoint,
-    numpy_rng_from_json,
-    numpy_rng_to_json,
-    rng_state,
-    save_checkpoint,
-    set_rng_state,
-)
+from ppobr.checkpoint import CheckpointError
+from ppobr.config import RESUME_EXTENDABLE
+from ppobr.config import RESUME_IGNORED as _SHARED_IGNORED
+from ppobr.core import BaseTrainer, LossSettings, batch_kl, clip_grad_norm, explained_variance, make_objective, update_epochs
 from ppobr.errors import TrainingDivergedError
 from ppobr.gae import compute_gae
-from ppobr.losses import AdaptiveKLPenalty, clipped_surrogate, value_loss
 from ppobr.normalize import ObsNormalizer, RewardScaler
 from ppobr.ppo.config import PPOConfig
 from ppobr.ppo.envs import check_env_id, check_spaces, env_factory, env_family, is_atari, make_env
 from ppobr.ppo.networks import MLPActorCritic, build_actor_critic
 from ppobr.ppo.vecenv import EnvPool
-from ppobr.runlog import MetricsLogger, RunDir
-from ppobr.schedules import ConstantSchedule, EpsilonSchedule, TrainingSignals, as_schedule, parse_schedule
+from ppobr.runlog import RunDir
+from ppobr.schedules import EpsilonSchedule, TrainingSignals, as_schedule
 
 __all__ = ["PPOTrainer", "TrainingDivergedError", "RunExistsError"]
 
 # config fields that may differ between a run and its resumption
-RESUME_IGNORED = ("resume", "progress", "tensorboard", "torch_threads", "run_dir")
-
-
-def clip_grad_norm(params: list[torch.Tensor], max_norm: float) -> None:
-    """Global grad-norm clip as torch.nn.utils.clip_grad_norm_, in four fused ops (it is a
-    noticeable share of a minibatch step on these small networks)."""
-    grads = [p.grad for p in params if p.grad is not None]
-    total = torch.linalg.vector_norm(torch.stack(torch._foreach_norm(grads)))
-    torch._foreach_mul_(grads, (max_norm / (total + 1e-6)).clamp(max=1.0))
+RESUME_IGNORED = _SHARED_IGNORED
+__all__ += ["clip_grad_norm"]  # re-exported: it lives in ppobr.core now
 
 
 class RunExistsError(FileExistsError):
@@ -90,51 +75,62 @@ def resolve_config(config: PPOConfig) -> PPOConfig:
 
 
 def build_schedule(cfg: PPOConfig) -> EpsilonSchedule:
-    if cfg.uses_kl_penalty:
-        return ConstantSchedule(cfg.clip_coef)  # unused by the KL loss; logged as null
-    defaults: dict[str, Any] = {"eps0": cfg.clip_coef}
-    name = cfg.schedule.split(":")[0].strip()
-    if name in ("ppobr", "entropy") and cfg.env.startswith("LunarLander"):
-        defaults["lambda1"] = 0.7  # the paper's setting for LunarLander (Appendix A)
-    return parse_schedule(cfg.schedule, **defaults)
+    """The config's schedule, with eps0 and the env's preset rules (LunarLander: lambda1 0.7)."""
+    return cfg.build_schedule()
 
 
-class PPOTrainer:
+class PPOTrainer(BaseTrainer):
     """PPO with a clip threshold given as ``float | EpsilonSchedule`` (or by ``config.schedule``)."""
+
+    kind = "ppo"
 
     def __init__(self, config: PPOConfig, schedule: float | EpsilonSchedule | None = None) -> None:
         self.cfg = cfg = resolve_config(config)
         torch.set_num_threads(cfg.torch_threads)
         self.run = RunDir(cfg.run_dir)
         self._prepare_run_dir()
-        self.schedule = build_schedule(cfg) if schedule is None else as_schedule(schedule)
+        self.schedules = [build_schedule(cfg) if schedule is None else as_schedule(schedule)]
+        self.objective = make_objective(cfg.objective, kl_target=cfg.kl_target, kl_beta=cfg.kl_beta)
 
         random.seed(cfg.seed)
         np.random.seed(cfg.seed % 2**32)
         torch.manual_seed(cfg.seed)
-        self.rng = np.random.default_rng(cfg.seed)
+        self.np_rng = np.random.default_rng(cfg.seed)  # the rollout policy's action sampling
 
         self.atari = is_atari(cfg.env)
-        self.pool = EnvPool(env_factory(cfg.env, cfg.env_kwargs_dict()), cfg.num_envs, cfg.seed)
+        self.pool = EnvPool(env_factory(cfg.env, self._env_kwargs()), cfg.num_envs, cfg.seed)
         self.obs_space: spaces.Box = self.pool.single_observation_space
         self.act_space = self.pool.single_action_space
         self.discrete = isinstance(self.act_space, spaces.Discrete)
-        self.net = build_actor_critic(self.obs_space, self.act_space, atari=self.atari,
-                                      hidden=tuple(cfg.hidden_sizes))
+        self.model = self.net = build_actor_critic(self.obs_space, self.act_space, atari=self.atari,
+                                                   hidden=tuple(cfg.hidden_sizes))
         self.optimizer = torch.optim.Adam(self.net.parameters(), lr=cfg.learning_rate, eps=1e-5)
         self.obs_norm = ObsNormalizer(self.obs_space.shape, cfg.obs_clip) if cfg.normalize_obs else None
         self.reward_scaler = RewardScaler(cfg.num_envs, cfg.gamma, cfg.reward_clip) if cfg.normalize_reward else None
-        self.kl_penalty = AdaptiveKLPenalty(cfg.kl_target, cfg.kl_beta) if cfg.uses_kl_penalty else None
-
-        self.iteration = 0
-        self.global_step = 0
-        self.total_episodes = 0
-        self.elapsed = 0.0
-        self.recent_returns: deque[float] = deque(maxlen=100)
-        self.last_diag: dict[str, float] = {}
+        self._init_counters()
         self.next_obs = self._prep_obs(self.pool.reset(), update=True)
         if cfg.resume:
-            self._load_for_resume()
+            self.load_for_resume(self.run.latest_checkpoint)
+
+    @property
+    def schedule(self) -> EpsilonSchedule:
+        """The run's one schedule."""
+        return self.schedules[0]
+
+    @property
+    def kl_penalty(self):
+        """KL-PPO's adaptive penalty (None unless ``--objective kl``)."""
+        return getattr(self.objective, "penalty", None)
+
+    @property
+    def rng(self) -> np.random.Generator:
+        return self.np_rng
+
+    def _env_kwargs(self) -> dict[str, Any]:
+        kw = self.cfg.env_kwargs_dict()
+        if is_atari(self.cfg.env):
+            kw.setdefault("repeat_action_probability", 0.25 if self.cfg.sticky_actions else 0.0)
+        return kw
 
     # ---- run directory ---------------------------------------------------------------
     def _prepare_run_dir(self) -> None:
@@ -142,7 +138,9 @@ class PPOTrainer:
         if cfg.resume:
             if not self.run.latest_checkpoint.is_file():
                 raise CheckpointError(f"cannot resume: {self.run.latest_checkpoint} does not exist")
-            self.run.check_resume_config(cfg.to_dict(), ignore=RESUME_IGNORED)
+            self.cfg = cfg = extend_if_asked(self.run, cfg)
+            self.run.check_resume_config(cfg.to_dict(), ignore=RESUME_IGNORED + RESUME_EXTENDABLE)
+            self.run.write_config(cfg.to_dict())
         else:
             if self.run.config_path.exists() or self.run.latest_checkpoint.exists():
                 raise RunExistsError(
@@ -156,7 +154,7 @@ class PPOTrainer:
         if self.atari:
             return obs  # uint8 frames; the CNN scales them
         if not np.all(np.isfinite(obs)):
-            raise TrainingDivergedError(f"{self.cfg.env} returned a non-finite observation")
+            raise self.diverged(f"{self.cfg.env} returned a non-finite observation")
         if self.obs_norm is not None:
             return self.obs_norm(obs, update=update)
         return obs.astype(np.float32)
@@ -169,6 +167,12 @@ class PPOTrainer:
 
     # ---- rollout ---------------------------------------------------------------------
     def collect(self) -> tuple[Rollout, list[tuple[float, int]]]:
+        # a diverging policy overflows numpy (exp of a huge log-std) before its loss turns NaN:
+        # the finiteness checks below say so in one line, numpy's warnings would only add noise
+        with np.errstate(over="ignore", invalid="ignore"):
+            return self._collect()
+
+    def _collect(self) -> tuple[Rollout, list[tuple[float, int]]]:
         cfg = self.cfg
         T, N = cfg.num_steps, cfg.num_envs
         act_shape = () if self.discrete else self.act_space.shape
@@ -200,7 +204,7 @@ class PPOTrainer:
             obs = self._prep_obs(res.obs, update=True)
             rewards = res.rewards
             if not np.all(np.isfinite(rewards)):
-                raise TrainingDivergedError(f"{cfg.env} returned a non-finite reward {rewards}")
+                raise self.diverged(f"{cfg.env} returned a non-finite reward {rewards}")
             if self.reward_scaler is not None:
                 rewards = self.reward_scaler(rewards, done)
             buf.actions[t] = actions
@@ -230,10 +234,7 @@ class PPOTrainer:
     def iteration_step(self) -> dict[str, Any]:
         cfg = self.cfg
         t0 = time.perf_counter()
-        if cfg.anneal_lr:
-            lr = cfg.learning_rate * (1.0 - self.iteration / cfg.num_iterations)
-            for g in self.optimizer.param_groups:
-                g["lr"] = lr
+        self.anneal_learning_rate()
         buf, episodes = self.collect()
         self.global_step += cfg.batch_size
         returns = [r for r, _ in episodes]
@@ -242,8 +243,7 @@ class PPOTrainer:
 
         # Algorithm 1: the threshold for this iteration's epochs, from this rollout's signals
         mean_entropy = buf.entropy_sum / cfg.batch_size
-        t_sched = time.perf_counter()
-        epsilon = self.schedule.update(TrainingSignals(
+        method_s = self.step_schedules([TrainingSignals(
             iteration=self.iteration,
             progress=self.iteration / cfg.num_iterations,
             entropy=mean_entropy,
@@ -252,18 +252,14 @@ class PPOTrainer:
             episode_returns=tuple(returns),
             approx_kl=self.last_diag.get("approx_kl"),
             clip_fraction=self.last_diag.get("clip_fraction"),
-        ))
-        # the only code a clip-threshold rule adds to an iteration: timed inside the run, so
-        # its share of the iteration is immune to what else the machine is doing
-        method_s = time.perf_counter() - t_sched
+        )])
+        epsilon = self.schedule.value
 
         adv, ret = compute_gae(buf.rewards, buf.values, buf.next_values, buf.terminated,
                                buf.truncated, cfg.gamma, cfg.gae_lambda)
         diag = self.update(buf, adv.astype(np.float32), ret.astype(np.float32), epsilon)
         method_s += diag.pop("_method_s", 0.0)
 
-        var_y = float(np.var(ret))
-        explained = float("nan") if var_y == 0 else 1.0 - float(np.var(ret - buf.values)) / var_y
         dt = time.perf_counter() - t0
         self.elapsed += dt
         self.iteration += 1
@@ -271,21 +267,19 @@ class PPOTrainer:
             "iteration": self.iteration,
             "global_step": self.global_step,
             "time_s": round(self.elapsed, 3),
-            "epsilon": None if self.kl_penalty is not None else float(epsilon),
+            "epsilon": float(epsilon) if self.objective.uses_epsilon else None,
             "entropy": mean_entropy,
             "episode_return_mean": float(np.mean(returns)) if returns else None,
             "episode_length_mean": float(np.mean([l for _, l in episodes])) if episodes else None,
             "episode_return_last100": float(np.mean(self.recent_returns)) if self.recent_returns else None,
             "episodes": len(episodes),
-            "explained_variance": explained,
+            "explained_variance": explained_variance(ret, buf.values),
             "steps_per_second": cfg.batch_size / dt,
             "schedule_time_s": method_s,
             "learning_rate": self.optimizer.param_groups[0]["lr"],
             **diag,
+            **self.schedule_metrics(),
         }
-        for k in ("phi", "rho"):
-            if hasattr(self.schedule, k):
-                row[f"epsilon_{k}"] = float(getattr(self.schedule, k))
         if self.kl_penalty is not None:
             row["kl_beta"] = self.kl_penalty.beta
         self.last_diag = diag
@@ -294,111 +288,33 @@ class PPOTrainer:
     def update(self, buf: Rollout, adv: np.ndarray, ret: np.ndarray, epsilon: float) -> dict[str, float]:
         cfg = self.cfg
         B = cfg.batch_size
-        b_obs = torch.from_numpy(buf.obs.reshape(B, *self.obs_space.shape))
-        b_act = torch.from_numpy(buf.actions.reshape(B, *buf.actions.shape[2:]))
-        b_logp = torch.from_numpy(buf.logprobs.reshape(B))
-        b_val = torch.from_numpy(buf.values.reshape(B))
-        b_adv = torch.from_numpy(adv.reshape(B))
-        b_ret = torch.from_numpy(ret.reshape(B))
-        params = [p for g in self.optimizer.param_groups for p in g["params"]]
-        stats: dict[str, list[torch.Tensor]] = {k: [] for k in
-                                               ("policy_loss", "value_loss", "entropy_loss", "approx_kl", "clip_fraction")}
-        vclip = cfg.clip_coef if cfg.clip_vloss else None
-        grads = [p for p in params if p.requires_grad]
-        mb = cfg.minibatch_size
-        for _epoch in range(cfg.update_epochs):
-            perm = torch.randperm(B)
-            # shuffle once per epoch, then every minibatch is a cheap contiguous slice
-            e_obs, e_act, e_logp, e_val, e_adv, e_ret = (
-                t[perm] for t in (b_obs, b_act, b_logp, b_val, b_adv, b_ret))
-            epoch_kl = []
-            for start in range(0, B, mb):
-                sl = slice(start, start + mb)
-                newlogp, entropy, newv = self.net.evaluate(e_obs[sl], e_act[sl])
-                mb_adv = e_adv[sl]
-                if cfg.norm_adv:
-                    mb_adv = (mb_adv - mb_adv.mean()) / (mb_adv.std() + 1e-8)
-                if self.kl_penalty is not None:
-                    pg = self.kl_penalty.loss(newlogp, e_logp[sl], mb_adv)
-                else:
-                    pg = clipped_surrogate(newlogp, e_logp[sl], mb_adv, epsilon)
-                v_loss = value_loss(newv, e_ret[sl], e_val[sl], clip=vclip)
-                ent = entropy.mean()
-                loss = pg.loss - cfg.ent_coef * ent + cfg.vf_coef * v_loss
-                if not torch.isfinite(loss):
-                    raise TrainingDivergedError(
-                        f"the loss became {float(loss.detach())} at iteration {self.iteration + 1} "
-                        f"(policy {float(pg.loss.detach())}, value {float(v_loss.detach())}); training stopped, "
-                        f"the last good checkpoint {self.run.latest_checkpoint} is kept"
-                    )
-                self.optimizer.zero_grad(set_to_none=True)
-                loss.backward()
-                clip_grad_norm(grads, cfg.max_grad_norm)
-                self.optimizer.step()
-                stats["policy_loss"].append(pg.loss.detach())
-                stats["value_loss"].append(v_loss.detach())
-                stats["entropy_loss"].append(ent.detach())
-                stats["approx_kl"].append(pg.approx_kl)
-                stats["clip_fraction"].append(pg.clip_fraction)
-                epoch_kl.append(pg.approx_kl)
-            if cfg.target_kl is not None and float(torch.stack(epoch_kl).mean()) > cfg.target_kl:
-                break
-        out = {k: float(torch.stack(v).mean()) for k, v in stats.items()}
-        if self.kl_penalty is not None:
+        batch = {
+            "obs": torch.from_numpy(buf.obs.reshape(B, *self.obs_space.shape)),
+            "act": torch.from_numpy(buf.actions.reshape(B, *buf.actions.shape[2:])),
+            "logp": torch.from_numpy(buf.logprobs.reshape(B)),
+            "value": torch.from_numpy(buf.values.reshape(B)),
+            "adv": torch.from_numpy(adv.reshape(B)),
+            "ret": torch.from_numpy(ret.reshape(B)),
+        }
+        out = update_epochs(
+            batch, lambda mb: self.net.evaluate(mb["obs"], mb["act"]),
+            objective=self.objective, epsilon=epsilon, optimizer=self.optimizer,
+            settings=LossSettings.from_config(cfg, cfg.minibatch_size),
+            permutation=torch.randperm, on_nonfinite=self.loss_diverged)
+        if self.objective.needs_kl_after_update:
             t_kl = time.perf_counter()
             with torch.no_grad():
-                newlogp, _, _ = self.net.evaluate(b_obs, b_act)
-                lr_ = newlogp - b_logp
-                kl = float(((lr_.exp() - 1) - lr_).mean())
-            out["kl_after_update"] = kl
-            self.kl_penalty.update(kl)
+                newlogp, _, _ = self.net.evaluate(batch["obs"], batch["act"])
+            out.update(self.objective.after_update(batch_kl(newlogp, batch["logp"])))
             out["_method_s"] = time.perf_counter() - t_kl  # KL-PPO's extra forward pass and beta update
         return out
 
-    # ---- the loop --------------------------------------------------------------------
-    def train(self, until_step: int | None = None) -> list[dict[str, Any]]:
-        """Train until ``total_timesteps`` (or, in whole iterations, until ``until_step``, after
-        which a checkpoint is written so a later ``--resume`` continues); return the rows."""
-        cfg = self.cfg
-        logger = MetricsLogger(self.run, total_steps=cfg.num_iterations * cfg.batch_size,
-                               resume_iteration=self.iteration if cfg.resume or self.iteration else None,
-                               resume_step=self.global_step, tensorboard=cfg.tensorboard,
-                               progress=cfg.progress)
-        rows = []
-        try:
-            while self.iteration < cfg.num_iterations:
-                if until_step is not None and self.global_step >= until_step:
-                    break
-                row = self.iteration_step()
-                logger.log(row)
-                rows.append(row)
-                stop = until_step is not None and self.global_step >= until_step
-                if (self.iteration % cfg.checkpoint_every == 0 or stop
-                        or self.iteration == cfg.num_iterations):
-                    logger.sync()
-                    self.save()
-        finally:
-            logger.close()
-        return rows
-
-    # ---- checkpoints -----------------------------------------------------------------
-    def state_payload(self) -> dict[str, Any]:
+    # ---- checkpoints: what only this trainer has ------------------------------------
+    def _extra_state(self) -> dict[str, Any]:
         envs = self.pool.state_dict()
         return {
-            "kind": "ppo",
-            "config": json.dumps(self.cfg.to_dict()),
-            "net": self.net.state_dict(),
-            "optimizer": self.optimizer.state_dict(),
-            "schedule": json.dumps(self.schedule.state_dict()),
-            "kl_penalty": None if self.kl_penalty is None else json.dumps(self.kl_penalty.state_dict()),
-            "obs_norm": None if self.obs_norm is None else json.dumps(self.obs_norm.state_dict()),
-            "reward_scaler": None if self.reward_scaler is None else json.dumps(self.reward_scaler.state_dict()),
-            "rng": rng_state(),
-            "action_rng": numpy_rng_to_json(self.rng),
-            "counters": {"iteration": self.iteration, "global_step": self.global_step,
-                         "episodes": self.total_episodes, "time_s": self.elapsed},
-            "recent_returns": list(self.recent_returns),
-            "last_diag": json.dumps(self.last_diag),
+            "obs_norm": None if self.obs_norm is None else self.obs_norm.state_dict(),
+            "reward_scaler": None if self.reward_scaler is None else self.reward_scaler.state_dict(),
             "envs": {
                 "seed": envs["seed"],
                 "obs": torch.from_numpy(np.ascontiguousarray(envs["obs"])),
@@ -407,45 +323,37 @@ class PPOTrainer:
             },
         }
 
-    def save(self, path: str | os.PathLike[str] | None = None) -> Path:
-        """Write a checkpoint (default ``RUN_DIR/checkpoints/latest.pt``), atomically."""
-        return save_checkpoint(path or self.run.latest_checkpoint, self.state_payload())
-
-    def _load_for_resume(self) -> None:
-        ckpt = load_checkpoint(self.run.latest_checkpoint)
-        if ckpt.get("kind") != "ppo":
-            raise CheckpointError(f"{self.run.latest_checkpoint} is not a single-agent ppobr checkpoint")
-        try:
-            self.net.load_state_dict(ckpt["net"])
-            self.optimizer.load_state_dict(ckpt["optimizer"])
-            self.schedule.load_state_dict(json.loads(ckpt["schedule"]))
-            if self.kl_penalty is not None:
-                self.kl_penalty.load_state_dict(json.loads(ckpt["kl_penalty"]))
-            if self.obs_norm is not None:
-                self.obs_norm.load_state_dict(json.loads(ckpt["obs_norm"]))
-            if self.reward_scaler is not None:
-                self.reward_scaler.load_state_dict(json.loads(ckpt["reward_scaler"]))
-            c = ckpt["counters"]
-            self.iteration, self.global_step = int(c["iteration"]), int(c["global_step"])
-            self.total_episodes, self.elapsed = int(c["episodes"]), float(c["time_s"])
-            self.recent_returns = deque(ckpt["recent_returns"], maxlen=100)
-            self.last_diag = json.loads(ckpt["last_diag"])
-            envs = ckpt["envs"]
-            raw = self.pool.load_state_dict({
-                "seed": envs["seed"],
-                "obs": envs["obs"].numpy(),
-                "slots": [{**s, "actions": s["actions"].numpy()} for s in envs["slots"]],
-            })
-            set_rng_state(ckpt["rng"])
-            self.rng = numpy_rng_from_json(ckpt["action_rng"])
-        except (KeyError, RuntimeError, ValueError, TypeError) as exc:
-            if isinstance(exc, CheckpointError):
-                raise
-            raise CheckpointError(
-                f"{self.run.latest_checkpoint} does not match this run ({type(exc).__name__}: "
-                f"{str(exc).splitlines()[0] if str(exc) else ''})"
-            ) from None
+    def _load_extra_state(self, extra: dict[str, Any]) -> None:
+        if self.obs_norm is not None:
+            self.obs_norm.load_state_dict(extra["obs_norm"])
+        if self.reward_scaler is not None:
+            self.reward_scaler.load_state_dict(extra["reward_scaler"])
+        envs = extra["envs"]
+        raw = self.pool.load_state_dict({
+            "seed": envs["seed"],
+            "obs": envs["obs"].numpy(),
+            "slots": [{**s, "actions": s["actions"].numpy()} for s in envs["slots"]],
+        })
         self.next_obs = self._prep_obs(raw, update=False)
 
     def close(self) -> None:
         self.pool.close()
+
+
+def extend_if_asked(run: RunDir, cfg: Any) -> Any:
+    """``--resume`` with a larger ``--total-timesteps``: the same run, extended.
+
+    The learning-rate annealing is re-anchored to the new budget (lr = lr0 * (1 - iteration /
+    new iterations), as SB3's ``learn(..., reset_num_timesteps=False)``), and so is the
+    schedules' progress signal; ``config.json`` records each extension under ``extensions``.
+    A smaller budget, or any other change, stays refused.
+    """
+    saved = run.read_config()
+    old_total = saved.get("total_timesteps")
+    if not isinstance(old_total, int) or cfg.total_timesteps == old_total:
+        return replace(cfg, extensions=list(saved.get("extensions", [])))
+    if cfg.total_timesteps < old_total:
+        raise ValueError(f"cannot resume {run.path} with total_timesteps={cfg.total_timesteps}: "
+                         f"the run's budget is {old_total}; a resumption may only raise it")
+    return replace(cfg, extensions=[*saved.get("extensions", []),
+                                    {"from_total_timesteps": old_total, "to_total_timesteps": cfg.total_timesteps}])

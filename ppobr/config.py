@@ -1,0 +1,248 @@
+"""The configuration both trainers share: one base dataclass, one validation style.
+
+:class:`TrainConfig` holds every field that ``ppobr train`` and ``ppobr train-marl`` have in
+common, and checks them in one place; :class:`ppobr.ppo.PPOConfig` and
+:class:`ppobr.marl.MARLConfig` add what only they have. A config validates at construction
+(fields a preset fills later may be None until then) and again, completely, when a trainer
+resolves it. tyro turns each into a command line (:func:`cli_config`), and a bad value becomes
+ppobr's one ``error:`` line rather than tyro's own error box.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Annotated, Any, ClassVar, Literal, TypeVar
+
+import tyro
+
+from ppobr.schedules import ScheduleSpec
+
+__all__ = ["TrainConfig", "cli_config", "RESUME_IGNORED", "RESUME_EXTENDABLE"]
+
+RESUME_IGNORED = ("resume", "progress", "tensorboard", "torch_threads", "run_dir", "check_env",
+                  "extensions")
+"""Fields that may differ between a run and its resumption without changing its results."""
+RESUME_EXTENDABLE = ("total_timesteps",)
+"""Fields a resumption may raise: ``--resume`` with a larger budget extends the run."""
+
+C = TypeVar("C", bound="TrainConfig")
+
+
+@dataclass
+class TrainConfig:
+    """Fields and checks shared by the single-agent and the multi-agent trainer."""
+
+    env: str = ""
+    """The environment (a Gymnasium id, or a PettingZoo module path)."""
+    env_kwargs: str = "{}"
+    """Keyword arguments for the env constructor, as a JSON object string."""
+    schedule: str = "ppobr"
+    """Clip-threshold schedule: ppobr|constant|entropy|reward|anneal, optionally with parameters
+    (ppobr:lambda1=0.7,contraction=progress), or a number for a constant threshold; 'kl' is a
+    shortcut for --objective kl."""
+    objective: Literal["clip", "kl"] = "clip"
+    """Policy loss: clip (PPO's clipped surrogate, the threshold from --schedule) or kl (KL-PPO:
+    the adaptive KL penalty of the PPO paper, no clipping)."""
+    clip_coef: float | None = 0.2
+    """eps0: the base clip threshold handed to the schedule (also the value-clipping range)."""
+    total_timesteps: int | None = None
+    """Budget in env steps."""
+    num_envs: int | None = None
+    """Env copies stepped in lock-step."""
+    num_steps: int | None = None
+    """Steps per env copy per PPO iteration (rollout length)."""
+    learning_rate: float | None = None
+    """Adam learning rate."""
+    anneal_lr: bool = True
+    """Anneal the learning rate linearly to 0 over the budget."""
+    gamma: float | None = None
+    """Discount factor."""
+    gae_lambda: float | None = None
+    """GAE lambda."""
+    update_epochs: int | None = None
+    """Epochs over each rollout."""
+    num_minibatches: int | None = None
+    """Minibatches per epoch; must divide the rollout."""
+    norm_adv: bool = True
+    """Normalise advantages per minibatch."""
+    clip_vloss: bool | None = True
+    """Clip the value loss around the rollout's values."""
+    ent_coef: float | None = None
+    """Entropy bonus coefficient."""
+    vf_coef: float = 0.5
+    """Value loss coefficient."""
+    max_grad_norm: float = 0.5
+    """Global gradient-norm clip."""
+    target_kl: float | None = None
+    """Stop an iteration's epochs early when the epoch's mean approx KL exceeds this (None: never)."""
+    kl_target: float = 0.01
+    """--objective kl only: the target KL of the adaptive penalty."""
+    kl_beta: float = 1.0
+    """--objective kl only: initial penalty coefficient."""
+    seed: int = 1
+    """Seed of torch, numpy and the environments."""
+    run_dir: str | None = None
+    """Where config.json, metrics.jsonl, TensorBoard events and checkpoints go."""
+    resume: bool = False
+    """Continue the run in --run-dir from its last checkpoint (same config; a larger
+    --total-timesteps extends a finished run)."""
+    checkpoint_every: int = 10
+    """Write checkpoints/latest.pt every this many iterations (and at the end)."""
+    tensorboard: bool = True
+    """Mirror metrics to TensorBoard event files in the run directory."""
+    progress: bool = True
+    """Show a progress bar on stderr."""
+    torch_threads: int = 1
+    """torch intra-op threads (1 is fastest for small networks)."""
+    extensions: Annotated[list[dict[str, Any]], tyro.conf.Suppress] = field(default_factory=list)
+    """(recorded) each time --resume raised total_timesteps: the budget before and after."""
+
+    kind: ClassVar[str] = ""
+    _check_on_init: ClassVar[bool] = True
+
+    def __post_init__(self) -> None:
+        if self.schedule.strip().lower() in ("kl", "klppo", "kl-ppo"):
+            # the shortcut: the objective is its own setting, the schedule is then unused
+            self.objective, self.schedule = "kl", "constant"
+        if self._check_on_init:
+            self.validate(partial=True)
+
+    # ---- validation --------------------------------------------------------------------
+    def _bad(self, name: str, fix: str) -> ValueError:
+        return ValueError(f"{name}={getattr(self, name)!r} is invalid: {fix}")
+
+    def validate(self, partial: bool = False) -> None:
+        """Raise ValueError naming the first bad field and how to fix it. ``partial``: skip
+        fields still None (a preset fills them when the trainer resolves the config)."""
+
+        def present(name: str) -> bool:
+            if getattr(self, name) is None:
+                if partial:
+                    return False
+                raise self._bad(name, "it has no value (set it, or let a preset fill it)")
+            return True
+
+        if not isinstance(self.env, str) or not self.env.strip():
+            raise self._bad("env", "name an environment")
+        self.env_kwargs_dict()
+        if self.objective not in ("clip", "kl"):
+            raise self._bad("objective", "choose clip or kl")
+        for name in self._int_fields():
+            if present(name):
+                v = getattr(self, name)
+                if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+                    raise self._bad(name, "use an integer >= 1")
+        for name in ("learning_rate", "clip_coef", "max_grad_norm", "kl_target", "kl_beta"):
+            if present(name):
+                v = getattr(self, name)
+                if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                    raise self._bad(name, "use a finite number > 0")
+        for name in ("gamma", "gae_lambda"):
+            if present(name) and not (0.0 <= getattr(self, name) <= 1.0):
+                raise self._bad(name, "use a number in [0, 1]")
+        for name in ("ent_coef", "vf_coef"):
+            if present(name):
+                v = getattr(self, name)
+                if not (math.isfinite(v) and v >= 0):
+                    raise self._bad(name, "use a finite number >= 0")
+        if self.target_kl is not None and not (math.isfinite(self.target_kl) and self.target_kl > 0):
+            raise self._bad("target_kl", "use None or a finite number > 0")
+        if self.resume and not self.run_dir:
+            raise self._bad("resume", "--resume needs --run-dir pointing at the run to continue")
+        if all(getattr(self, n) is not None for n in ("num_envs", "num_steps", "num_minibatches")):
+            self._check_batch()
+        if self.objective == "clip":
+            self.schedule_spec()  # a bad --schedule fails here, not mid-run
+            if self.clip_coef is not None:
+                self.build_schedule()
+
+    def _int_fields(self) -> tuple[str, ...]:
+        return ("total_timesteps", "num_envs", "num_steps", "update_epochs", "num_minibatches",
+                "checkpoint_every", "torch_threads")
+
+    def _check_batch(self) -> None:
+        batch = self.num_envs * self.num_steps
+        if batch % self.num_minibatches != 0:
+            raise ValueError(
+                f"inconsistent batch settings: num_envs * num_steps = {self.num_envs} * "
+                f"{self.num_steps} = {batch} is not divisible by num_minibatches="
+                f"{self.num_minibatches}; change one so the minibatches are equal")
+        if batch // self.num_minibatches < 2:
+            raise ValueError(
+                f"inconsistent batch settings: minibatch size {batch // self.num_minibatches} "
+                "is below 2 (advantage normalisation needs at least 2 samples); use fewer minibatches")
+
+    def env_kwargs_dict(self) -> dict[str, Any]:
+        try:
+            kw = json.loads(self.env_kwargs)
+        except (json.JSONDecodeError, TypeError) as exc:
+            raise ValueError(f"env_kwargs={self.env_kwargs!r} is not valid JSON ({exc}); pass an "
+                             "object such as --env-kwargs '{\"N\": 3}'") from None
+        if not isinstance(kw, dict):
+            raise ValueError(f"env_kwargs={self.env_kwargs!r} must be a JSON object, e.g. '{{\"N\": 3}}'")
+        return kw
+
+    # ---- the schedule --------------------------------------------------------------------
+    def schedule_spec(self) -> ScheduleSpec:
+        try:
+            spec = ScheduleSpec.parse(self.schedule)
+        except ValueError as exc:
+            raise ValueError(f"schedule={self.schedule!r} is invalid: {exc}") from None
+        return spec
+
+    def schedule_build_defaults(self) -> dict[str, Any]:
+        """What the trainer hands every registry schedule: ``eps0`` (the protocol's contract)."""
+        return {"eps0": self.clip_coef}
+
+    def build_schedule(self):
+        try:
+            return self.schedule_spec().build(**self.schedule_build_defaults())
+        except ValueError as exc:
+            raise ValueError(f"schedule={self.schedule!r} is invalid: {exc}") from None
+
+    # ---- sizes -----------------------------------------------------------------------
+    @property
+    def batch_size(self) -> int:
+        """Env steps per iteration."""
+        return self.num_envs * self.num_steps  # type: ignore[operator]
+
+    @property
+    def num_iterations(self) -> int:
+        return max(1, self.total_timesteps // self.batch_size)  # type: ignore[operator]
+
+    # ---- (de)serialisation -----------------------------------------------------------
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        for k, v in d.items():
+            if isinstance(v, tuple):
+                d[k] = list(v)
+        return {"kind": self.kind, **d}
+
+    @classmethod
+    def from_dict(cls: type[C], data: dict[str, Any]) -> C:
+        """Rebuild a saved config; a field this version does not know is refused by name."""
+        names = {f.name for f in dataclasses.fields(cls)}
+        data = {k: v for k, v in data.items() if k != "kind"}
+        unknown = sorted(set(data) - names)
+        if unknown:
+            raise ValueError(f"unknown config field(s) {unknown} in a saved {cls.__name__}; it was "
+                             "written by another ppobr version (remove them, or use that version)")
+        for f in dataclasses.fields(cls):
+            if f.name in data and isinstance(data[f.name], list) and "tuple" in str(f.type):
+                data[f.name] = tuple(data[f.name])
+        return cls(**data)
+
+
+def cli_config(cls: type[C], argv: Sequence[str], prog: str, description: str | None = None) -> C:
+    """Parse ``argv`` into ``cls`` with tyro, then validate outside tyro so that a bad value is
+    a ``ValueError`` (ppobr's one-line ``error:``, exit 2), not tyro's error box."""
+    import tyro
+
+    unchecked = type(cls.__name__, (cls,), {"_check_on_init": False, "__doc__": cls.__doc__,
+                                            "__module__": cls.__module__})
+    parsed = tyro.cli(unchecked, args=list(argv), prog=prog, description=description)
+    return cls(**{f.name: getattr(parsed, f.name) for f in dataclasses.fields(cls)})

@@ -1,0 +1,487 @@
+"""What every PPO iteration shares, whatever the batch layout.
+
+Both trainers (``ppobr.ppo`` for Gymnasium, ``ppobr.marl`` for PettingZoo) own only their rollout
+collection and their batch layout; everything else lives here once:
+
+* :class:`Objective` — the policy loss: the clipped surrogate (``clip``, PPO / PPO-BR) or the
+  adaptive KL penalty (``kl``, KL-PPO), from a small registry (:data:`OBJECTIVES`);
+* :func:`update_epochs` — epochs x minibatches: advantage normalisation, loss composition, the
+  divergence guard, the global grad-norm clip and the ``target_kl`` stop;
+* :func:`explained_variance`;
+* :class:`BaseTrainer` — the signals -> threshold step (checked and timed), the run loop with
+  its checkpoint cadence, one checkpoint schema with exact resume, and extending a finished run.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from collections import deque
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, ClassVar
+
+import numpy as np
+import torch
+
+from ppobr.checkpoint import (
+    CheckpointError,
+    load_checkpoint,
+    numpy_rng_from_json,
+    numpy_rng_to_json,
+    rng_state,
+    save_checkpoint,
+    set_rng_state,
+)
+from ppobr.errors import TrainingDivergedError
+from ppobr.losses import AdaptiveKLPenalty, SurrogateOutput, clipped_surrogate, masked_mean, value_loss
+from ppobr.runlog import MetricsLogger, RunDir
+from ppobr.schedules import EpsilonSchedule, TrainingSignals, checked_update, schedule_diagnostics
+
+__all__ = [
+    "Objective", "ClipObjective", "KLPenaltyObjective", "OBJECTIVES", "make_objective",
+    "LossSettings", "update_epochs", "normalize_advantages", "clip_grad_norm", "explained_variance",
+    "BaseTrainer", "CHECKPOINT_FORMAT",
+]
+
+CHECKPOINT_FORMAT = 2
+"""Version of the checkpoint schema written by :meth:`BaseTrainer.state_payload`."""
+
+
+# ---------------------------------------------------------------------------- objectives
+class Objective:
+    """The policy-gradient term of the PPO loss, and what it does after an update."""
+
+    name: ClassVar[str] = ""
+    uses_epsilon: ClassVar[bool] = True
+    """False: the clip threshold plays no part (KL-PPO); trainers log epsilon as null."""
+
+    def loss(self, new_logp: torch.Tensor, old_logp: torch.Tensor, adv: torch.Tensor,
+             epsilon: float | torch.Tensor, mask: torch.Tensor | None) -> SurrogateOutput:
+        raise NotImplementedError
+
+    @property
+    def needs_kl_after_update(self) -> bool:
+        return False
+
+    def after_update(self, kl: float) -> dict[str, float]:
+        """Called with the batch KL after the epochs when ``needs_kl_after_update``."""
+        return {}
+
+    def state_dict(self) -> dict[str, Any] | None:
+        return None
+
+    def load_state_dict(self, state: dict[str, Any] | None) -> None:
+        pass
+
+
+class ClipObjective(Objective):
+    """PPO's clipped surrogate; the threshold comes from the schedule."""
+
+    name = "clip"
+
+    def loss(self, new_logp, old_logp, adv, epsilon, mask):
+        return clipped_surrogate(new_logp, old_logp, adv, epsilon, mask=mask)
+
+
+class KLPenaltyObjective(Objective):
+    """KL-PPO: no clipping, an adaptive KL penalty (the PPO paper's section 4 rule)."""
+
+    name = "kl"
+    uses_epsilon = False
+
+    def __init__(self, kl_target: float = 0.01, kl_beta: float = 1.0) -> None:
+        self.penalty = AdaptiveKLPenalty(kl_target, kl_beta)
+
+    def loss(self, new_logp, old_logp, adv, epsilon, mask):
+        return self.penalty.loss(new_logp, old_logp, adv, mask=mask)
+
+    @property
+    def needs_kl_after_update(self) -> bool:
+        return True
+
+    def after_update(self, kl: float) -> dict[str, float]:
+        self.penalty.update(kl)
+        return {"kl_after_update": kl}
+
+    @property
+    def beta(self) -> float:
+        return self.penalty.beta
+
+    def state_dict(self) -> dict[str, Any]:
+        return self.penalty.state_dict()
+
+    def load_state_dict(self, state: dict[str, Any] | None) -> None:
+        if state is None:
+            raise CheckpointError("the checkpoint has no KL-penalty state, but this run uses --objective kl")
+        self.penalty.load_state_dict(state)
+
+
+OBJECTIVES: dict[str, type[Objective]] = {"clip": ClipObjective, "kl": KLPenaltyObjective}
+
+
+def make_objective(name: str, *, kl_target: float = 0.01, kl_beta: float = 1.0) -> Objective:
+    if name not in OBJECTIVES:
+        raise ValueError(f"objective={name!r} is invalid: choose one of {sorted(OBJECTIVES)}")
+    if name == "kl":
+        return KLPenaltyObjective(kl_target, kl_beta)
+    return OBJECTIVES[name]()
+
+
+# ---------------------------------------------------------------------------- the update
+def normalize_advantages(adv: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+    """(adv - mean) / (std + 1e-8) over the minibatch (over the ``mask``-ed samples if given);
+    std with Bessel's correction, as ``torch.std`` and CleanRL."""
+    if mask is None:
+        return (adv - adv.mean()) / (adv.std() + 1e-8)
+    m = mask.to(adv.dtype)
+    n = m.sum()
+    mean = (adv * m).sum() / n.clamp(min=1)
+    var = (((adv - mean) ** 2) * m).sum() / (n - 1).clamp(min=1)
+    return (adv - mean) / (var.sqrt() + 1e-8)
+
+
+def clip_grad_norm(params: Sequence[torch.Tensor], max_norm: float) -> None:
+    """Global grad-norm clip as ``torch.nn.utils.clip_grad_norm_``, in four fused ops (it is a
+    noticeable share of a minibatch step on these small networks)."""
+    grads = [p.grad for p in params if p.grad is not None]
+    if not grads:
+        return
+    total = torch.linalg.vector_norm(torch.stack(torch._foreach_norm(grads)))
+    torch._foreach_mul_(grads, (max_norm / (total + 1e-6)).clamp(max=1.0))
+
+
+def explained_variance(returns: torch.Tensor | np.ndarray, values: torch.Tensor | np.ndarray) -> float:
+    """1 - Var(returns - values) / Var(returns); NaN when the returns do not vary."""
+    if isinstance(returns, torch.Tensor):
+        if returns.numel() < 2:
+            return float("nan")
+        var_y = float(returns.var())
+        return float("nan") if not var_y > 0 else 1.0 - float((returns - values).var()) / var_y
+    var_y = float(np.var(returns))
+    return float("nan") if var_y == 0 else 1.0 - float(np.var(returns - values)) / var_y
+
+
+@dataclass(frozen=True)
+class LossSettings:
+    """The loss and optimisation settings the epochs need (both configs have these fields)."""
+
+    update_epochs: int
+    minibatch_size: int
+    norm_adv: bool
+    ent_coef: float
+    vf_coef: float
+    max_grad_norm: float
+    value_clip: float | None
+    target_kl: float | None
+
+    @classmethod
+    def from_config(cls, cfg: Any, minibatch_size: int) -> LossSettings:
+        return cls(update_epochs=cfg.update_epochs, minibatch_size=minibatch_size,
+                   norm_adv=cfg.norm_adv, ent_coef=cfg.ent_coef, vf_coef=cfg.vf_coef,
+                   max_grad_norm=cfg.max_grad_norm,
+                   value_clip=cfg.clip_coef if cfg.clip_vloss else None, target_kl=cfg.target_kl)
+
+
+Forward = Callable[[dict[str, torch.Tensor]], tuple[torch.Tensor, torch.Tensor, torch.Tensor]]
+"""minibatch -> (new log-probs, entropies, new values), each shaped like the minibatch's ``logp``."""
+
+_STATS = ("policy_loss", "value_loss", "entropy_loss", "approx_kl", "clip_fraction")
+
+
+def update_epochs(
+    batch: dict[str, torch.Tensor],
+    forward: Forward,
+    *,
+    objective: Objective,
+    epsilon: float | torch.Tensor,
+    optimizer: torch.optim.Optimizer,
+    settings: LossSettings,
+    permutation: Callable[[int], torch.Tensor],
+    on_nonfinite: Callable[[float, float, float], TrainingDivergedError],
+) -> dict[str, float]:
+    """PPO's epochs x minibatches over one rollout.
+
+    ``batch`` holds tensors with the sample axis first: ``logp``, ``adv``, ``ret``, ``value``
+    (the rollout's values, for value clipping), optional ``mask`` (which samples count; a
+    minibatch without any is skipped) and whatever ``forward`` reads. Each epoch draws
+    ``permutation(n)`` and walks it in contiguous minibatches. ``on_nonfinite(loss, policy,
+    value)`` builds the error raised when the loss stops being finite.
+    """
+    n = next(iter(batch.values())).shape[0]
+    mb = settings.minibatch_size
+    params = [p for g in optimizer.param_groups for p in g["params"] if p.requires_grad]
+    stats: dict[str, list[torch.Tensor]] = {k: [] for k in _STATS}
+    has_mask = "mask" in batch
+    for _epoch in range(settings.update_epochs):
+        perm = permutation(n)
+        # shuffle once per epoch, then every minibatch is a cheap contiguous slice
+        shuffled = {k: t[perm] for k, t in batch.items()}
+        epoch_kl = []
+        for start in range(0, n - mb + 1, mb):
+            part = {k: t[start:start + mb] for k, t in shuffled.items()}
+            mask = part["mask"] if has_mask else None
+            if mask is not None and not mask.any():
+                continue  # nobody alive in these samples: nothing to learn from
+            new_logp, entropy, new_value = forward(part)
+            adv = part["adv"]
+            if settings.norm_adv:
+                adv = normalize_advantages(adv, mask)
+            pg = objective.loss(new_logp, part["logp"], adv, epsilon, mask)
+            v_loss = value_loss(new_value, part["ret"], part["value"], clip=settings.value_clip, mask=mask)
+            ent = entropy.mean() if mask is None else masked_mean(entropy, mask)
+            loss = pg.loss - settings.ent_coef * ent + settings.vf_coef * v_loss
+            if not torch.isfinite(loss):
+                raise on_nonfinite(float(loss.detach()), float(pg.loss.detach()), float(v_loss.detach()))
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            clip_grad_norm(params, settings.max_grad_norm)
+            optimizer.step()
+            stats["policy_loss"].append(pg.loss.detach())
+            stats["value_loss"].append(v_loss.detach())
+            stats["entropy_loss"].append(ent.detach())
+            stats["approx_kl"].append(pg.approx_kl)
+            stats["clip_fraction"].append(pg.clip_fraction)
+            epoch_kl.append(pg.approx_kl)
+        if settings.target_kl is not None and epoch_kl and float(torch.stack(epoch_kl).mean()) > settings.target_kl:
+            break
+    return {k: float(torch.stack(v).mean()) if v else None for k, v in stats.items()}
+
+
+def batch_kl(new_logp: torch.Tensor, old_logp: torch.Tensor, mask: torch.Tensor | None = None) -> float:
+    """The k3 estimate of KL(old || new) over a batch (KL-PPO's penalty update)."""
+    log_ratio = new_logp - old_logp
+    return float(masked_mean((log_ratio.exp() - 1) - log_ratio, mask))
+
+
+# ---------------------------------------------------------------------------- the trainer base
+class BaseTrainer:
+    """The run loop, the threshold step, checkpoints and resume, shared by both trainers.
+
+    A subclass sets, in ``__init__``: ``cfg``, ``run`` (a :class:`RunDir`, or None for a run
+    without files), ``model``, ``optimizer``, ``objective``, ``schedules`` (one per threshold),
+    ``np_rng`` (its numpy Generator), then calls :meth:`_init_counters`; and implements
+    :meth:`iteration_step`, :meth:`_extra_state` / :meth:`_load_extra_state` (what only it has:
+    normalisers, env replay state) and :meth:`close`.
+    """
+
+    kind: ClassVar[str] = ""
+    cfg: Any
+    run: RunDir | None
+    model: torch.nn.Module
+    optimizer: torch.optim.Optimizer
+    objective: Objective
+    schedules: list[EpsilonSchedule]
+    np_rng: np.random.Generator
+
+    def _init_counters(self) -> None:
+        self.iteration = 0
+        self.global_step = 0
+        self.total_episodes = 0
+        self.elapsed = 0.0  # wall seconds of earlier sessions of this run (resume)
+        self.recent_returns: deque[float] = deque(maxlen=100)
+        self.last_diag: dict[str, float | None] = {}
+
+    # ---- one iteration: implemented by each trainer -----------------------------------
+    def iteration_step(self) -> dict[str, Any]:
+        raise NotImplementedError
+
+    def close(self) -> None:
+        pass
+
+    # ---- pieces every iteration uses ------------------------------------------------
+    def anneal_learning_rate(self) -> None:
+        """Linear decay to 0 over the budget (re-anchored to the new budget when a run is
+        extended, as SB3's ``learn(..., reset_num_timesteps=False)``)."""
+        if self.cfg.anneal_lr:
+            lr = self.cfg.learning_rate * (1.0 - self.iteration / self.cfg.num_iterations)
+            for g in self.optimizer.param_groups:
+                g["lr"] = lr
+
+    def step_schedules(self, signals: Sequence[TrainingSignals | None]) -> float:
+        """Update each schedule from its signals (None: it keeps its threshold this iteration),
+        each through :func:`checked_update`; return the seconds the rule took (timed inside the
+        run, so its share of an iteration is immune to what else the machine is doing)."""
+        t0 = time.perf_counter()
+        if self.objective.uses_epsilon:
+            for sched, sig in zip(self.schedules, signals, strict=True):
+                if sig is not None:
+                    checked_update(sched, sig)
+        return time.perf_counter() - t0
+
+    def schedule_metrics(self, names: Sequence[str] | None = None) -> dict[str, float]:
+        """``epsilon_<key>`` (one schedule) or ``epsilon_<key>/<agent>`` of every schedule's
+        diagnostics (PPO-BR: phi and rho), to see why a threshold moved."""
+        if not self.objective.uses_epsilon:
+            return {}
+        row: dict[str, float] = {}
+        for i, sched in enumerate(self.schedules):
+            suffix = f"/{names[i]}" if names else ""
+            for k, v in schedule_diagnostics(sched).items():
+                row[f"epsilon_{k}{suffix}"] = float(v)
+        return row
+
+    def diverged(self, what: str) -> TrainingDivergedError:
+        """The error for a run that stopped being finite, saying what is kept."""
+        ckpt = self.run.latest_checkpoint if self.run is not None else None
+        if ckpt is not None and ckpt.is_file():
+            kept = f"the last good checkpoint {ckpt} is kept"
+        elif ckpt is not None:
+            kept = (f"no checkpoint had been written yet (the first comes after iteration "
+                    f"{self.cfg.checkpoint_every}), so there is nothing to resume from")
+        else:
+            kept = "this run writes no checkpoints (no run directory)"
+        return TrainingDivergedError(f"{what} at iteration {self.iteration + 1}; training stopped, {kept}")
+
+    def loss_diverged(self, loss: float, pg: float, v: float) -> TrainingDivergedError:
+        return self.diverged(f"the loss became {loss} (policy {pg}, value {v})")
+
+    # ---- the loop --------------------------------------------------------------------
+    def iterate(self) -> dict[str, Any]:
+        """One PPO iteration (the name the multi-agent trainer used)."""
+        return self.iteration_step()
+
+    def train(self, until_step: int | None = None, max_iterations: int | None = None) -> list[dict[str, Any]]:
+        """Train to ``total_timesteps``; or stop early, in whole iterations, once ``until_step``
+        env steps are done or ``max_iterations`` more iterations have run. A checkpoint is
+        written every ``checkpoint_every`` iterations and where training stops, so a later
+        ``--resume`` continues exactly. Returns the metrics rows."""
+        cfg = self.cfg
+        stop = cfg.num_iterations
+        if max_iterations is not None:
+            stop = min(stop, self.iteration + max_iterations)
+        logger = None
+        if self.run is not None:
+            logger = MetricsLogger(self.run, total_steps=cfg.num_iterations * cfg.batch_size,
+                                   resume_iteration=self.iteration if (cfg.resume or self.iteration) else None,
+                                   resume_step=self.global_step, tensorboard=cfg.tensorboard,
+                                   progress=cfg.progress)
+        rows = []
+        try:
+            while self.iteration < stop:
+                if until_step is not None and self.global_step >= until_step:
+                    break
+                row = self.iteration_step()
+                rows.append(row)
+                if logger is not None:
+                    logger.log(row)
+                    early = until_step is not None and self.global_step >= until_step
+                    if (self.iteration % cfg.checkpoint_every == 0 or early or self.iteration == stop
+                            or self.iteration == cfg.num_iterations):
+                        logger.sync()
+                        self.save()
+        finally:
+            if logger is not None:
+                logger.close()
+        return rows
+
+    # ---- checkpoints: one schema --------------------------------------------------------
+    def config_record(self) -> dict[str, Any]:
+        return self.cfg.to_dict()
+
+    def _extra_state(self) -> dict[str, Any]:
+        return {}
+
+    def _load_extra_state(self, extra: dict[str, Any]) -> None:
+        pass
+
+    def state_payload(self) -> dict[str, Any]:
+        return {
+            "kind": self.kind,
+            "format": CHECKPOINT_FORMAT,
+            "config": self.config_record(),
+            "counters": {"iteration": self.iteration, "global_step": self.global_step,
+                         "episodes": self.total_episodes, "time_s": self.elapsed},
+            "model": self.model.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "schedules": [s.state_dict() for s in self.schedules],
+            "objective": self.objective.state_dict(),
+            "recent_returns": list(self.recent_returns),
+            "last_diag": dict(self.last_diag),
+            "rng": rng_state(),
+            "np_rng": numpy_rng_to_json(self.np_rng),
+            "extra": self._extra_state(),
+        }
+
+    def save(self, path: str | os.PathLike[str] | None = None) -> Path:
+        """Write a checkpoint (default ``RUN_DIR/checkpoints/latest.pt``), atomically."""
+        if path is None:
+            if self.run is None:
+                raise ValueError("this run has no run directory: pass a path to save()")
+            path = self.run.latest_checkpoint
+        return save_checkpoint(path, self.state_payload())
+
+    def load_for_resume(self, path: str | os.PathLike[str]) -> None:
+        """Restore everything :meth:`state_payload` wrote, into the live objects (so a
+        user's own schedule objects resume too)."""
+        ck = upgrade_checkpoint(load_checkpoint(path))
+        if ck.get("kind") != self.kind:
+            raise CheckpointError(f"{path} is a {ck.get('kind')!r} checkpoint, not a {self.kind!r} one")
+        if len(ck["schedules"]) != len(self.schedules):
+            raise CheckpointError(f"{path} has {len(ck['schedules'])} schedule(s); this run has "
+                                  f"{len(self.schedules)}")
+        try:
+            self.model.load_state_dict(ck["model"])
+            self.optimizer.load_state_dict(ck["optimizer"])
+            for sched, state in zip(self.schedules, ck["schedules"]):
+                sched.load_state_dict(state)
+            if self.objective.state_dict() is not None:
+                self.objective.load_state_dict(ck["objective"])
+            c = ck["counters"]
+            self.iteration, self.global_step = int(c["iteration"]), int(c["global_step"])
+            self.total_episodes, self.elapsed = int(c["episodes"]), float(c["time_s"])
+            self.recent_returns = deque((float(x) for x in ck["recent_returns"]), maxlen=100)
+            self.last_diag = dict(ck["last_diag"])
+            self.np_rng = numpy_rng_from_json(ck["np_rng"])
+            self._load_extra_state(ck["extra"])
+            set_rng_state(ck["rng"])  # last: replaying the envs must not disturb it
+        except (KeyError, RuntimeError, ValueError, TypeError) as exc:
+            if isinstance(exc, CheckpointError):
+                raise
+            raise CheckpointError(
+                f"{path} does not match this run ({type(exc).__name__}: "
+                f"{str(exc).splitlines()[0] if str(exc) else ''})") from None
+
+
+def upgrade_checkpoint(ck: dict[str, Any]) -> dict[str, Any]:
+    """Read a checkpoint written before the shared core (format 1) into today's schema."""
+    import json
+
+    if ck.get("format") == CHECKPOINT_FORMAT:
+        return ck
+    if ck.get("format") is not None:
+        raise CheckpointError(f"checkpoint format {ck.get('format')} is newer than this ppobr "
+                              f"({CHECKPOINT_FORMAT}); upgrade ppobr to load it")
+    try:
+        if ck.get("kind") == "ppo":
+            loads = (lambda x: None if x is None else json.loads(x))
+            envs = ck["envs"]
+            return {
+                "kind": "ppo", "format": CHECKPOINT_FORMAT, "config": json.loads(ck["config"]),
+                "counters": dict(ck["counters"]), "model": ck["net"], "optimizer": ck["optimizer"],
+                "schedules": [json.loads(ck["schedule"])], "objective": loads(ck.get("kl_penalty")),
+                "recent_returns": ck["recent_returns"], "last_diag": json.loads(ck["last_diag"]),
+                "rng": ck["rng"], "np_rng": ck["action_rng"],
+                "extra": {"obs_norm": loads(ck.get("obs_norm")), "reward_scaler": loads(ck.get("reward_scaler")),
+                          "envs": envs},
+            }
+        if ck.get("kind") == "marl":
+            return {
+                "kind": "marl", "format": CHECKPOINT_FORMAT, "config": ck["config"],
+                "counters": {"iteration": ck["iteration"], "global_step": ck["global_step"],
+                             "episodes": 0, "time_s": ck["elapsed"]},
+                "model": ck["model"], "optimizer": ck["optimizer"], "schedules": ck["schedules"],
+                "objective": None, "recent_returns": ck["recent_returns"], "last_diag": ck["last_diag"],
+                "rng": ck["rng"], "np_rng": ck["np_rng"],
+                "extra": {"value_norm": ck["value_norm"], "envs": ck["envs"]},
+            }
+    except KeyError as exc:
+        raise CheckpointError(f"the checkpoint lacks {exc}; it is not a ppobr checkpoint") from None
+    raise CheckpointError(f"unknown checkpoint kind {ck.get('kind')!r}")
+
+
+def check_finite_metric(name: str, value: float) -> None:
+    if not math.isfinite(value):
+        raise TrainingDivergedError(f"{name} became {value}")
