@@ -213,6 +213,10 @@ def _run_local(todo: list[RunSpec], results: Path, jobs: int, timeout: float | N
 
     import ppobr.cli  # noqa: F401  (pre-import for the forked children)
     import ppobr.ppo.trainer  # noqa: F401
+    try:  # the multi-agent trainer too, so every run of a suite uses the code it started with
+        import ppobr.marl.trainer  # noqa: F401
+    except ImportError:
+        pass
 
     ctx = mp.get_context("fork")
     queue = list(todo)

@@ -28,7 +28,14 @@ import numpy as np
 import torch
 from gymnasium import spaces
 
-from ppobr.schedules import EpsilonSchedule, TrainingSignals, as_schedule, schedule_from_state
+from ppobr.schedules import (
+    EpsilonSchedule,
+    TrainingSignals,
+    as_schedule,
+    checked_update,
+    schedule_diagnostics,
+    schedule_from_state,
+)
 
 try:  # SB3 >= 2.4 ships a picklable constant schedule class; older ones only had a closure.
     from stable_baselines3.common.utils import ConstantSchedule as _SB3Constant
@@ -163,16 +170,16 @@ class PPOBRCallback(BaseCallback):
             action_dims=self._action_dims,
             episode_returns=tuple(self._new_episode_returns()),
         )
-        eps = float(self.schedule.update(signals))
+        eps = checked_update(self.schedule, signals)
         self._install(eps)
         self.iteration += 1
         self.logger.record("train/epsilon", eps)
+        for k, v in schedule_diagnostics(self.schedule).items():
+            self.logger.record(f"train/epsilon_{k}", v)
         self.logger.record("train/ppobr_entropy", entropy)
 
     # -- helpers --------------------------------------------------------------------------------
     def _install(self, eps: float) -> None:
-        if not (math.isfinite(eps) and eps > 0):
-            raise ValueError(f"the schedule returned clip threshold {eps!r}; it must be finite > 0")
         self.model.clip_range = _SB3Constant(eps) if _SB3Constant is not None else _FixedClipRange(eps)
         self.history.append(eps)
 

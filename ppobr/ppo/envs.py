@@ -80,13 +80,15 @@ def check_spaces(obs_space: spaces.Space, act_space: spaces.Space, env_id: str) 
 
 
 class FireOnReset(gym.Wrapper):
-    """Press FIRE after reset, for games that wait for it (Breakout, Pong...)."""
+    """Press FIRE, then action 2, after reset, for games that wait for it (Breakout, Pong...):
+    the sequence of the classic fire-reset wrapper that CleanRL's Atari figures were made with."""
 
     def reset(self, **kwargs: Any):
         obs, info = self.env.reset(**kwargs)
-        obs, _, terminated, truncated, info = self.env.step(1)
-        if terminated or truncated:
-            obs, info = self.env.reset(**kwargs)
+        for action in (1, 2):
+            obs, _, terminated, truncated, info = self.env.step(action)
+            if terminated or truncated:
+                obs, info = self.env.reset(**kwargs)
         return obs, info
 
 
@@ -118,10 +120,13 @@ class LifeLossTerminal(gym.Wrapper):
         return obs, info
 
 
-def _atari_env(env_id: str, env_kwargs: dict[str, Any], render_mode: str | None) -> gym.Env:
+def _atari_env(env_id: str, env_kwargs: dict[str, Any], render_mode: str | None,
+               sticky_actions: bool = False) -> gym.Env:
     from gymnasium.wrappers import AtariPreprocessing, FrameStackObservation, TransformReward
 
-    kwargs = {"frameskip": 1, **env_kwargs}  # AtariPreprocessing does the frame skipping
+    # AtariPreprocessing does the frame skipping; sticky actions (ALE v5's default 0.25) only
+    # when asked, as in the CleanRL setting the Pong reference numbers come from
+    kwargs = {"frameskip": 1, "repeat_action_probability": 0.25 if sticky_actions else 0.0, **env_kwargs}
     env = gym.make(env_id, render_mode=render_mode, **kwargs)
     env = gym.wrappers.RecordEpisodeStatistics(env)  # innermost: real game returns
     env = AtariPreprocessing(env, noop_max=30, frame_skip=4, screen_size=84,
@@ -135,12 +140,12 @@ def _atari_env(env_id: str, env_kwargs: dict[str, Any], render_mode: str | None)
 
 
 def make_env(env_id: str, env_kwargs: dict[str, Any] | None = None,
-             render_mode: str | None = None) -> gym.Env:
+             render_mode: str | None = None, sticky_actions: bool = False) -> gym.Env:
     """One env with episode statistics recorded on the raw (unclipped, unscaled) reward."""
     env_kwargs = dict(env_kwargs or {})
     check_env_id(env_id)
     if is_atari(env_id):
-        return _atari_env(env_id, env_kwargs, render_mode)
+        return _atari_env(env_id, env_kwargs, render_mode, sticky_actions)
     try:
         extra = {} if render_mode is None else {"render_mode": render_mode}
         env = gym.make(env_id, **extra, **env_kwargs)
@@ -150,5 +155,5 @@ def make_env(env_id: str, env_kwargs: dict[str, Any] | None = None,
 
 
 def env_factory(env_id: str, env_kwargs: dict[str, Any] | None = None,
-                render_mode: str | None = None) -> Callable[[], gym.Env]:
-    return lambda: make_env(env_id, env_kwargs, render_mode)
+                render_mode: str | None = None, sticky_actions: bool = False) -> Callable[[], gym.Env]:
+    return lambda: make_env(env_id, env_kwargs, render_mode, sticky_actions)

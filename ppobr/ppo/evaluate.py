@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import os
 from pathlib import Path
 from typing import Any
@@ -60,7 +59,7 @@ def load_policy(path: str | os.PathLike[str]) -> Policy:
     if ckpt.get("kind") != "ppo":
         raise CheckpointError(f"{ckpt_path} is not a single-agent ppobr checkpoint")
     cfg = PPOConfig.from_dict(ckpt["config"])
-    env = make_env(cfg.env, cfg.env_kwargs_dict())
+    env = make_env(cfg.env, cfg.env_kwargs_dict(), sticky_actions=cfg.sticky_actions)
     obs_space, act_space = env.observation_space, env.action_space
     env.close()
     net = build_actor_critic(obs_space, act_space, atari=is_atari(cfg.env), hidden=tuple(cfg.hidden_sizes))
@@ -78,7 +77,8 @@ def load_policy(path: str | os.PathLike[str]) -> Policy:
 def evaluate_policy(policy: Policy, episodes: int, seed: int, deterministic: bool = True,
                     video: str | None = None) -> list[float]:
     cfg = policy.config
-    env = make_env(cfg.env, cfg.env_kwargs_dict(), render_mode="rgb_array" if video else None)
+    env = make_env(cfg.env, cfg.env_kwargs_dict(), render_mode="rgb_array" if video else None,
+                   sticky_actions=cfg.sticky_actions)
     if video:
         from gymnasium.wrappers import RecordVideo
 

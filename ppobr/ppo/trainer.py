@@ -10,11 +10,9 @@ log, checkpoint.
 
 from __future__ import annotations
 
-import json
 import math
 import random
 import time
-import warnings
 from dataclasses import dataclass, replace
 from typing import Any
 
@@ -98,7 +96,8 @@ class PPOTrainer(BaseTrainer):
         self.np_rng = np.random.default_rng(cfg.seed)  # the rollout policy's action sampling
 
         self.atari = is_atari(cfg.env)
-        self.pool = EnvPool(env_factory(cfg.env, self._env_kwargs()), cfg.num_envs, cfg.seed)
+        self.pool = EnvPool(env_factory(cfg.env, cfg.env_kwargs_dict(), sticky_actions=cfg.sticky_actions),
+                            cfg.num_envs, cfg.seed)
         self.obs_space: spaces.Box = self.pool.single_observation_space
         self.act_space = self.pool.single_action_space
         self.discrete = isinstance(self.act_space, spaces.Discrete)
@@ -125,12 +124,6 @@ class PPOTrainer(BaseTrainer):
     @property
     def rng(self) -> np.random.Generator:
         return self.np_rng
-
-    def _env_kwargs(self) -> dict[str, Any]:
-        kw = self.cfg.env_kwargs_dict()
-        if is_atari(self.cfg.env):
-            kw.setdefault("repeat_action_probability", 0.25 if self.cfg.sticky_actions else 0.0)
-        return kw
 
     # ---- run directory ---------------------------------------------------------------
     def _prepare_run_dir(self) -> None:
