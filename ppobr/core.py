@@ -206,7 +206,8 @@ def update_epochs(
 
     ``batch`` holds tensors with the sample axis first: ``logp``, ``adv``, ``ret``, ``value``
     (the rollout's values, for value clipping), optional ``mask`` (which samples count; a
-    minibatch without any is skipped) and whatever ``forward`` reads. Each epoch draws
+    minibatch without any is skipped), optional ``value_mask`` (which samples the value loss
+    counts, when it differs from ``mask``) and whatever ``forward`` reads. Each epoch draws
     ``permutation(n)`` and walks it in contiguous minibatches. ``on_nonfinite(loss, policy,
     value)`` builds the error raised when the loss stops being finite.
     """
@@ -230,7 +231,8 @@ def update_epochs(
             if settings.norm_adv:
                 adv = normalize_advantages(adv, mask)
             pg = objective.loss(new_logp, part["logp"], adv, epsilon, mask)
-            v_loss = value_loss(new_value, part["ret"], part["value"], clip=settings.value_clip, mask=mask)
+            v_loss = value_loss(new_value, part["ret"], part["value"], clip=settings.value_clip,
+                                mask=part.get("value_mask", mask))
             ent = entropy.mean() if mask is None else masked_mean(entropy, mask)
             loss = pg.loss - settings.ent_coef * ent + settings.vf_coef * v_loss
             if not torch.isfinite(loss):

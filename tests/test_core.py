@@ -197,3 +197,35 @@ def test_atari_preset_has_no_sticky_actions_and_fire_reset_presses_fire_then_2()
     rec = Recorder()
     FireOnReset(rec).reset()
     assert rec.actions == [1, 2]
+
+
+def test_dead_agents_zero_state_keeps_dead_agents_in_the_value_loss(tmp_path):
+    # the toy env kills agent_1 at step 3 of every 12-step episode: masked (the default) drops
+    # its later rows, MAPPO's zero-state rule keeps them for the critic with the team's reward
+    toy = dict(env="ppobr.marl.toy", env_kwargs='{"n_actions": [3, 3], "max_cycles": 12, "die_at": {"agent_1": 3}}',
+               num_envs=2, num_steps=24, num_minibatches=2, update_epochs=2, hidden_size=16, seed=2,
+               total_timesteps=4 * 48, **QUIET)
+    masked = MARLTrainer(MARLConfig(**toy)).train()
+    zero = MARLTrainer(MARLConfig(dead_agents="zero-state", **toy)).train()
+    assert all(r["agent_steps"] < 2 * 48 for r in masked)  # agent_1 really is dead most of the time
+    assert [r["policy_loss"] for r in zero] != [r["policy_loss"] for r in masked]
+    assert zero[0]["episode_return_mean"] == masked[0]["episode_return_mean"]  # same first rollout
+
+
+def test_dead_agents_zero_state_on_kaz_trains_and_resumes_exactly(tmp_path):
+    kw = dict(env="pettingzoo.butterfly.knights_archers_zombies", env_kwargs='{"max_cycles": 60}',
+              num_envs=2, num_steps=48, num_minibatches=2, update_epochs=1, hidden_size=32, seed=2,
+              total_timesteps=4 * 96, checkpoint_every=1, dead_agents="zero-state", **QUIET)
+    full = MARLTrainer(MARLConfig(run_dir=str(tmp_path / "z"), **kw))
+    full.train()
+    full.close()
+    part = MARLTrainer(MARLConfig(run_dir=str(tmp_path / "p"), **kw))
+    part.train(max_iterations=2)
+    part.close()
+    resumed = MARLTrainer(MARLConfig(run_dir=str(tmp_path / "p"), resume=True, **kw))
+    resumed.train()
+    resumed.close()
+    a, b = strip(read_metrics(tmp_path / "z")), strip(read_metrics(tmp_path / "p"))
+    assert len(a) == 4 and a == b
+    with pytest.raises(ValueError, match="dead_agents='sometimes' is invalid"):
+        MARLConfig(dead_agents="sometimes")

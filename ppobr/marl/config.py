@@ -59,6 +59,11 @@ class MARLConfig(TrainConfig):
     per_agent: bool = True
     """One schedule per agent fed that agent's own entropy and returns, or one shared schedule
     fed the team's."""
+    dead_agents: Literal["mask", "zero-state"] = "mask"
+    """mask: a dead agent's steps leave every loss (PettingZoo's semantics: it has no
+    observation). zero-state: MAPPO's rule, it stays in the batch with a zero observation and
+    its id; its actions count in no policy loss, its value target follows the team's reward
+    (the mean over the agents that acted) until the team's episode ends."""
     value_norm: bool = True
     """Train the critic on running-normalised returns (MAPPO's value normalisation)."""
     fresh_env_per_episode: bool = True
@@ -90,6 +95,8 @@ class MARLConfig(TrainConfig):
 
     def validate(self, partial: bool = False) -> None:
         super().validate(partial)
+        if self.dead_agents not in ("mask", "zero-state"):
+            raise self._bad("dead_agents", "choose mask or zero-state")
         if not isinstance(self.hidden_size, int) or isinstance(self.hidden_size, bool) or self.hidden_size < 1:
             raise self._bad("hidden_size", "use an integer >= 1")
 

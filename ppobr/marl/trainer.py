@@ -179,6 +179,8 @@ class MARLTrainer(BaseTrainer):
         term_buf = torch.zeros(T, E, A, dtype=torch.bool)
         trunc_buf = torch.zeros(T, E, A, dtype=torch.bool)
         boot_buf = torch.zeros(T, E, A)  # V(final obs) of truncated agents
+        boot_all = torch.zeros(T, E, A)  # V(final obs) of every agent where a copy truncated
+        reset_buf = torch.zeros(T, E, dtype=torch.bool)  # the copy's episode ended at this step
         episodes = []
         cur: VecStep = self.current
         for t in range(T):
@@ -202,7 +204,10 @@ class MARLTrainer(BaseTrainer):
                     fstate = torch.from_numpy(np.where(cur.reset_mask[:, None], cur.final_state, cur.state))
                 with torch.no_grad():
                     fv = agent.value(self._critic_in(torch.from_numpy(cur.final_obs), fstate))
-                boot_buf[t] = self.value_norm.denormalize(fv) * trunc_buf[t]
+                boot_all[t] = self.value_norm.denormalize(fv)
+                boot_buf[t] = boot_all[t] * trunc_buf[t]
+            if cur.reset_mask is not None:
+                reset_buf[t] = torch.from_numpy(cur.reset_mask)
             episodes.extend(cur.episodes)
         self.current = cur
         self.global_step += T * E
@@ -233,13 +238,29 @@ class MARLTrainer(BaseTrainer):
         eps = self.epsilons()
 
         # ---- 3. advantages (in return units; the critic works in normalised units)
-        values = self.value_norm.denormalize(vnorm_buf) * alive_f
-        next_values = torch.cat([values[1:], self.value_norm.denormalize(last_v).unsqueeze(0)])
-        next_values = torch.where(trunc_buf, boot_buf, next_values)
-        dead_or_term = term_buf | ~alive_buf  # a dead step ends the recursion like a terminal
-        adv, ret = compute_gae(rew_buf, values, next_values, dead_or_term, trunc_buf,
-                               cfg.gamma, cfg.gae_lambda)
-        self.value_norm.update(ret, alive_buf)
+        if cfg.dead_agents == "mask":
+            values = self.value_norm.denormalize(vnorm_buf) * alive_f
+            next_values = torch.cat([values[1:], self.value_norm.denormalize(last_v).unsqueeze(0)])
+            next_values = torch.where(trunc_buf, boot_buf, next_values)
+            dead_or_term = term_buf | ~alive_buf  # a dead step ends the recursion like a terminal
+            adv, ret = compute_gae(rew_buf, values, next_values, dead_or_term, trunc_buf,
+                                   cfg.gamma, cfg.gae_lambda)
+            value_rows = alive_buf
+        else:
+            # MAPPO's rule: a dead agent stays in the batch (zero observation + its id); its
+            # reward is the team's (the mean over the agents that acted) and its episode is the
+            # team's, so its value target follows the team until the copy's episode ends
+            team_rew = (rew_buf * alive_f).sum(-1, keepdim=True) / alive_f.sum(-1, keepdim=True).clamp(min=1)
+            rewards = torch.where(alive_buf, rew_buf, team_rew)
+            team_trunc = (reset_buf & trunc_buf.any(-1)).unsqueeze(-1).expand(T, E, A)
+            team_term = (reset_buf.unsqueeze(-1) & ~team_trunc).expand(T, E, A)
+            values = self.value_norm.denormalize(vnorm_buf)
+            next_values = torch.cat([values[1:], self.value_norm.denormalize(last_v).unsqueeze(0)])
+            next_values = torch.where(team_trunc, boot_all, next_values)
+            adv, ret = compute_gae(rewards, values, next_values, team_term, team_trunc,
+                                   cfg.gamma, cfg.gae_lambda)
+            value_rows = torch.ones_like(alive_buf)
+        self.value_norm.update(ret, value_rows)
         ret_norm = self.value_norm.normalize(ret)
 
         # ---- 4. epochs x minibatches (the shared core; a sample is one env-time step, all its agents)
@@ -250,6 +271,8 @@ class MARLTrainer(BaseTrainer):
             "logp": logp_buf.reshape(B, A), "adv": adv.reshape(B, A), "ret": ret_norm.reshape(B, A),
             "value": vnorm_buf.reshape(B, A), "mask": alive_buf.reshape(B, A),
         }
+        if cfg.dead_agents == "zero-state":  # the critic also learns from the dead rows
+            batch["value_mask"] = value_rows.reshape(B, A)
         if state_buf is not None:
             batch["state"] = state_buf.reshape(B, -1)
 
@@ -274,7 +297,7 @@ class MARLTrainer(BaseTrainer):
 
         # ---- 5. the metrics row
         self.recent_returns.extend(ep.team_mean for ep in episodes)
-        explained = explained_variance(ret[alive_buf], values[alive_buf])
+        explained = explained_variance(ret[value_rows], values[value_rows])
         dt = time.perf_counter() - t_start
         self.elapsed += dt
         row: dict[str, Any] = {
