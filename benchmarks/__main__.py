@@ -34,7 +34,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     rep = sub.add_parser("report", help="write RESULTS/report.md and RESULTS/figures/")
     rep.add_argument("results")
     rep.add_argument("-o", "--output", default=None)
-    sm = sub.add_parser("summary", help="one Markdown table: each PPO-BR variant vs its baseline, over results dirs")
+    sm = sub.add_parser("summary", help="one Markdown table: each method vs what it is compared against, over results dirs")
     sm.add_argument("results", nargs="+")
     sub.add_parser("list", help="suites, tasks and methods")
     args = p.parse_args(list(sys.argv[1:] if argv is None else argv))
@@ -48,6 +48,11 @@ def main(argv: Sequence[str] | None = None) -> int:
                 print(f"  tasks: {', '.join(s.tasks)}")
                 for kind, ms in s.methods.items():
                     print(f"  {kind} methods: {', '.join(ms)}")
+            print("methods (role; compared against):")
+            for m in suites.METHODS.values():
+                versus = f"; vs {', '.join(m.versus)}" if m.versus else "; the reference"
+                print(f"  {m.name} [{m.family}, {m.role}{versus}]"
+                      f"  {m.description}")
             return 0
         if args.cmd == "run":
             from benchmarks.runner import run_specs

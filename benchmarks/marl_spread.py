@@ -42,7 +42,7 @@ OURS = {
     "mappo-ppobr-per-agent": dict(algo="mappo", schedule="ppobr", per_agent=True),
 }
 SB3 = {
-    # same gamma as ours; and the configuration of ANCHORS.md (SB3's default gamma 0.99)
+    # same gamma as ours; and SB3's own default, gamma 0.99
     "sb3-supersuit": dict(gamma=0.95),
     "sb3-supersuit-g0.99": dict(gamma=0.99),
 }
@@ -169,7 +169,7 @@ def grid(args: argparse.Namespace) -> None:
     names = args.only or ["random", *OURS, *SB3]
     jobs = [(n, s, args.steps) for n in names for s in args.seeds
             if args.force or not (RUNS / f"{n}-s{s}.json").exists()]
-    # random first (instant), SB3 with our gamma next, ours, and the ANCHORS SB3 config last
+    # random first (instant), SB3 with our gamma next, ours, and SB3 at its default gamma last
     rank = {n: i for i, n in enumerate(["random", "sb3-supersuit", *OURS, "sb3-supersuit-g0.99"])}
     jobs.sort(key=lambda j: rank[j[0]])
     with ProcessPoolExecutor(max_workers=args.workers) as pool:

@@ -10,7 +10,7 @@ Definitions (the same for every method):
 * **convergence step** — the first env step at which the smoothed return reaches
   ``R_low + 0.9 (R_ref - R_low)`` and never falls more than 10% below it afterwards, where
   ``R_low`` is the mean initial return of the task's runs and ``R_ref`` the median final return
-  of the task's baseline (PPO; IPPO; TRL PPO). Runs that never get there are "not converged"
+  of the task's reference method (PPO; IPPO; TRL PPO: ``suites.reference``). Runs that never get there are "not converged"
   and shown as such (k/n converged), never dropped.
 * **normalised score** — ``(R - R_low) / (R_high - R_low)``, ``R_high`` the best final return of
   any run of the task; aggregates (IQM, probability of improvement, profiles) use it.
@@ -34,20 +34,21 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from benchmarks import stats
+from benchmarks.suites import METHODS, comparisons, reference
 
-__all__ = ["load_summaries", "build_report", "summary_table", "BASELINE"]
+__all__ = ["load_summaries", "build_report", "summary_table"]
 
-BASELINE = {
-    "ppo-wide": "ppo", "ppobr-plateau": "ppo", "ppobr-progress": "ppo", "entropy-only": "ppo", "reward-only": "ppo",
-    "anneal": "ppo", "kl-ppo": "ppo",
-    "ippo-ppobr-shared": "ippo", "ippo-ppobr-per-agent": "ippo", "mappo": "ippo",
-    "mappo-ppobr-shared": "mappo", "mappo-ppobr-per-agent": "mappo",
-    "ppobr-ppo": "trl-ppo", "ppobr-ppo-token": "trl-ppo", "grpo": "trl-ppo",
-    "grpo-ppobr": "grpo", "grpo-ppobr-token": "grpo",
-}
-PRIMARY = {"gym": "ppo", "marl": "ippo", "lm": "trl-ppo"}
-CONTROL = {"ppobr-plateau": "ppo-wide", "ppobr-progress": "ppo-wide", "entropy-only": "ppo-wide"}
-"""Second comparisons: PPO-BR against a constant clip as wide as PPO-BR's starting threshold."""
+
+def _ordered(methods) -> list[str]:
+    """Methods in the suites' declaration order; names the suites do not declare go last."""
+    known = [m for m in METHODS if m in methods]
+    return known + sorted(m for m in set(methods) if m not in METHODS)
+
+
+def _baseline(method: str) -> str | None:
+    """The method's own baseline (the first it is compared against), if the suites declare one."""
+    m = METHODS.get(method)
+    return m.versus[0] if m and m.versus else None
 
 
 def load_summaries(results: str | Path) -> tuple[dict[str, Any], list[dict[str, Any]]]:
@@ -103,7 +104,7 @@ class TaskStats:
         inits = [r["initial_return"] for r in self.ok if r.get("initial_return") is not None]
         self.r_low = statistics.fmean(inits) if inits else 0.0
         self.r_high = max(finals) if finals else 1.0
-        base = self.by_method.get(PRIMARY.get(self.kind, ""), []) or self.ok
+        base = self.by_method.get(reference(self.kind) or "", []) or self.ok
         self.r_ref = statistics.median(r["final_return"] for r in base) if base else self.r_high
         self.threshold = self.r_low + 0.9 * (self.r_ref - self.r_low)
 
@@ -235,12 +236,6 @@ def _profile_figure(norm_scores: dict[str, dict[str, list[float]]], fig_dir: Pat
     return "performance_profiles.png"
 
 
-def _variants(methods: list[str], rows: dict[str, Any]) -> list[tuple[str, str]]:
-    """(PPO-BR-style method, its baseline) pairs present in ``rows``, then the wide-clip controls."""
-    pairs = [(m, BASELINE[m]) for m in methods if "ppobr" in m and BASELINE.get(m) in rows]
-    return pairs + [(m, CONTROL[m]) for m in methods if m in CONTROL and CONTROL[m] in rows]
-
-
 class Claim(NamedTuple):
     name: str
     text: str
@@ -305,9 +300,10 @@ def _aggregate_table(task_stats: dict[str, TaskStats], norm_scores: dict[str, di
     """IQM with stratified-bootstrap CI, P(improvement) and paired Wilcoxon, one row per method."""
     lines = ["| method | tasks | runs | IQM [95% stratified bootstrap CI] | P(method > baseline) | "
              "Wilcoxon vs baseline (paired by task, seed) |", "|---|---|---|---|---|---|"]
-    rows = [(m, BASELINE.get(m), m) for m in method_order if m in norm_scores]
-    rows += [(m, CONTROL[m], f"{m} vs {CONTROL[m]}") for m in method_order
-             if m in norm_scores and CONTROL.get(m) in norm_scores]
+    # one row per method against its own baseline, then its further comparisons
+    rows = [(m, _baseline(m), m) for m in method_order if m in norm_scores]
+    rows += [(m, b, f"{m} vs {b}") for m, b in comparisons([m for m in method_order if m in norm_scores])
+             if b != _baseline(m)]
     for m, b, label in rows:
         sc = norm_scores[m]
         point, lo, hi = stats.stratified_bootstrap_ci(sc)
@@ -330,7 +326,8 @@ def _aggregate_table(task_stats: dict[str, TaskStats], norm_scores: dict[str, di
 
 
 def summary_table(results_dirs: list[str | Path]) -> str:
-    """One Markdown table over several results directories: each PPO-BR variant vs its baseline.
+    """One Markdown table over several results directories: each method vs what it is compared
+    against (``Method.versus``).
 
     ``python -m benchmarks summary DIR [DIR ...]``; the README's results table is its output.
     """
@@ -349,8 +346,7 @@ def summary_table(results_dirs: list[str | Path]) -> str:
             if task in pooled:
                 raise ValueError(f"task {task!r} appears in more than one results directory")
             pooled[task] = ts
-            order = [m for m in BASELINE if m in ts.by_method] + [m for m in PRIMARY.values() if m in ts.by_method]
-            base_rows = {m: ts.method_row(m) for m in dict.fromkeys(order)}
+            base_rows = {m: ts.method_row(m) for m in _ordered(ts.by_method)}
             dg = _digits(ts.r_low, ts.r_ref)
             steps = statistics.median(r.get("global_step") or 0 for r in (ts.ok or runs))
             if ts.crashed:  # never silently dropped: say how many runs have no result to compare
@@ -358,7 +354,7 @@ def summary_table(results_dirs: list[str | Path]) -> str:
                 lines.append(f"| {manifest['suite']} / {manifest['scale']} | {task} | {_steps(steps)} | "
                              f"{len(ts.crashed)} of {len(runs)} runs | without a result: {crashed} crashed, "
                              f"{len(ts.crashed) - crashed} finished no episode | – | – | – | – | – | – |")
-            for m, b in _variants(list(base_rows), base_rows):
+            for m, b in comparisons(list(base_rows)):
                 r, br = base_rows[m], base_rows[b]
                 none = Claim("", "–", "–", "–")
                 got = {c.name: c for c in _claims(r, br, b, dg)}
@@ -375,7 +371,7 @@ def summary_table(results_dirs: list[str | Path]) -> str:
                     f"{conv.cell} | {var.cell} | {ovh.cell} | "
                     f"{ret.verdict.split(' ')[0]} · {var.verdict} · {conv.verdict} · {ovh_verdict} |")
     if not lines:
-        raise ValueError("no PPO-BR variant with its baseline in these results directories")
+        raise ValueError("no method with its baseline in these results directories")
     out = head + lines
     for kind in ("gym", "marl", "lm"):  # pooled over every directory given, per trainer family
         family = {t: ts for t, ts in pooled.items() if ts.kind == kind and ts.ok}
@@ -385,10 +381,9 @@ def summary_table(results_dirs: list[str | Path]) -> str:
         for t, ts in family.items():
             for m, runs in ts.by_method.items():
                 norm[m][t] = [ts.norm(r["final_return"]) for r in runs]
-        order = [m for m in [*PRIMARY.values(), *BASELINE] if m in norm]
         out += ["", f"Pooled over the {len(family)} {kind} tasks above (normalised score per task; "
                 "IQM, probability of improvement, Wilcoxon):", ""]
-        out += _aggregate_table(family, norm, list(dict.fromkeys(order)))
+        out += _aggregate_table(family, norm, _ordered(norm))
     return "\n".join(out) + "\n"
 
 
@@ -420,8 +415,7 @@ def build_report(results: str | Path, out: str | Path | None = None) -> Path:
     by_task: dict[str, list[dict]] = defaultdict(list)
     for r in rows:
         by_task[r["task"]].append(r)
-    method_order = list(dict.fromkeys(r["method"] for r in sorted(rows, key=lambda r: list(BASELINE).index(r["method"])
-                                                                        if r["method"] in BASELINE else -1)))
+    method_order = _ordered({r["method"] for r in rows})
     lines = [
         f"# Benchmark report: suite `{manifest['suite']}`, scale `{manifest['scale']}`",
         "",
@@ -457,7 +451,7 @@ def build_report(results: str | Path, out: str | Path | None = None) -> Path:
         base_rows = {m: ts.method_row(m) for m in methods}
         for m in methods:
             row = base_rows[m]
-            base = base_rows.get(BASELINE.get(m, ""), None)
+            base = base_rows.get(_baseline(m) or "", None)
             overhead = "–"
             if base and base["sps"] and row["sps"]:
                 overhead = f"{(base['sps'] / row['sps'] - 1) * 100:+.1f}%"
@@ -471,11 +465,11 @@ def build_report(results: str | Path, out: str | Path | None = None) -> Path:
         lines += [""]
         for fname in _plot_task(ts, methods, fig_dir):
             lines += [f"![{fname}](figures/{fname})", ""]
-        # the paper's claims, task by task, for each PPO-BR-style variant against its baseline
-        for m, b in _variants(methods, base_rows):
+        # the paper's claims, task by task, for each method against what it is compared with
+        for m, b in comparisons(methods):
             claims += [(c.name, task, m, c.text, c.verdict) for c in _claims(base_rows[m], base_rows[b], b, dg)]
 
-    lines += ["## The paper's claims, one row per task and PPO-BR variant", "",
+    lines += ["## The paper's claims, one row per task and comparison", "",
               "| claim | task | method | measured | verdict |", "|---|---|---|---|---|"]
     lines += [f"| {c} | {t} | {m} | {x} | {v} |" for c, t, m, x, v in claims]
     lines += ["", "Verdicts: *win* = the claim holds at the paper's size; *partial* = same direction, "

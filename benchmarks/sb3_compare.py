@@ -5,8 +5,8 @@
 Both arms are SB3 2.x ``PPO("MlpPolicy", env)`` with SB3's default hyperparameters (n_steps
 2048, batch 64, 10 epochs, lr 3e-4, clip 0.2) and the same seed; the only difference is
 ``callback=PPOBRCallback(PPOBRSchedule())`` in the PPO-BR arm. Per run it reports the mean
-return of the last 100 training episodes (SB3's ``rollout/ep_rew_mean``, the CleanRL /
-ANCHORS statistic), the mean return over *all* training episodes (an area-under-the-curve
+return of the last 100 training episodes (SB3's ``rollout/ep_rew_mean``, the statistic
+CleanRL reports), the mean return over *all* training episodes (an area-under-the-curve
 proxy for speed of learning), wall time and the thresholds used. Per env and arm: mean and
 std across seeds. Results go to ``benchmarks/results/integrations/sb3_compare.{md,json}``.
 """

@@ -11,20 +11,56 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
-__all__ = ["Task", "Method", "Suite", "SUITES", "SCALES", "METHODS", "get_suite", "RunSpec"]
+__all__ = ["Task", "Method", "Suite", "SUITES", "SCALES", "METHODS", "FAMILIES", "ROLES", "get_suite",
+           "RunSpec", "reference", "comparisons"]
 
 SCALES = ("smoke", "small", "paper")
+
+
+FAMILIES = ("gym", "marl", "lm")
+"""Trainer families: gym (``ppobr train``), marl (``ppobr train-marl``), lm (the TRL task)."""
+ROLES = ("baseline", "treatment", "ablation", "control", "alternative")
+"""What a method is in the comparison:
+
+* ``baseline`` — what others are measured against. The family's *reference* is its one baseline
+  that names no ``versus`` (PPO, IPPO, TRL PPO): the convergence threshold comes from it. Other
+  baselines (MAPPO, GRPO) are the baseline of their own PPO-BR variants and are themselves
+  compared with the reference.
+* ``treatment`` — PPO-BR in one of its forms;
+* ``ablation`` — PPO-BR with one of its two terms removed (the paper's entropy-only and
+  reward-guided baselines);
+* ``control`` — a method that tests another explanation of a treatment's effect (a constant clip
+  as wide as PPO-BR's starting threshold);
+* ``alternative`` — another published way to adapt the trust region (the paper's KL-PPO and
+  Annealed PPO baselines).
+"""
 
 
 @dataclass(frozen=True)
 class Method:
     name: str
     """Short name used in tables (e.g. ``ppobr-plateau``)."""
-    kind: str
+    family: str
     """Which trainer family the method belongs to: gym, marl or lm."""
     args: tuple[str, ...]
     """Extra command-line arguments that select the method."""
     description: str = ""
+    role: str = "treatment"
+    """One of ``ROLES``."""
+    versus: tuple[str, ...] = ()
+    """The methods of the same family this one is compared against, its own baseline first; the
+    report writes a row of the paper's claims for each. Empty only for the family's reference."""
+
+    def __post_init__(self) -> None:
+        if self.family not in FAMILIES:
+            raise ValueError(f"method {self.name!r}: family={self.family!r}; choose one of {FAMILIES}")
+        if self.role not in ROLES:
+            raise ValueError(f"method {self.name!r}: role={self.role!r}; choose one of {ROLES}")
+        if self.role != "baseline" and not self.versus:
+            raise ValueError(f"method {self.name!r}: a {self.role} names the method(s) it is compared "
+                             "against, its baseline first (versus=(\"ppo\",) for example)")
+        if self.name in self.versus:
+            raise ValueError(f"method {self.name!r}: versus names the method itself")
 
 
 @dataclass(frozen=True)
@@ -44,45 +80,97 @@ class Task:
 
 
 # ---- methods -------------------------------------------------------------------------
+# one entry per method, all of its meaning in the entry: declaration order is table order
 GYM_METHODS = {
     m.name: m for m in [
-        Method("ppo", "gym", ("--schedule", "constant"), "PPO, constant epsilon = eps0"),
+        Method("ppo", "gym", ("--schedule", "constant"), "PPO, constant epsilon = eps0",
+               role="baseline"),
         # PPO-BR starts at full entropy, eps0 (1 + lambda1 tanh 1) = 0.276 with the defaults,
         # and on short budgets stays near it: this control asks whether PPO-BR is more than a
         # wider constant clip
         Method("ppo-wide", "gym", ("--schedule", "constant:epsilon=0.276"),
-               "control: PPO, constant epsilon = 0.276, PPO-BR's threshold at the start"),
+               "control: PPO, constant epsilon = 0.276, PPO-BR's threshold at the start",
+               role="control", versus=("ppo",)),
         Method("ppobr-plateau", "gym", ("--schedule", "ppobr"),
-               "PPO-BR, contracts as reward progress stalls (the paper's prose; our default)"),
+               "PPO-BR, contracts as reward progress stalls (the paper's prose; our default)",
+               role="treatment", versus=("ppo", "ppo-wide")),
         Method("ppobr-progress", "gym", ("--schedule", "ppobr:contraction=progress"),
-               "PPO-BR, Eq. 6 literally (contracts while reward rises)"),
-        Method("entropy-only", "gym", ("--schedule", "entropy"), "ablation: lambda2 = 0"),
-        Method("reward-only", "gym", ("--schedule", "reward"), "ablation: lambda1 = 0"),
-        Method("anneal", "gym", ("--schedule", "anneal"), "Annealed PPO: eps0 -> 0 linearly"),
-        Method("kl-ppo", "gym", ("--schedule", "kl"), "adaptive KL penalty, no clipping"),
+               "PPO-BR, Eq. 6 literally (contracts while reward rises)",
+               role="treatment", versus=("ppo", "ppo-wide")),
+        # entropy-only widens like PPO-BR does at the start, so the wide clip controls it too;
+        # reward-only starts at eps0 and only contracts, so a wider clip is no control for it
+        Method("entropy-only", "gym", ("--schedule", "entropy"), "ablation: lambda2 = 0",
+               role="ablation", versus=("ppo", "ppo-wide")),
+        Method("reward-only", "gym", ("--schedule", "reward"), "ablation: lambda1 = 0",
+               role="ablation", versus=("ppo",)),
+        Method("anneal", "gym", ("--schedule", "anneal"), "Annealed PPO: eps0 -> 0 linearly",
+               role="alternative", versus=("ppo",)),
+        Method("kl-ppo", "gym", ("--schedule", "kl"), "adaptive KL penalty, no clipping",
+               role="alternative", versus=("ppo",)),
     ]
 }
 MARL_METHODS = {
     m.name: m for m in [
-        Method("ippo", "marl", ("--algo", "ippo", "--schedule", "constant")),
-        Method("ippo-ppobr-shared", "marl", ("--algo", "ippo", "--schedule", "ppobr", "--no-per-agent")),
-        Method("ippo-ppobr-per-agent", "marl", ("--algo", "ippo", "--schedule", "ppobr", "--per-agent")),
-        Method("mappo", "marl", ("--algo", "mappo", "--schedule", "constant")),
-        Method("mappo-ppobr-shared", "marl", ("--algo", "mappo", "--schedule", "ppobr", "--no-per-agent")),
-        Method("mappo-ppobr-per-agent", "marl", ("--algo", "mappo", "--schedule", "ppobr", "--per-agent")),
+        Method("ippo", "marl", ("--algo", "ippo", "--schedule", "constant"),
+               "IPPO, constant epsilon", role="baseline"),
+        Method("ippo-ppobr-shared", "marl", ("--algo", "ippo", "--schedule", "ppobr", "--no-per-agent"),
+               "IPPO, one PPO-BR threshold for the team", role="treatment", versus=("ippo",)),
+        Method("ippo-ppobr-per-agent", "marl", ("--algo", "ippo", "--schedule", "ppobr", "--per-agent"),
+               "IPPO, one PPO-BR threshold per agent", role="treatment", versus=("ippo",)),
+        Method("mappo", "marl", ("--algo", "mappo", "--schedule", "constant"),
+               "MAPPO (centralised critic), constant epsilon", role="baseline", versus=("ippo",)),
+        Method("mappo-ppobr-shared", "marl", ("--algo", "mappo", "--schedule", "ppobr", "--no-per-agent"),
+               "MAPPO, one PPO-BR threshold for the team", role="treatment", versus=("mappo",)),
+        Method("mappo-ppobr-per-agent", "marl", ("--algo", "mappo", "--schedule", "ppobr", "--per-agent"),
+               "MAPPO, one PPO-BR threshold per agent", role="treatment", versus=("mappo",)),
     ]
 }
 LM_METHODS = {
     m.name: m for m in [
-        Method("trl-ppo", "lm", ("--method", "trl-ppo")),
-        Method("ppobr-ppo", "lm", ("--method", "ppobr-ppo")),
-        Method("ppobr-ppo-token", "lm", ("--method", "ppobr-ppo-token")),
-        Method("grpo", "lm", ("--method", "grpo")),
-        Method("grpo-ppobr", "lm", ("--method", "grpo-ppobr")),
-        Method("grpo-ppobr-token", "lm", ("--method", "grpo-ppobr-token")),
+        Method("trl-ppo", "lm", ("--method", "trl-ppo"), "TRL PPO, constant clip (PPOBRTrainer without a schedule)",
+               role="baseline"),
+        Method("ppobr-ppo", "lm", ("--method", "ppobr-ppo"), "PPO with a scalar PPO-BR threshold",
+               role="treatment", versus=("trl-ppo",)),
+        Method("ppobr-ppo-token", "lm", ("--method", "ppobr-ppo-token"),
+               "PPO with a per-token PPO-BR threshold", role="treatment", versus=("trl-ppo",)),
+        Method("grpo", "lm", ("--method", "grpo"), "GRPO, constant clip (GRPOBRTrainer without a schedule)",
+               role="baseline", versus=("trl-ppo",)),
+        Method("grpo-ppobr", "lm", ("--method", "grpo-ppobr"), "GRPO with a scalar PPO-BR threshold",
+               role="treatment", versus=("grpo",)),
+        Method("grpo-ppobr-token", "lm", ("--method", "grpo-ppobr-token"),
+               "GRPO with a per-token PPO-BR threshold", role="treatment", versus=("grpo",)),
     ]
 }
 METHODS: dict[str, Method] = {**GYM_METHODS, **MARL_METHODS, **LM_METHODS}
+
+
+def _check_comparisons(methods: dict[str, Method]) -> None:
+    """Every ``versus`` names a method of the same family, and every family has one reference."""
+    for m in methods.values():
+        for b in m.versus:
+            if b not in methods or methods[b].family != m.family:
+                raise ValueError(f"method {m.name!r}: versus names {b!r}, which is not a {m.family} method")
+    for family in {m.family for m in methods.values()}:
+        refs = [m.name for m in methods.values() if m.family == family and m.role == "baseline" and not m.versus]
+        if len(refs) != 1:
+            raise ValueError(f"{family} methods need exactly one baseline with no versus (the reference); "
+                             f"found {refs}")
+
+
+_check_comparisons(METHODS)
+
+
+def reference(family: str) -> str | None:
+    """The family's reference method: its baseline that is compared with nothing."""
+    refs = [m.name for m in METHODS.values() if m.family == family and m.role == "baseline" and not m.versus]
+    return refs[0] if refs else None
+
+
+def comparisons(methods: list[str]) -> list[tuple[str, str]]:
+    """(method, what it is compared against) for every pair whose both sides are in ``methods``,
+    in ``methods``' order, each method's own baseline first."""
+    present = set(methods)
+    return [(m, b) for m in methods if m in METHODS for b in METHODS[m].versus if b in present]
 
 # tiny rollouts so that a smoke run is seconds, whatever the family's preset
 _SMOKE_GYM = ("--num-envs", "1", "--num-steps", "256", "--num-minibatches", "4", "--update-epochs", "2")

@@ -17,6 +17,12 @@ from benchmarks.report import build_report
 from benchmarks.runner import ResultsMismatchError, run_specs
 
 ROOT = Path(__file__).resolve().parent.parent
+RESULTS = ROOT / "benchmarks" / "results"
+# every single-agent method but the reference against PPO, and the methods that widen the clip
+# early also against the wide constant clip: written out, so a change to Method.versus shows here
+GYM_COMPARISONS = ("ppo-wide vs ppo", "ppobr-plateau vs ppo", "ppobr-plateau vs ppo-wide",
+                   "ppobr-progress vs ppo", "ppobr-progress vs ppo-wide", "entropy-only vs ppo",
+                   "entropy-only vs ppo-wide", "reward-only vs ppo", "anneal vs ppo", "kl-ppo vs ppo")
 
 
 @pytest.mark.smoke
@@ -51,11 +57,10 @@ def test_paper_suite_smoke_runs_and_reports(tmp_path):
         f"| paper / smoke | Pong | 64 | {n_methods} of {n_methods} runs | without a result: 0 crashed, "
         f"{n_methods} finished no episode | – | – | – | – | – | – |"]
     others = [t for t in suites.SUITES["paper"].tasks if t != "Pong"]
-    for task in others:  # one row per PPO-BR variant (and control) and task
-        for variant in ("ppobr-plateau vs ppo |", "ppobr-progress vs ppo |", "ppobr-plateau vs ppo-wide |",
-                        "ppobr-progress vs ppo-wide |", "entropy-only vs ppo-wide |"):
-            assert sum(f"| {task} |" in ln and f"| 1 vs 1 | {variant}" in ln for ln in rows) == 1
-    assert len(rows) == 5 * len(others) + 1
+    for task in others:  # one row per task and comparison that the methods declare
+        for variant in GYM_COMPARISONS:
+            assert sum(f"| {task} |" in ln and f"| 1 vs 1 | {variant} |" in ln for ln in rows) == 1
+    assert len(rows) == len(GYM_COMPARISONS) * len(others) + 1
     # every run timed its threshold rule, so each row's overhead is the in-run figure
     overhead_cells = [ln.split(" | ")[-2] for ln in rows if "| Pong |" not in ln]
     assert all(c.endswith("%") and c[0] in "+-" for c in overhead_cells), overhead_cells
@@ -223,3 +228,42 @@ def test_marl_suite_records_the_env_version_each_run_resolved(tmp_path):
     (summary,) = [json.loads(p.read_text()) for p in (results / "summaries").glob("*.json")]
     assert summary["status"] == "ok" and summary["env"] == resolve_env_path("mpe2.simple_spread")
     assert f"simple_spread = `{summary['env']}`" in (results / "report.md").read_text()
+
+
+def test_every_method_but_the_reference_gets_claim_rows_against_its_baselines(tmp_path):
+    from benchmarks.report import summary_table
+
+    # the committed CartPole runs of every single-agent method, as their own results directory
+    src = RESULTS / "small-control"
+    (tmp_path / "summaries").mkdir()
+    (tmp_path / "suite.json").write_text((src / "suite.json").read_text())
+    for p in (src / "summaries").glob("CartPole-v1__*.json"):
+        (tmp_path / "summaries" / p.name).write_text(p.read_text())
+    rows = [ln.split(" | ")[4] for ln in summary_table([tmp_path]).splitlines()
+            if ln.startswith("| control / small | CartPole-v1 |")]
+    assert rows == list(GYM_COMPARISONS)
+
+
+@pytest.mark.parametrize("kwargs, needle", [
+    ({"role": "treatment"}, "names the method(s) it is compared against"),
+    ({"role": "ablation", "versus": ()}, "names the method(s) it is compared against"),
+    ({"role": "winner", "versus": ("ppo",)}, "role='winner'"),
+    ({"family": "atari", "role": "baseline"}, "family='atari'"),
+    ({"role": "treatment", "versus": ("x",)}, "versus names the method itself"),
+])
+def test_a_method_states_its_meaning(kwargs, needle):
+    fields = {"name": "x", "family": "gym", "args": (), **kwargs}
+    with pytest.raises(ValueError, match=re.escape(needle)):
+        suites.Method(**fields)
+
+
+def test_comparisons_stay_inside_a_family_with_one_reference():
+    for family in suites.FAMILIES:
+        ref = suites.reference(family)
+        assert suites.METHODS[ref].role == "baseline" and not suites.METHODS[ref].versus
+    other_family = {**suites.GYM_METHODS, "grpo-x": suites.Method("grpo-x", "lm", (), versus=("ppo",))}
+    with pytest.raises(ValueError, match="'ppo', which is not a lm method"):
+        suites._check_comparisons(other_family)
+    two_refs = {**suites.GYM_METHODS, "ppo2": suites.Method("ppo2", "gym", (), role="baseline")}
+    with pytest.raises(ValueError, match="exactly one baseline with no versus"):
+        suites._check_comparisons(two_refs)
