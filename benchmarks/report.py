@@ -329,7 +329,7 @@ def summary_table(results_dirs: list[str | Path]) -> str:
     """One Markdown table over several results directories: each method vs what it is compared
     against (``Method.versus``).
 
-    ``python -m benchmarks summary DIR [DIR ...]``; the README's results table is its output.
+    ``python -m benchmarks summary DIR [DIR ...]``; the results table of docs/results.md is its output.
     """
     head = ["| suite / scale | task | steps | seeds | method vs baseline | final return | "
             "Mann-Whitney p | convergence (median step) | final-phase std | overhead (in-run) | "
