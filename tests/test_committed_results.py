@@ -3,7 +3,8 @@
 Every ``benchmarks/results/*`` directory with a ``suite.json`` holds the summaries of its runs and
 the report built from them; the results table of docs/results.md is the output of ``benchmarks
 summary`` over the small-scale directories, and the README's headline table is a piece of that
-output. If a report or either document drifts from the summaries (edited by hand, or left behind
+output; the per-method final-return tables of docs/results.md are the summaries' numbers as the
+report formats them. If a report or either document drifts from the summaries (edited by hand, or left behind
 by a change to the analysis), these fail.
 """
 
@@ -62,3 +63,81 @@ def test_readme_headline_table_is_the_pooled_single_agent_summary():
     assert pooled.count("\n") >= 3 and "| kl-ppo |" in pooled, pooled  # not an empty slice
     assert pooled in (ROOT / "README.md").read_text(), (
         f"README's headline table differs from the gym pooled table of {SUMMARY_COMMAND}")
+
+
+def _doc_table(header_start: str) -> list[list[str]]:
+    """The cells of the docs/results.md table whose header line starts with ``header_start``."""
+    lines = (ROOT / "docs" / "results.md").read_text().splitlines()
+    first = next(i for i, ln in enumerate(lines) if ln.startswith(header_start))
+    rows = []
+    for ln in lines[first:]:
+        if not ln.startswith("|"):
+            break
+        rows.append([c.strip() for c in ln.strip("|").split("|")])
+    return [rows[0]] + rows[2:]  # without the |---| rule
+
+
+def _final_returns(dirs: list[str]) -> dict[tuple[str, str], tuple[int, str]]:
+    """(task, method) -> (seeds, "mean ± std" of the final return as the report formats it)."""
+    from collections import defaultdict
+
+    from benchmarks.report import TaskStats, _digits, _fmt, load_summaries
+
+    out = {}
+    for d in dirs:
+        by_task = defaultdict(list)
+        for r in load_summaries(RESULTS / d)[1]:
+            by_task[r["task"]].append(r)
+        for task, runs in by_task.items():
+            ts = TaskStats(task, runs)
+            dg = _digits(ts.r_low, ts.r_ref)
+            for m in ts.by_method:
+                row = ts.method_row(m)
+                # the docs print a typographic minus
+                cell = f"{_fmt(row['final_mean'], dg)} ± {_fmt(row['final_std'], dg)}".replace("-", "−")
+                out[task, m] = (row["n"], cell)
+    return out
+
+
+CONTROL_ROWS = {"PPO (constant 0.2)": "ppo", "PPO, constant 0.276 (control)": "ppo-wide",
+                "PPO-BR, plateau": "ppobr-plateau", "PPO-BR, progress (Eq. 6 literally)": "ppobr-progress",
+                "entropy-only": "entropy-only", "reward-only": "reward-only", "annealed epsilon": "anneal",
+                "KL-PPO": "kl-ppo"}
+MARL_ROWS = {"IPPO, constant ε": "ippo", "IPPO + PPO-BR, shared": "ippo-ppobr-shared",
+             "IPPO + PPO-BR, per agent": "ippo-ppobr-per-agent", "MAPPO, constant ε": "mappo",
+             "MAPPO + PPO-BR, shared": "mappo-ppobr-shared", "MAPPO + PPO-BR, per agent": "mappo-ppobr-per-agent"}
+
+
+def test_results_control_table_is_the_committed_runs():
+    finals = _final_returns(["small-control", "small-mujoco", "small-humanoid"])
+    pooled = {ln.split(" | ")[0].strip("| "): ln.split(" | ") for ln in _summary().splitlines()
+              if ln.startswith("| ") and " | 6 | " in ln}
+    header, *rows = _doc_table("| method | seeds | CartPole-v1")
+    tasks = [h.split(",")[0] for h in header[2:8]]
+    assert [r[0] for r in rows] == list(CONTROL_ROWS)
+    for label, seeds, *cells in rows:
+        m = CONTROL_ROWS[label]
+        for task, cell in zip(tasks, cells[:6]):
+            assert (int(seeds), cell) == finals[task, m], (label, task)
+        iqm, wilcoxon = cells[6], cells[7]
+        assert iqm == pooled[m][3], label
+        want = pooled[m][5].strip(" |").replace("p=", "p = ").replace("p<", "p < ").replace("(n=", "(")
+        assert wilcoxon == want, label
+
+
+def test_results_marl_table_is_the_committed_runs():
+    finals = _final_returns(["small-marl"])
+    header, *rows = _doc_table("| method | simple_spread_v3 | multiwalker_v9 |")
+    assert [r[0] for r in rows] == list(MARL_ROWS)
+    for label, *cells in rows:
+        for task, cell in zip(header[1:], cells):
+            assert cell == finals[task, MARL_ROWS[label]][1], (label, task)
+
+
+def test_results_learning_table_is_the_committed_runs():
+    finals = _final_returns(["learning"])
+    header, *rows = _doc_table("| env | steps | ppobr PPO (constant 0.2)")
+    assert [r[0] for r in rows] == ["CartPole-v1", "Hopper-v5"]
+    for task, _steps, ppo, ppobr, _cleanrl in rows:  # CleanRL's column is CleanRL's published runs
+        assert ppo.split(" (")[0] == finals[task, "ppo"][1], task
+        assert ppobr.split(" (")[0] == finals[task, "ppobr-plateau"][1], task
