@@ -30,6 +30,10 @@ class ConfigMismatchError(ValueError):
     """``--resume`` was asked for a run started with another config."""
 
 
+LEGACY_FIELDS = {"checkpoint_interval": "checkpoint_every"}
+"""Config fields renamed since runs were written: a saved config's old name reads as the new one."""
+
+
 class RunDir:
     """Paths of one run, and its config file."""
 
@@ -69,7 +73,15 @@ class RunDir:
     def check_resume_config(self, config: dict[str, Any], ignore: tuple[str, ...] = ()) -> None:
         """Raise :class:`ConfigMismatchError` naming the fields that differ."""
         old = self.read_config()
-        keys = (set(old) | set(config)) - set(ignore)
+        for before, now in LEGACY_FIELDS.items():
+            if before in old and now not in old:
+                old[now] = old.pop(before)
+        if str(old.get("schedule", "")).strip().lower() in ("kl", "klppo", "kl-ppo"):
+            old = {**old, "schedule": "constant", "objective": "kl"}  # the shortcut, as configs read it
+        # a field the saved config lacks was added to ppobr after the run started: the run used
+        # what is now its default, so it is not a change
+        keys = (set(old) & set(config)) | (set(old) - set(config))
+        keys -= set(ignore)
         diff = sorted(k for k in keys if old.get(k) != config.get(k))
         if diff:
             parts = ", ".join(f"{k}: {old.get(k)!r} -> {config.get(k)!r}" for k in diff[:5])

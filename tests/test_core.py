@@ -229,3 +229,26 @@ def test_dead_agents_zero_state_on_kaz_trains_and_resumes_exactly(tmp_path):
     assert len(a) == 4 and a == b
     with pytest.raises(ValueError, match="dead_agents='sometimes' is invalid"):
         MARLConfig(dead_agents="sometimes")
+
+
+@pytest.mark.parametrize("kind", ["ppo", "marl"])
+def test_runs_written_before_the_shared_core_evaluate_resume_and_extend(kind, tmp_path, capsys):
+    # tests/data/format1/: tiny runs written by ppobr at 5610989 (separate trainers, format 1)
+    import shutil
+    from pathlib import Path
+
+    run = tmp_path / kind
+    shutil.copytree(Path(__file__).parent / "data" / "format1" / kind, run)
+    assert ppobr_main(["evaluate", str(run), "--episodes", "2"]) == 0
+    old = json.loads((run / "config.json").read_text())
+    if kind == "ppo":
+        args = ["train", "--env", "CartPole-v1", "--num-envs", "2", "--num-steps", "32", "--num-minibatches", "2",
+                "--update-epochs", "1", "--hidden-sizes", "8", "--total-timesteps", "256"]
+    else:
+        assert "checkpoint_interval" in old  # the old field name
+        args = ["train-marl", "--env", "ppobr.marl.toy", "--num-envs", "2", "--num-steps", "16",
+                "--hidden-size", "8", "--total-timesteps", "128"]
+    rc = ppobr_main([*args, "--run-dir", str(run), "--resume", "--no-progress", "--no-tensorboard"])
+    assert rc == 0, capsys.readouterr().err
+    rows = read_metrics(run)
+    assert [r["iteration"] for r in rows] == [3, 4]  # continued after the old run's two iterations
