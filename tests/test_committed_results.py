@@ -127,7 +127,7 @@ def test_results_control_table_is_the_committed_runs():
 
 def test_results_marl_table_is_the_committed_runs():
     finals = _final_returns(["small-marl"])
-    header, *rows = _doc_table("| method | simple_spread_v3 | multiwalker_v9 |")
+    header, *rows = _doc_table("| method | simple_spread | multiwalker |")
     assert [r[0] for r in rows] == list(MARL_ROWS)
     for label, *cells in rows:
         for task, cell in zip(header[1:], cells):
