@@ -19,7 +19,7 @@ import os
 import time
 from collections import deque
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, ClassVar
 
@@ -43,7 +43,7 @@ from ppobr.schedules import EpsilonSchedule, TrainingSignals, checked_update, sc
 __all__ = [
     "Objective", "ClipObjective", "KLPenaltyObjective", "OBJECTIVES", "make_objective",
     "LossSettings", "update_epochs", "normalize_advantages", "clip_grad_norm", "explained_variance",
-    "BaseTrainer", "CHECKPOINT_FORMAT",
+    "BaseTrainer", "CHECKPOINT_FORMAT", "extend_if_asked", "upgrade_checkpoint",
 ]
 
 CHECKPOINT_FORMAT = 2
@@ -445,6 +445,25 @@ class BaseTrainer:
             raise CheckpointError(
                 f"{path} does not match this run ({type(exc).__name__}: "
                 f"{str(exc).splitlines()[0] if str(exc) else ''})") from None
+
+
+def extend_if_asked(run: RunDir, cfg: Any) -> Any:
+    """``--resume`` with a larger ``--total-timesteps``: the same run, extended.
+
+    The learning-rate annealing is re-anchored to the new budget (lr = lr0 * (1 - iteration /
+    new iterations), as SB3's ``learn(..., reset_num_timesteps=False)``), and so is the
+    schedules' progress signal; ``config.json`` records each extension under ``extensions``.
+    A smaller budget, or any other change, stays refused.
+    """
+    saved = run.read_config()
+    old_total = saved.get("total_timesteps")
+    if not isinstance(old_total, int) or cfg.total_timesteps == old_total:
+        return replace(cfg, extensions=list(saved.get("extensions", [])))
+    if cfg.total_timesteps < old_total:
+        raise ValueError(f"cannot resume {run.path} with total_timesteps={cfg.total_timesteps}: "
+                         f"the run's budget is {old_total}; a resumption may only raise it")
+    return replace(cfg, extensions=[*saved.get("extensions", []),
+                                    {"from_total_timesteps": old_total, "to_total_timesteps": cfg.total_timesteps}])
 
 
 def upgrade_checkpoint(ck: dict[str, Any]) -> dict[str, Any]:

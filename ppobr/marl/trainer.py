@@ -28,14 +28,21 @@ import torch
 
 from ppobr.checkpoint import CheckpointError
 from ppobr.config import RESUME_EXTENDABLE
-from ppobr.core import BaseTrainer, LossSettings, batch_kl, explained_variance, make_objective, update_epochs
+from ppobr.core import (
+    BaseTrainer,
+    LossSettings,
+    batch_kl,
+    explained_variance,
+    extend_if_asked,
+    make_objective,
+    update_epochs,
+)
 from ppobr.gae import compute_gae
 from ppobr.marl.config import RESUME_IGNORED, MARLConfig
 from ppobr.marl.envs import (EnvSpec, check_parallel_api, describe_env, load_env_factory,
                              resolve_env_path, same_env_family)
 from ppobr.marl.networks import ActorCritic, ValueNorm
 from ppobr.marl.vecenv import MultiAgentVecEnv, VecStep
-from ppobr.ppo.trainer import extend_if_asked
 from ppobr.runlog import RunDir
 from ppobr.schedules import EpsilonSchedule, TrainingSignals, as_schedule
 

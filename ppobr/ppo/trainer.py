@@ -13,7 +13,7 @@ from __future__ import annotations
 import math
 import random
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -23,7 +23,16 @@ from gymnasium import spaces
 from ppobr.checkpoint import CheckpointError
 from ppobr.config import RESUME_EXTENDABLE
 from ppobr.config import RESUME_IGNORED as _SHARED_IGNORED
-from ppobr.core import BaseTrainer, LossSettings, batch_kl, clip_grad_norm, explained_variance, make_objective, update_epochs
+from ppobr.core import (
+    BaseTrainer,
+    LossSettings,
+    batch_kl,
+    clip_grad_norm,
+    explained_variance,
+    extend_if_asked,
+    make_objective,
+    update_epochs,
+)
 from ppobr.errors import TrainingDivergedError
 from ppobr.gae import compute_gae
 from ppobr.normalize import ObsNormalizer, RewardScaler
@@ -331,22 +340,3 @@ class PPOTrainer(BaseTrainer):
 
     def close(self) -> None:
         self.pool.close()
-
-
-def extend_if_asked(run: RunDir, cfg: Any) -> Any:
-    """``--resume`` with a larger ``--total-timesteps``: the same run, extended.
-
-    The learning-rate annealing is re-anchored to the new budget (lr = lr0 * (1 - iteration /
-    new iterations), as SB3's ``learn(..., reset_num_timesteps=False)``), and so is the
-    schedules' progress signal; ``config.json`` records each extension under ``extensions``.
-    A smaller budget, or any other change, stays refused.
-    """
-    saved = run.read_config()
-    old_total = saved.get("total_timesteps")
-    if not isinstance(old_total, int) or cfg.total_timesteps == old_total:
-        return replace(cfg, extensions=list(saved.get("extensions", [])))
-    if cfg.total_timesteps < old_total:
-        raise ValueError(f"cannot resume {run.path} with total_timesteps={cfg.total_timesteps}: "
-                         f"the run's budget is {old_total}; a resumption may only raise it")
-    return replace(cfg, extensions=[*saved.get("extensions", []),
-                                    {"from_total_timesteps": old_total, "to_total_timesteps": cfg.total_timesteps}])
