@@ -1,13 +1,22 @@
-"""The language-model benchmark task: one-digit addition with a programmatic reward.
+"""The language-model benchmark tasks: addition with a programmatic reward.
 
     python -m benchmarks.lm_task --method ppobr-ppo --iterations 60 --seed 1 --run-dir DIR
+    python -m benchmarks.lm_task --task add2 --method dapo --iterations 300 --run-dir DIR
+
+Tasks (``ppobr_trl.toy``): ``add1``, one-digit addition mod 10, reward 1 or 0 (lm-arith,
+lm-arith-cold); ``add2``, two-digit addition with a three-digit answer and graded credit (the
+fraction of answer digits right), every completion exactly three tokens (end-of-sequence is
+never sampled), so every method generates the same number of tokens (lm-add2).
 
 Methods: ``trl-ppo`` (TRL's PPOTrainer, constant clip), ``ppobr-ppo`` / ``ppobr-ppo-token``
-(PPOBRTrainer, scalar / per-token PPO-BR), ``grpo`` (TRL's GRPOTrainer), ``grpo-ppobr`` /
-``grpo-ppobr-token`` (GRPOBRTrainer). Every method starts from the same warmed-up tiny GPT-2
-(``ppobr_trl.toy``) and is fed the same reward function. PPO and GRPO see the same number of
-completions per iteration (16), and GRPO runs 2 passes per batch so its clip is active
-(GRPO with beta = 0, TRL's default: no reference model; PPO keeps its KL penalty of 0.02).
+(PPOBRTrainer, scalar / per-token PPO-BR), ``grpo`` (TRL's GRPOTrainer at its default loss,
+``dapo``, symmetric clip 0.2), ``dapo`` (DAPO's clip-higher, ``epsilon = 0.2``,
+``epsilon_high = 0.28``), ``gspo`` (sequence-level ratio, ``loss_type = "grpo"``, ``epsilon =
+3e-4``, ``epsilon_high = 4e-4``), ``grpo-ppobr`` / ``grpo-ppobr-token`` (GRPOBRTrainer, scalar /
+per-token PPO-BR on the ``grpo`` setting). Every method starts from the same warmed-up tiny
+GPT-2 and is fed the same reward function. PPO and GRPO see the same number of completions per
+iteration (16), and GRPO runs 2 passes per batch so its clip is active (GRPO with beta = 0,
+TRL's default: no reference model; PPO keeps its KL penalty of 0.02).
 
 Writes an ordinary run directory: ``config.json`` (kind ``lm``) and ``metrics.jsonl`` with one
 row per iteration (``episode_return_mean`` is the mean reward of the iteration's completions,
@@ -28,7 +37,18 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-METHODS = ("trl-ppo", "ppobr-ppo", "ppobr-ppo-token", "grpo", "grpo-ppobr", "grpo-ppobr-token")
+METHODS = ("trl-ppo", "ppobr-ppo", "ppobr-ppo-token", "grpo", "dapo", "gspo", "grpo-ppobr",
+           "grpo-ppobr-token")
+GRPO_FAMILY = ("grpo", "dapo", "gspo", "grpo-ppobr", "grpo-ppobr-token")
+# The published settings of each GRPO-family variant (TRL's GRPOConfig fields).
+GRPO_SETTINGS: dict[str, dict[str, Any]] = {
+    "grpo": {},
+    "dapo": {"epsilon": 0.2, "epsilon_high": 0.28},
+    "gspo": {"importance_sampling_level": "sequence", "loss_type": "grpo", "epsilon": 3e-4,
+             "epsilon_high": 4e-4},
+    "grpo-ppobr": {},
+    "grpo-ppobr-token": {},
+}
 BATCH = 16
 
 
@@ -64,14 +84,19 @@ def _rows_from_logs(logs: list[dict[str, Any]], grpo: bool, t0: float) -> list[d
 
 
 def run(method: str, iterations: int, seed: int, run_dir: str, warmup_steps: int = 900,
-        temperature: float | None = None, grpo_epochs: int = 2, grpo_minibatches: int = 1) -> dict[str, Any]:
+        temperature: float | None = None, grpo_epochs: int = 2, grpo_minibatches: int = 1,
+        task: str = "add1", disable_dropout: bool = False) -> dict[str, Any]:
     """One run of ``iterations`` batches of 16 completions.
 
+    ``disable_dropout``: GRPO without dropout, as TRL's PPO always runs (GRPO's default keeps
+    it, and then the ratio of the unchanged policy already differs from 1).
     ``temperature=None`` keeps each trainer's default (TRL: 0.7 PPO, 1.0 GRPO). GRPO passes
     ``grpo_epochs`` times over each batch in ``grpo_minibatches`` minibatches (PPO here: 4 x 2).
     """
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; choose one of {METHODS}")
+    if task not in ("add1", "add2"):
+        raise ValueError(f"--task={task!r}; choose add1 or add2")
     if iterations < 1:
         raise ValueError(f"--iterations={iterations} must be >= 1")
     if warmup_steps < 0:
@@ -89,9 +114,9 @@ def run(method: str, iterations: int, seed: int, run_dir: str, warmup_steps: int
     import transformers
 
     from ppobr.schedules import PPOBRSchedule
-    from ppobr_trl import GRPOBRTrainer, PPOBRTrainer, RewardFunctionModel, grpo_reward
-    from ppobr_trl.toy import (accuracy, addition_reward, char_tokenizer, prompt_dataset, tiny_gpt2,
-                               tiny_value_model, warm_up)
+    from ppobr_trl import RewardFunctionModel, grpo_reward
+    from ppobr_trl.toy import (addition_reward, char_tokenizer, prompt_dataset, score, sum_reward,
+                               tiny_gpt2, tiny_value_model, warm_up)
 
     torch.set_num_threads(1)
     transformers.logging.set_verbosity_error()
@@ -99,18 +124,24 @@ def run(method: str, iterations: int, seed: int, run_dir: str, warmup_steps: int
     out.mkdir(parents=True, exist_ok=True)
     (out / "config.json").write_text(json.dumps({"kind": "lm", "method": method, "iterations": iterations,
                                                  "seed": seed, "batch": BATCH, "warmup_steps": warmup_steps,
-                                                 "temperature": temperature}, indent=2) + "\n")
+                                                 "temperature": temperature, "task": task,
+                                                 "grpo_epochs": grpo_epochs, "grpo_minibatches": grpo_minibatches,
+                                                 "disable_dropout": disable_dropout}, indent=2) + "\n")
     random.seed(seed)
     np.random.seed(seed)
     torch.manual_seed(seed)
     tok = char_tokenizer()
-    policy = tiny_gpt2(tok, seed=0)  # the same start for every method and seed
-    # 900 (the lm-arith task) already answers every prompt right greedily; 500 (lm-arith-cold)
-    # stops on the climb out of the modular-addition plateau, right about half the time
-    warm_up(policy, tok, steps=warmup_steps, seed=0)
-    before = accuracy(policy, tok)
-    grpo = method.startswith("grpo")
-    schedule = None if method in ("trl-ppo", "grpo") else PPOBRSchedule()
+    reward = addition_reward if task == "add1" else sum_reward
+    # the same start for every method and seed; add2's answers have a fixed width, no stop token
+    policy = tiny_gpt2(tok, seed=0, suppress_eos=task == "add2")
+    # add1: 900 (the lm-arith task) already answers every prompt right greedily; 500
+    # (lm-arith-cold) stops on the climb out of the modular-addition plateau, right about half
+    # the time. add2: see the lm-add2 task in benchmarks/suites.py
+    warm_up(policy, tok, steps=warmup_steps, seed=0, task=task)
+    before = score(policy, tok, task=task, exact=True)
+    before_score = score(policy, tok, task=task)
+    grpo = method in GRPO_FAMILY
+    schedule = PPOBRSchedule() if "ppobr" in method else None
     token = method.endswith("-token")
     sampling = {} if temperature is None else {"temperature": temperature}
     t0 = time.time()
@@ -118,34 +149,41 @@ def run(method: str, iterations: int, seed: int, run_dir: str, warmup_steps: int
         if grpo:
             from trl import GRPOConfig
 
-            ds = prompt_dataset(tok, 256, seed=seed).remove_columns(["input_ids"])
+            from ppobr_trl import GRPOBRTrainer
+
+            ds = prompt_dataset(tok, 256, seed=seed, task=task).remove_columns(["input_ids"])
             cfg = GRPOConfig(output_dir=tmp, per_device_train_batch_size=BATCH // grpo_minibatches,
                              steps_per_generation=grpo_minibatches, num_generations=4,
                              max_completion_length=3, num_iterations=grpo_epochs,
                              max_steps=grpo_epochs * grpo_minibatches * iterations,
                              report_to="none", logging_steps=1, bf16=False, disable_tqdm=True,
-                             learning_rate=3e-4, seed=seed, beta=0.0, save_strategy="no", **sampling)
-            trainer = GRPOBRTrainer(model=policy, reward_funcs=[grpo_reward(addition_reward)], args=cfg,
+                             learning_rate=3e-4, seed=seed, beta=0.0, save_strategy="no",
+                             disable_dropout=disable_dropout,
+                             **sampling, **GRPO_SETTINGS[method])
+            trainer = GRPOBRTrainer(model=policy, reward_funcs=[grpo_reward(reward)], args=cfg,
                                     train_dataset=ds, processing_class=tok, epsilon=schedule,
                                     token_level=token)
         else:
             from trl.experimental.ppo import PPOConfig
 
-            train = prompt_dataset(tok, 256, seed=seed).remove_columns(["prompt"])
+            from ppobr_trl import PPOBRTrainer
+
+            train = prompt_dataset(tok, 256, seed=seed, task=task).remove_columns(["prompt"])
             cfg = PPOConfig(output_dir=tmp, per_device_train_batch_size=BATCH, num_mini_batches=2,
                             num_ppo_epochs=4, total_episodes=BATCH * iterations, response_length=3,
-                            stop_token="eos", learning_rate=3e-4, kl_coef=0.02, report_to="none",
+                            stop_token="eos" if task == "add1" else None, learning_rate=3e-4, kl_coef=0.02, report_to="none",
                             num_sample_generations=0, save_strategy="no", logging_steps=1, bf16=False,
                             seed=seed, disable_tqdm=True, **sampling)
             trainer = PPOBRTrainer(args=cfg, processing_class=tok, model=policy,
                                    ref_model=copy.deepcopy(policy),
-                                   reward_model=RewardFunctionModel(addition_reward, tok, prompts=train["input_ids"]),
+                                   reward_model=RewardFunctionModel(reward, tok, prompts=train["input_ids"]),
                                    value_model=tiny_value_model(policy), train_dataset=train,
                                    epsilon=schedule, token_level=token)
         trainer.train()
         wall = time.time() - t0
         model = trainer.accelerator.unwrap_model(trainer.model)
-        after = accuracy(model if grpo else model.policy, tok)
+        after = score(model if grpo else model.policy, tok, task=task, exact=True)
+        after_score = score(model if grpo else model.policy, tok, task=task)
     logs = trainer.state.log_history
     rows = _rows_from_logs(logs, grpo, t0)
     # GRPO logs every optimizer step, but only a generation step carries the batch's reward:
@@ -161,7 +199,8 @@ def run(method: str, iterations: int, seed: int, run_dir: str, warmup_steps: int
         for r in rows:
             fh.write(json.dumps({k: (None if isinstance(v, float) and not math.isfinite(v) else v)
                                  for k, v in r.items()}) + "\n")
-    result = {"method": method, "seed": seed, "accuracy_before": before, "accuracy_after": after,
+    result = {"method": method, "seed": seed, "task": task, "accuracy_before": before,
+              "accuracy_after": after, "greedy_score_before": before_score, "greedy_score_after": after_score,
               "wall_s": wall, "ppobr_seconds": own, "iterations": len(rows)}
     (out / "result.json").write_text(json.dumps(result, indent=2) + "\n")
     return result
@@ -180,9 +219,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--grpo-epochs", type=int, default=2, help="GRPO's num_iterations over each batch")
     p.add_argument("--grpo-minibatches", type=int, default=1,
                    help="GRPO optimizer steps per pass over a batch (steps_per_generation)")
+    p.add_argument("--task", default="add1", choices=("add1", "add2"),
+                   help="add1: one-digit addition mod 10; add2: two-digit addition, graded credit")
+    p.add_argument("--disable-dropout", action="store_true",
+                   help="GRPO without dropout (TRL's PPO always disables it)")
     args = p.parse_args(argv)
     print(json.dumps(run(args.method, args.iterations, args.seed, args.run_dir, args.warmup_steps,
-                         args.temperature, args.grpo_epochs, args.grpo_minibatches)))
+                         args.temperature, args.grpo_epochs, args.grpo_minibatches, args.task,
+                         args.disable_dropout)))
     return 0
 
 

@@ -78,6 +78,8 @@ LM_METHODS = {
         Method("ppobr-ppo", "lm", ("--method", "ppobr-ppo")),
         Method("ppobr-ppo-token", "lm", ("--method", "ppobr-ppo-token")),
         Method("grpo", "lm", ("--method", "grpo")),
+        Method("dapo", "lm", ("--method", "dapo"), "GRPO with DAPO's clip-higher (0.2 / 0.28)"),
+        Method("gspo", "lm", ("--method", "gspo"), "GSPO: sequence-level ratio, clip 3e-4 / 4e-4"),
         Method("grpo-ppobr", "lm", ("--method", "grpo-ppobr")),
         Method("grpo-ppobr-token", "lm", ("--method", "grpo-ppobr-token")),
     ]
@@ -119,6 +121,14 @@ TASKS: dict[str, Task] = {t.name: t for t in [
     # families sample at temperature 1.0, so there is room to learn and the families compare
     Task("lm-arith-cold", "lm", "ppobr_trl.toy", {"smoke": 2, "small": 200, "paper": 600},
          {"smoke": 1, "small": 5, "paper": 5}, ("--warmup-steps", "500", "--temperature", "1.0")),
+    # lm-add2: two-digit addition, graded credit (fraction of the three answer digits right),
+    # fixed-length answers (every method generates 3 tokens per completion), temperature 1.0 for
+    # both families, no dropout in GRPO (TRL's PPO never has it). 600 warm-up steps: greedy
+    # exact accuracy 0.58, sampled reward about 0.6, so groups have a reward spread and the
+    # carry into the tens digit is still to learn. small: 300 iterations, about 35 min at --jobs 2.
+    Task("lm-add2", "lm", "ppobr_trl.toy", {"smoke": 2, "small": 300, "paper": 1000},
+         {"smoke": 1, "small": 5, "paper": 5},
+         ("--task", "add2", "--warmup-steps", "600", "--temperature", "1.0", "--disable-dropout")),
 ]}
 
 
@@ -142,8 +152,12 @@ SUITES: dict[str, Suite] = {s.name: s for s in [
           "ppobr vs CleanRL's reference returns (use with --scale paper: 500k / 1M steps)"),
     Suite("marl", ("simple_spread_v3", "multiwalker_v9"), {"marl": tuple(MARL_METHODS)},
           "multi-agent: constant vs shared vs per-agent PPO-BR, IPPO and MAPPO"),
-    Suite("lm", ("lm-arith", "lm-arith-cold"), {"lm": tuple(LM_METHODS)},
+    Suite("lm", ("lm-arith", "lm-arith-cold"),
+          {"lm": ("trl-ppo", "ppobr-ppo", "ppobr-ppo-token", "grpo", "grpo-ppobr", "grpo-ppobr-token")},
           "language models: TRL PPO vs PPO-BR PPO (scalar, token), GRPO vs GRPO + PPO-BR"),
+    Suite("lm-add2", ("lm-add2",), {"lm": tuple(LM_METHODS)},
+          "language models, a task that separates methods: TRL PPO, PPO-BR PPO (scalar, token), "
+          "GRPO, DAPO clip-higher, GSPO, GRPO + PPO-BR (scalar, token)"),
 ]}
 SUITES["all"] = Suite("all", SUITES["paper"].tasks + SUITES["marl"].tasks + SUITES["lm"].tasks,
                       {"gym": _ALL_GYM, "marl": tuple(MARL_METHODS), "lm": tuple(LM_METHODS)},

@@ -171,8 +171,9 @@ def test_bad_configuration_is_refused(parts, tmp_path):
     with pytest.raises(TypeError, match="PPOBRSchedule"):
         make(GRPOBRTrainer, parts, tmp_path / "x", epsilon=0.2, token_level=True)
     tok, base, ds = parts
-    cfg = GRPOConfig(output_dir=str(tmp_path / "x"), loss_type="sapo", report_to="none", bf16=False,
-                     per_device_train_batch_size=8, num_generations=4)
-    with pytest.raises(ValueError, match="two-sided clip"):
-        GRPOBRTrainer(model=copy.deepcopy(base), reward_funcs=[grpo_reward(addition_reward)],
-                      args=cfg, train_dataset=ds, processing_class=tok)
+    for loss, needle in (("sapo", "soft gate"), ("cispo", "not a trust region"), ("vespo", "without a clip")):
+        cfg = GRPOConfig(output_dir=str(tmp_path / "x"), loss_type=loss, report_to="none", bf16=False,
+                         per_device_train_batch_size=8, num_generations=4, num_iterations=2)
+        with pytest.raises(ValueError, match=needle):
+            GRPOBRTrainer(model=copy.deepcopy(base), reward_funcs=[grpo_reward(addition_reward)],
+                          args=cfg, train_dataset=ds, processing_class=tok)

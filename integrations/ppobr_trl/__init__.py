@@ -1,25 +1,25 @@
 """TRL integration: PPO and GRPO with PPO-BR's adaptive clipping threshold.
 
-* :class:`PPOBRTrainer` — ``trl.experimental.ppo.PPOTrainer`` (TRL 1.12.x) driven by an
-  ``EpsilonSchedule``, with an optional per-token threshold (``token_level=True``).
 * :class:`GRPOBRTrainer` — ``trl.GRPOTrainer`` whose low/high clip follows the schedule
-  (scalar or per token).
+  (scalar or per token); works on the newest TRL and on 1.12.x.
+* :class:`PPOBRTrainer` — ``trl.experimental.ppo.PPOTrainer`` driven by an ``EpsilonSchedule``,
+  with an optional per-token threshold (``token_level=True``). TRL ships PPO only in the 1.12.x
+  line; on a newer TRL, using this name raises one ImportError naming the version to install.
 * :class:`RewardFunctionModel` — a Python reward function where TRL's PPO wants a reward model;
   :func:`grpo_reward` gives GRPO the same function.
 
-Importing this package checks that the installed TRL carries PPO, and says which versions do.
+The trainers are imported on first use, so that nothing loads TRL's PPO unless PPOBRTrainer is
+asked for (and importing this package works without TRL at all).
 """
 
 from __future__ import annotations
 
+from typing import Any
+
+from ppobr_trl._common import NORMALISERS, TokenEntropyNormaliser, token_entropy
 from ppobr_trl._compat import SUPPORTED as SUPPORTED_TRL
 from ppobr_trl._compat import load_grpo, load_ppo
-
-load_ppo()  # fail at import with the versions that carry PPO, not deep inside a subclass
-
-from ppobr_trl.grpo import GRPOBRTrainer  # noqa: E402
-from ppobr_trl.ppo import PPOBRTrainer, token_entropy  # noqa: E402
-from ppobr_trl.rewards import (  # noqa: E402
+from ppobr_trl.rewards import (
     RewardFunctionError,
     RewardFunctionModel,
     call_reward_function,
@@ -36,7 +36,19 @@ __all__ = [
     "check_rewards",
     "call_reward_function",
     "token_entropy",
+    "TokenEntropyNormaliser",
+    "NORMALISERS",
     "SUPPORTED_TRL",
     "load_ppo",
     "load_grpo",
 ]
+
+_LAZY = {"PPOBRTrainer": "ppobr_trl.ppo", "GRPOBRTrainer": "ppobr_trl.grpo"}
+
+
+def __getattr__(name: str) -> Any:
+    if name in _LAZY:
+        import importlib
+
+        return getattr(importlib.import_module(_LAZY[name]), name)
+    raise AttributeError(f"module 'ppobr_trl' has no attribute {name!r}")

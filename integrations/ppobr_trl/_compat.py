@@ -4,31 +4,32 @@ from __future__ import annotations
 
 from typing import Any
 
-SUPPORTED = ">=1.12,<1.13"
-"""TRL shipped ``trl.experimental.ppo.PPOTrainer`` up to the 1.12.x line and removed it in 1.13."""
+SUPPORTED = {"grpo": ">=1.12,<1.21", "ppo": ">=1.12,<1.13"}
+"""TRL lines tested: GRPO on 1.12 to 1.20; PPO only on 1.12.x, the last line that ships
+``trl.experimental.ppo.PPOTrainer`` (TRL removed it in 1.13)."""
 
-_FIX = (
-    "ppobr_trl subclasses TRL's PPOTrainer, which TRL ships as trl.experimental.ppo.PPOTrainer "
-    "in the 1.12.x releases (it was removed in TRL 1.13). Install a TRL that carries it: "
-    "`pip install 'trl>=1.12,<1.13'` (or `pip install 'ppobr[trl]'`)."
-)
+_PPO_FIX = ("PPOBRTrainer needs TRL 1.12.x, the last line with trl.experimental.ppo.PPOTrainer "
+            "(removed in TRL 1.13): pip install 'trl>=1.12,<1.13' (or 'ppobr[trl-ppo]'); "
+            "GRPOBRTrainer works on the newest TRL")
+_GRPO_FIX = "install TRL: pip install 'ppobr[trl]' (newest TRL, GRPO) or 'ppobr[trl-ppo]' (1.12.x, PPO and GRPO)"
 
 
 def trl_version() -> str:
     try:
         import trl
     except ImportError as exc:
-        raise ImportError(f"TRL is not installed. {_FIX}") from exc
+        raise ImportError(f"TRL is not installed; {_GRPO_FIX}") from exc
     return str(getattr(trl, "__version__", "unknown"))
 
 
 def load_ppo() -> tuple[Any, Any]:
-    """Return ``(PPOTrainer, PPOConfig)`` from TRL, or raise ImportError naming the versions."""
+    """Return ``(PPOTrainer, PPOConfig)`` from TRL, or raise ImportError naming the version."""
     version = trl_version()
     try:
         from trl.experimental.ppo import PPOConfig, PPOTrainer
-    except ImportError as exc:
-        raise ImportError(f"TRL {version} has no PPOTrainer. {_FIX}") from exc
+    except ImportError:
+        # `from None`: the user needs the one line saying what to install, not TRL's traceback
+        raise ImportError(f"TRL {version} has no PPOTrainer. {_PPO_FIX}") from None
     return PPOTrainer, PPOConfig
 
 
@@ -38,5 +39,5 @@ def load_grpo() -> tuple[Any, Any]:
     try:
         from trl import GRPOConfig, GRPOTrainer
     except ImportError as exc:
-        raise ImportError(f"TRL {version} has no GRPOTrainer; GRPO needs TRL >= 0.14. {_FIX}") from exc
+        raise ImportError(f"TRL {version} has no GRPOTrainer; {_GRPO_FIX}") from exc
     return GRPOTrainer, GRPOConfig

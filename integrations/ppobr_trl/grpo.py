@@ -9,18 +9,36 @@ updated once per generation batch, from
 
 and sets ``epsilon_low`` to the schedule's threshold and ``epsilon_high`` to the same threshold
 times the configured ratio ``epsilon_high / epsilon`` (1 unless you asked for DAPO's clip-higher),
-so PPO-BR moves the trust region and the user's asymmetry is kept.
+so PPO-BR moves the trust region and the user's asymmetry is kept (DAPO's clip-higher,
+``epsilon = 0.2, epsilon_high = 0.28``, stays 1 : 1.4 while PPO-BR scales both).
+
+Loss types. The threshold drives the clamp of every loss type that has one: ``grpo``,
+``bnpo``, ``dr_grpo``, ``dapo`` and ``luspo``, per token or, with
+``importance_sampling_level="sequence"`` (GSPO), per sequence (scalar thresholds only: GSPO
+has one ratio per sequence; give the schedule GSPO's scale, e.g. ``PPOBRSchedule(eps0=3e-4)``).
+``cispo`` clips the detached importance weight at ``epsilon_high`` (an upper bound such as 5.0,
+not a trust region) and ``sapo`` / ``vespo`` have no clip at all: construction refuses them
+and says so. TRL's ``delta`` (two-sided clipping) composes with PPO-BR unchanged.
+
+When the clip acts. If every batch is used on-policy (``num_iterations = 1`` and
+``steps_per_generation * num_iterations`` dividing ``gradient_accumulation_steps``: TRL's own
+defaults), the ratio is identically 1 and no clip ever binds; construction warns, in one line
+saying what to change.
 
 Where the entropy comes from, at no extra forward pass:
 
-* off-policy (``num_iterations > 1`` or more generation steps than accumulation steps): GRPO
-  already runs the generating policy over the batch for ``old_per_token_logps``; that pass is
-  asked for entropies too, and they are kept with the batch (``ppobr_entropy``) so token-level
-  thresholds come from the generating policy's entropy, fixed for the iteration;
-* on-policy: GRPO skips that pass (the ratio is identically 1, so clipping is inert). The
-  first loss forward after generation runs on the unchanged generating policy; the schedule is
-  updated from its entropies (that micro-batch's share of the batch) right after the forward,
-  before the clip is applied.
+* off-policy: GRPO already runs the generating policy over the batch for
+  ``old_per_token_logps``; that pass (and only that one: with ``beta != 0`` the reference
+  model's pass comes after it, or alone when on-policy) is asked for entropies too, and they
+  are kept with the batch (``ppobr_entropy``) so token-level thresholds come from the
+  generating policy's entropy, fixed for the iteration;
+* on-policy: GRPO skips that pass. The first loss forward after generation runs on the
+  unchanged generating policy; the schedule is updated from its entropies (that micro-batch's
+  share of the batch) right after the forward, before the clip is applied.
+
+Normaliser: phi is the mean token entropy relative to the first generation batch's
+(``entropy_normaliser="initial"``, the default) or to ``log V`` (``"log_vocab"``); see
+:class:`ppobr_trl.TokenEntropyNormaliser`.
 
 Token mode: ``epsilon_low``/``epsilon_high`` become ``[batch, completion]`` tensors for the
 duration of each loss call (GRPO's clamp and clip-ratio metrics broadcast them); scalars
@@ -31,25 +49,47 @@ outside it. Metrics: ``epsilon`` (scalar) or ``epsilon_mean|min|max`` (token), r
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import time
+import warnings
 from typing import Any
 
 import torch
 
 from ppobr.schedules import EpsilonSchedule, PPOBRSchedule, TrainingSignals, as_schedule
+from ppobr_trl._common import (  # noqa: F401  (SCHEDULE_FILE, token_entropy re-exported)
+    SCHEDULE_FILE,
+    TokenEntropyNormaliser,
+    check_threshold,
+    restore_schedule,
+    token_entropy,
+    write_schedule,
+)
 from ppobr_trl._compat import load_grpo
-from ppobr_trl.ppo import SCHEDULE_FILE, restore_schedule, token_entropy  # noqa: F401  (token_entropy re-exported)
 
 GRPOTrainer, GRPOConfig = load_grpo()
 
 from transformers.trainer_utils import PREFIX_CHECKPOINT_DIR  # noqa: E402
 
-__all__ = ["GRPOBRTrainer"]
+__all__ = ["GRPOBRTrainer", "CLIPPED_LOSSES", "clip_never_acts"]
 
-_CLIPPED_LOSSES = ("grpo", "bnpo", "dr_grpo", "dapo", "luspo")
+CLIPPED_LOSSES = ("grpo", "bnpo", "dr_grpo", "dapo", "luspo")
+"""TRL loss types whose ratio is clamped to ``[1 - epsilon_low, 1 + epsilon_high]``."""
+_NO_CLIP = {
+    "cispo": "loss_type='cispo' clips the detached importance weight at epsilon_high (an upper "
+             "bound such as 5.0, not a trust region), so there is no clip range for PPO-BR to drive",
+    "sapo": "loss_type='sapo' replaces the clip by a soft gate, so there is no clip range for PPO-BR to drive",
+    "vespo": "loss_type='vespo' weights sequences without a clip, so there is no clip range for PPO-BR to drive",
+}
+
+
+def clip_never_acts(config: Any) -> bool:
+    """True when TRL computes no old log-probs, so the ratio is identically 1 (TRL's own rule)."""
+    generate_every = int(config.steps_per_generation) * int(config.num_iterations)
+    vllm_is = bool(getattr(config, "use_vllm", False)) and bool(
+        getattr(config, "vllm_importance_sampling_correction", False))
+    return int(config.gradient_accumulation_steps) % generate_every == 0 and not vllm_is
 
 
 class GRPOBRTrainer(GRPOTrainer):  # type: ignore[misc,valid-type]
@@ -62,17 +102,23 @@ class GRPOBRTrainer(GRPOTrainer):  # type: ignore[misc,valid-type]
             ``args.epsilon`` held constant (plain GRPO).
         token_level: one threshold per completion token (needs a ``PPOBRSchedule`` and
             ``importance_sampling_level="token"``).
+        entropy_normaliser: ``"initial"`` (phi relative to the first batch's mean token
+            entropy) or ``"log_vocab"`` (phi = H / log V); see ``TokenEntropyNormaliser``.
     """
 
     def __init__(self, *args: Any, epsilon: float | EpsilonSchedule | None = None,
-                 token_level: bool = False, **kwargs: Any) -> None:
+                 token_level: bool = False, entropy_normaliser: str = "initial",
+                 **kwargs: Any) -> None:
         config = kwargs.get("args", args[1] if len(args) > 1 else None)
         if not isinstance(config, GRPOConfig):
             raise TypeError(f"args must be a trl.GRPOConfig, got {type(config).__name__}")
-        if config.loss_type not in _CLIPPED_LOSSES:
+        if config.loss_type in _NO_CLIP:
+            raise ValueError(f"{_NO_CLIP[config.loss_type]}; use trl.GRPOTrainer for it, or a "
+                             f"loss_type with a clip: {CLIPPED_LOSSES}")
+        if config.loss_type not in CLIPPED_LOSSES:
             raise ValueError(
-                f"loss_type={config.loss_type!r} does not use a two-sided clip range, so PPO-BR "
-                f"has nothing to drive; use one of {_CLIPPED_LOSSES}")
+                f"loss_type={config.loss_type!r} is not one GRPOBRTrainer knows to clamp the ratio "
+                f"with epsilon; use one of {CLIPPED_LOSSES}")
         if getattr(config, "use_liger_kernel", False):
             raise ValueError("use_liger_kernel=True fixes the clip range inside the Liger loss at "
                              "construction; GRPOBRTrainer needs use_liger_kernel=False")
@@ -87,12 +133,22 @@ class GRPOBRTrainer(GRPOTrainer):  # type: ignore[misc,valid-type]
                 raise ValueError("token_level=True needs importance_sampling_level='token' (a "
                                  "sequence-level ratio has no per-token clip)")
         self.token_level = token_level
+        self.normaliser = TokenEntropyNormaliser(entropy_normaliser)
+        if clip_never_acts(config):
+            warnings.warn(
+                f"GRPOBRTrainer: num_iterations={config.num_iterations}, steps_per_generation="
+                f"{config.steps_per_generation}, gradient_accumulation_steps="
+                f"{config.gradient_accumulation_steps} use every batch on-policy, so the ratio is 1 "
+                "and the clip (PPO-BR's threshold) never acts; set num_iterations >= 2 or "
+                "steps_per_generation * num_iterations > gradient_accumulation_steps",
+                UserWarning, stacklevel=2)
         high = config.epsilon if config.epsilon_high is None else config.epsilon_high
         self._high_ratio = float(high) / float(config.epsilon)
         self.ppobr_iteration = 0
         self.ppobr_seconds = 0.0
         """Wall time in PPO-BR's own work (schedule updates, per-token thresholds)."""
         self._collect_old_entropy = False
+        self._entropy_scale = 0.0
         self._old_entropy: torch.Tensor | None = None
         self._pending_update = False
         self._rewards: torch.Tensor | None = None
@@ -101,14 +157,13 @@ class GRPOBRTrainer(GRPOTrainer):  # type: ignore[misc,valid-type]
 
     # ------------------------------------------------------------------------------ helpers
     def _set_scalar(self, eps: float) -> None:
-        if not (math.isfinite(eps) and eps > 0):
-            raise ValueError(f"the schedule returned clip threshold {eps!r}; it must be finite > 0")
-        self.epsilon_low = float(eps)
-        self.epsilon_high = float(eps) * self._high_ratio
+        eps = check_threshold(eps)
+        self.epsilon_low = eps
+        self.epsilon_high = eps * self._high_ratio
 
-    def _max_entropy(self) -> float:
+    def _vocab_size(self) -> int:
         model = self.accelerator.unwrap_model(self.model)
-        return math.log(int(model.config.get_text_config().vocab_size))
+        return int(model.config.get_text_config().vocab_size)
 
     def _update_schedule(self, entropy: torch.Tensor, mask: torch.Tensor) -> None:
         """One PPO-BR step from per-token entropies (under ``mask``) and the stored rewards."""
@@ -119,9 +174,11 @@ class GRPOBRTrainer(GRPOTrainer):  # type: ignore[misc,valid-type]
         rewards = self._rewards if self._rewards is not None else torch.zeros(0)
         rewards = rewards[~torch.isnan(rewards)]
         steps = max(1, int(self.state.max_steps or 1))
+        mean_entropy = float(total[0] / total[1].clamp(min=1.0))
+        self._entropy_scale = self.normaliser.scale(mean_entropy, self._vocab_size())
         signals = TrainingSignals(
             iteration=self.ppobr_iteration, progress=min(1.0, self.state.global_step / steps),
-            entropy=float(total[0] / total[1].clamp(min=1.0)), max_entropy=self._max_entropy(),
+            entropy=mean_entropy, max_entropy=self._entropy_scale,
             episode_returns=tuple(rewards.float().cpu().tolist()))
         self._set_scalar(float(self.schedule.update(signals)))
         self.ppobr_iteration += 1
@@ -141,7 +198,9 @@ class GRPOBRTrainer(GRPOTrainer):  # type: ignore[misc,valid-type]
 
     def _generate_and_score_completions(self, inputs: Any) -> dict[str, Any]:
         training = self.model.training
-        self._collect_old_entropy = training
+        # Only an off-policy batch gets the generating policy's old-log-prob pass; on-policy the
+        # first forward here is the reference model's (beta != 0), whose entropy is not the signal.
+        self._collect_old_entropy = training and not clip_never_acts(self.args)
         self._old_entropy = None
         try:
             output = super()._generate_and_score_completions(inputs)
@@ -149,6 +208,8 @@ class GRPOBRTrainer(GRPOTrainer):  # type: ignore[misc,valid-type]
             self._collect_old_entropy = False
         if not training:
             return output
+        if self._old_entropy is not None and output.get("old_per_token_logps") is None:
+            self._old_entropy = None  # TRL skipped the pass after all: what we saw was not it
         if self._old_entropy is not None:
             self._update_schedule(self._old_entropy, output["completion_mask"])
             if self.token_level:
@@ -163,9 +224,9 @@ class GRPOBRTrainer(GRPOTrainer):  # type: ignore[misc,valid-type]
                                            batch_size: int | None = None,
                                            compute_entropy: bool = False,
                                            **kwargs: Any) -> tuple[Any, Any, Any]:
-        if self._collect_old_entropy:
-            # The first forward inside generation is the generating policy's, for the old
-            # log-probs (the reference model comes after): ask it for entropies as well.
+        if self._collect_old_entropy and model is self.model:
+            # Off-policy, the first forward inside generation is the generating policy's, for
+            # the old log-probs (the reference model's comes after): ask it for entropies too.
             self._collect_old_entropy = False
             logps, ent, aux = super()._get_per_token_logps_and_entropies(
                 model, input_ids, attention_mask, logits_to_keep, batch_size,
@@ -186,7 +247,7 @@ class GRPOBRTrainer(GRPOTrainer):  # type: ignore[misc,valid-type]
     def _install_token_eps(self, entropy: torch.Tensor, mask: torch.Tensor) -> None:
         t0 = time.perf_counter()
         assert isinstance(self.schedule, PPOBRSchedule)
-        eps = self.schedule.elementwise(entropy.float(), max_entropy=self._max_entropy())
+        eps = self.schedule.elementwise(entropy.float(), max_entropy=self._entropy_scale)
         self.epsilon_low = eps
         self.epsilon_high = eps * self._high_ratio
         m = mask.to(eps.dtype)
@@ -228,13 +289,12 @@ class GRPOBRTrainer(GRPOTrainer):  # type: ignore[misc,valid-type]
             return
         folder = os.path.join(self._get_output_dir(trial=trial),
                               f"{PREFIX_CHECKPOINT_DIR}-{self.state.global_step}")
-        with open(os.path.join(folder, SCHEDULE_FILE), "w", encoding="utf-8") as f:
-            json.dump({"schedule": self.schedule.state_dict(), "iteration": self.ppobr_iteration,
-                       "token_level": self.token_level}, f)
+        write_schedule(self, folder, entropy_scale=self._entropy_scale)
 
     def _load_optimizer_and_scheduler(self, checkpoint: str | None) -> None:
         super()._load_optimizer_and_scheduler(checkpoint)
         if checkpoint is None:
             return
-        restore_schedule(self, checkpoint)
+        saved = restore_schedule(self, checkpoint)
+        self._entropy_scale = float(saved.get("entropy_scale", 0.0))
         self._set_scalar(self.schedule.value)

@@ -10,17 +10,24 @@ accelerator, dataloader, callbacks and logging, and TRL's generation/forward/rew
    distribution, computed from the logits generation already produced (no extra forward);
 2. **advantages** — KL-shaped token rewards and GAE, as TRL computes them;
 3. **threshold** — ``schedule.update`` with the rollout's mean per-token entropy (normalised
-   by ``log(vocab)``) and its scores as the "episode returns"; in token mode, additionally one
-   threshold per response token from that token's entropy (``PPOBRSchedule.elementwise``);
+   by the first rollout's mean token entropy, or by ``log(vocab)``: ``entropy_normaliser``)
+   and its scores as the "episode returns"; in token mode, additionally one threshold per
+   response token from that token's entropy (``PPOBRSchedule.elementwise``);
 4. **epochs** — TRL's minibatch / micro-batch loop with :func:`ppobr.losses.clipped_surrogate`
    under the response mask, so epsilon may be a scalar or a ``[batch, response]`` tensor.
 
 With a constant schedule the result equals TRL's own ``train`` (the tests check parameters
-after training against the parent, same seed). Metric names follow TRL (``objective/*``,
-``policy/*``, ``loss/*``, ``val/*``), plus ``epsilon`` (scalar mode) or
-``epsilon_mean|min|max`` (token mode) and ``rollout_entropy``; TRL's reporting integrations
-(TensorBoard, W&B) prefix training logs with ``train/``, so dashboards show ``train/epsilon``. The schedule's state is written into every
-checkpoint as ``ppobr_schedule.json`` and restored by ``train(resume_from_checkpoint=...)``.
+and the logged metrics after training against the parent, same seed). Metrics TRL also logs
+(``objective/*``, ``policy/*``, ``loss/*``, ``val/*``) are defined as TRL defines them (so
+``policy/entropy_avg`` and ``val/ratio`` average over every response position, padding
+included); PPO-BR's own are ``epsilon`` (scalar mode) or ``epsilon_mean|min|max`` (token mode)
+and ``rollout_entropy`` (mean entropy of the sampling distribution over real response tokens,
+the schedule's input). TRL's reporting integrations (TensorBoard, W&B) prefix training logs
+with ``train/``, so dashboards show ``train/epsilon``.
+
+Checkpoints hold what TRL's hold (policy, optimizer, LR schedule, the torch / numpy / python
+RNG states) plus the schedule (``ppobr_schedule.json``), the critic and the data order; a run
+resumed with ``train(resume_from_checkpoint=...)`` equals the uninterrupted one (tested).
 """
 
 from __future__ import annotations
@@ -38,6 +45,14 @@ import torch
 from ppobr.gae import compute_gae
 from ppobr.losses import clipped_surrogate, masked_mean, value_loss
 from ppobr.schedules import EpsilonSchedule, PPOBRSchedule, TrainingSignals, as_schedule
+from ppobr_trl._common import (
+    SCHEDULE_FILE,
+    TokenEntropyNormaliser,
+    check_threshold,
+    restore_schedule,
+    token_entropy,
+    write_schedule,
+)
 from ppobr_trl._compat import load_ppo
 
 PPOTrainer, PPOConfig = load_ppo()
@@ -57,37 +72,13 @@ from trl.trainer.utils import selective_log_softmax  # noqa: E402
 from transformers import GenerationConfig  # noqa: E402
 from transformers.trainer_utils import PREFIX_CHECKPOINT_DIR  # noqa: E402
 
-__all__ = ["PPOBRTrainer", "SCHEDULE_FILE", "VALUE_MODEL_FILE", "token_entropy"]
+__all__ = ["PPOBRTrainer", "SCHEDULE_FILE", "VALUE_MODEL_FILE", "DATA_ORDER_FILE", "token_entropy",
+           "restore_schedule"]
 
-SCHEDULE_FILE = "ppobr_schedule.json"
-"""Name of the schedule-state file inside each TRL checkpoint folder."""
 VALUE_MODEL_FILE = "ppobr_value_model.pt"
 """TRL's PPO checkpoints hold only the policy; the critic is saved next to it for resume."""
-
-
-def token_entropy(logits: torch.Tensor) -> torch.Tensor:
-    """Entropy (nats) of the categorical distribution at every position: ``[..., V] -> [...]``.
-
-    Logits of ``-inf`` (tokens a logits processor suppressed) count as probability 0, not NaN.
-    """
-    logp = torch.log_softmax(logits.float(), dim=-1)
-    p = logp.exp()
-    return -torch.where(p > 0, p * logp, torch.zeros_like(p)).sum(-1)
-
-
-def restore_schedule(trainer: Any, checkpoint: str) -> dict[str, Any]:
-    """Load ``SCHEDULE_FILE`` from a checkpoint into ``trainer.schedule`` and its iteration
-    counter; return the saved dict. Shared by PPOBRTrainer and GRPOBRTrainer."""
-    path = os.path.join(checkpoint, SCHEDULE_FILE)
-    if not os.path.isfile(path):
-        raise FileNotFoundError(
-            f"{checkpoint} has no {SCHEDULE_FILE}: it was not written by {type(trainer).__name__}, "
-            "so the schedule state cannot be restored; start a fresh run instead")
-    with open(path, encoding="utf-8") as f:
-        saved = json.load(f)
-    trainer.schedule.load_state_dict(saved["schedule"])
-    trainer.ppobr_iteration = int(saved["iteration"])
-    return saved
+DATA_ORDER_FILE = "ppobr_data_order.pt"
+"""The torch RNG state the current pass over the prompts was shuffled from, and how far it got."""
 
 
 @dataclass
@@ -118,10 +109,13 @@ class PPOBRTrainer(PPOTrainer):  # type: ignore[misc,valid-type]
             threshold; ``None`` means ``args.cliprange`` held constant (plain TRL PPO).
         token_level: one threshold per response token from that token's entropy (needs a
             ``PPOBRSchedule`` or a subclass: anything with ``elementwise``).
+        entropy_normaliser: ``"initial"`` (phi relative to the first rollout's mean token
+            entropy) or ``"log_vocab"`` (phi = H / log V); see ``TokenEntropyNormaliser``.
     """
 
     def __init__(self, *args: Any, epsilon: float | EpsilonSchedule | None = None,
-                 token_level: bool = False, **kwargs: Any) -> None:
+                 token_level: bool = False, entropy_normaliser: str = "initial",
+                 **kwargs: Any) -> None:
         config = kwargs.get("args", args[0] if args else None)
         if not isinstance(config, PPOConfig):
             raise TypeError(f"args must be a trl.experimental.ppo.PPOConfig, got {type(config).__name__}")
@@ -134,9 +128,12 @@ class PPOBRTrainer(PPOTrainer):  # type: ignore[misc,valid-type]
                 f"{type(self.schedule).__name__}. Use token_level=False for other schedules."
             )
         self.token_level = token_level
+        self.normaliser = TokenEntropyNormaliser(entropy_normaliser)
         self.ppobr_iteration = 0
         self.ppobr_seconds = 0.0
         """Wall time spent in PPO-BR's own work (entropy signal, schedule, thresholds)."""
+        self._epoch_rng: torch.Tensor | None = None
+        self._epoch_offset = 0
         super().__init__(*args, **kwargs)
 
     # ------------------------------------------------------------------------------ training
@@ -151,7 +148,13 @@ class PPOBRTrainer(PPOTrainer):  # type: ignore[misc,valid-type]
 
         def batches():
             while True:
-                yield from self.dataloader
+                # Each pass over the prompts is shuffled from the global torch RNG: remember the
+                # state it starts from, so that a resumed run can replay the same order.
+                self._epoch_rng = torch.random.get_rng_state()
+                self._epoch_offset = 0
+                for batch in self.dataloader:
+                    self._epoch_offset += 1
+                    yield batch
 
         batch_stream = batches()
         accelerator.print("===training policy (PPO-BR)===")
@@ -161,9 +164,19 @@ class PPOBRTrainer(PPOTrainer):  # type: ignore[misc,valid-type]
         first = 1
         if resume_from_checkpoint is not None:
             first = self._resume(resume_from_checkpoint) + 1
-            for _ in range(first - 1):  # keep the prompt order of an uninterrupted run
-                next(batch_stream)
+            order = os.path.join(resume_from_checkpoint, DATA_ORDER_FILE)
+            if os.path.isfile(order):
+                saved = torch.load(order, weights_only=True)
+                if int(saved["offset"]) > 0:  # mid-pass: re-shuffle as then, skip what was used
+                    torch.random.set_rng_state(saved["epoch_rng"])
+                    for _ in range(int(saved["offset"])):
+                        next(batch_stream)
+            # then every generator exactly where the interrupted run left it
+            self._load_rng_state(resume_from_checkpoint)
         self.control = self.callback_handler.on_train_begin(args, self.state, self.control)
+        if self.is_deepspeed_enabled:  # as TRL's train() does, for Trainer code that reads them
+            self.deepspeed = self.model
+            self.model_wrapped = self.model
 
         for update in range(first, args.num_total_batches + 1):
             self.state.episode += args.batch_size
@@ -306,14 +319,12 @@ class PPOBRTrainer(PPOTrainer):  # type: ignore[misc,valid-type]
         total = self.accelerator.reduce(local, reduction="sum") if self.accelerator.num_processes > 1 else local
         mean_entropy = float(total[0] / total[1].clamp(min=1.0))
         scores = self.accelerator.gather_for_metrics(r.scores).float().cpu().tolist()
-        max_entropy = math.log(r.vocab_size)  # log|V|: the uniform next-token distribution
+        max_entropy = self.normaliser.scale(mean_entropy, r.vocab_size)
         signals = TrainingSignals(
             iteration=self.ppobr_iteration,
             progress=min(1.0, (update - 1) / max(1, self.args.num_total_batches)),
             entropy=mean_entropy, max_entropy=max_entropy, episode_returns=tuple(scores))
-        eps = float(self.schedule.update(signals))
-        if not (math.isfinite(eps) and eps > 0):
-            raise ValueError(f"the schedule returned clip threshold {eps!r}; it must be finite > 0")
+        eps = check_threshold(float(self.schedule.update(signals)))
         self._last_entropy = mean_entropy
         if not self.token_level:
             return eps
@@ -370,8 +381,10 @@ class PPOBRTrainer(PPOTrainer):  # type: ignore[misc,valid-type]
                         stats["pg_loss"][at] = pg.loss.detach()
                         stats["vf_loss"][at] = vf.detach()
                         stats["vf_clipfrac"][at] = masked_mean(v_clipped.float(), v_mask)
-                        stats["entropy"][at] = masked_mean(token_entropy(logits), resp_mask)
-                        stats["ratio"][at] = pg.ratio_mean
+                        # TRL's definitions: every response position, padding included (the
+                        # ratio there is exactly 1, both log-probs being INVALID_LOGPROB)
+                        stats["entropy"][at] = token_entropy(logits).mean()
+                        stats["ratio"][at] = ratio.mean()
         return stats
 
     # ------------------------------------------------------------------------------ logging
@@ -422,10 +435,10 @@ class PPOBRTrainer(PPOTrainer):  # type: ignore[misc,valid-type]
             return
         folder = os.path.join(self._get_output_dir(trial=trial),
                               f"{PREFIX_CHECKPOINT_DIR}-{self.state.global_step}")
-        state = {"schedule": self.schedule.state_dict(), "iteration": self.ppobr_iteration,
-                 "episode": self.state.episode, "token_level": self.token_level}
-        with open(os.path.join(folder, SCHEDULE_FILE), "w", encoding="utf-8") as f:
-            json.dump(state, f)
+        write_schedule(self, folder, episode=self.state.episode)
+        if self._epoch_rng is not None:
+            torch.save({"epoch_rng": self._epoch_rng, "offset": self._epoch_offset},
+                       os.path.join(folder, DATA_ORDER_FILE))
         critic = self.accelerator.unwrap_model(self.model).value_model
         torch.save(critic.state_dict(), os.path.join(folder, VALUE_MODEL_FILE))
 

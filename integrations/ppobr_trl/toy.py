@@ -1,10 +1,18 @@
-"""A tiny, fully local language-model task for tests, examples and benchmarks.
+"""Tiny, fully local language-model tasks for tests, examples and benchmarks.
 
 No hub access is needed: the tokenizer is character-level and built here, the model is a
-2-layer GPT-2 built from a config, and the data is generated. The task is one-digit addition
-mod 10 (``"3+4="`` -> ``"7"`` then end-of-sequence); :func:`warm_up` runs a short supervised
-phase so RL starts from a policy that answers right some of the time, and
-:func:`addition_reward` is the programmatic reward (1 for the right digit alone, else 0).
+2-layer GPT-2 built from a config, and the data is generated. Two tasks:
+
+* ``"add1"``: one-digit addition mod 10 (``"3+4="`` -> ``"7"`` then end-of-sequence), reward
+  :func:`addition_reward` (1 for the right digit alone, else 0);
+* ``"add2"``: two-digit addition with a three-digit answer (``"07+38="`` -> ``"045"``), reward
+  :func:`sum_reward`, graded: the fraction of the three answer digits that are right, so a
+  group of completions almost always has a reward spread. The units digit is the one-digit
+  task; the tens digit needs the carry, which a small model learns late.
+
+:func:`warm_up` runs a short supervised phase so RL starts from a policy that answers right
+some of the time. ``pad_vocab`` widens the tokenizer's vocabulary with unused tokens, for
+checks that need a realistic vocabulary size (32k+) on a tiny model.
 """
 
 from __future__ import annotations
@@ -15,18 +23,28 @@ from typing import Any
 import torch
 
 __all__ = ["char_tokenizer", "tiny_gpt2", "tiny_value_model", "addition_prompts",
-           "addition_reward", "warm_up", "prompt_dataset", "accuracy"]
+           "addition_reward", "sum_prompts", "sum_reward", "warm_up", "prompt_dataset", "accuracy",
+           "score", "TASKS"]
+
+TASKS = ("add1", "add2")
 
 CHARS = "0123456789+= "
 PAD, EOS, BOS = "<pad>", "<eos>", "<bos>"
 
 
-def char_tokenizer() -> Any:
-    """A character-level ``PreTrainedTokenizerFast`` (pad, eos, bos + digits, '+', '=', ' ')."""
+def char_tokenizer(pad_vocab: int = 0) -> Any:
+    """A character-level ``PreTrainedTokenizerFast`` (pad, eos, bos + digits, '+', '=', ' ').
+
+    ``pad_vocab > 0`` adds that many unused tokens (``<u0>``, ``<u1>``, ...), so a model built on
+    it has a realistic vocabulary (and a realistic ``log V``) while the task stays the same.
+    """
     from tokenizers import Regex, Tokenizer, decoders, models, pre_tokenizers
     from transformers import PreTrainedTokenizerFast
 
+    if pad_vocab < 0:
+        raise ValueError(f"pad_vocab={pad_vocab} must be >= 0")
     vocab = {PAD: 0, EOS: 1, BOS: 2, **{c: i + 3 for i, c in enumerate(CHARS)}}
+    vocab.update({f"<u{i}>": len(CHARS) + 3 + i for i in range(pad_vocab)})
     core = Tokenizer(models.WordLevel(vocab=vocab, unk_token=PAD))
     core.pre_tokenizer = pre_tokenizers.Split(Regex("."), behavior="isolated")
     core.decoder = decoders.Fuse()
@@ -45,8 +63,14 @@ def _config(tokenizer: Any, n_layer: int, n_embd: int) -> Any:
                       num_labels=1)
 
 
-def tiny_gpt2(tokenizer: Any, seed: int = 0, n_layer: int = 2, n_embd: int = 64) -> Any:
-    """A freshly initialised ``GPT2LMHeadModel`` (2 layers, 64 wide by default)."""
+def tiny_gpt2(tokenizer: Any, seed: int = 0, n_layer: int = 2, n_embd: int = 64,
+              suppress_eos: bool = False) -> Any:
+    """A freshly initialised ``GPT2LMHeadModel`` (2 layers, 64 wide by default).
+
+    ``suppress_eos``: never sample end-of-sequence either, so that every completion has exactly
+    the maximum length (the fixed-width ``add2`` answers need no stop token, and every method
+    then generates the same number of tokens).
+    """
     from transformers import GenerationConfig, GPT2LMHeadModel
 
     torch.manual_seed(seed)
@@ -58,7 +82,8 @@ def tiny_gpt2(tokenizer: Any, seed: int = 0, n_layer: int = 2, n_embd: int = 64)
     model.generation_config = GenerationConfig(pad_token_id=tokenizer.pad_token_id,
                                                eos_token_id=tokenizer.eos_token_id,
                                                bos_token_id=tokenizer.bos_token_id,
-                                               suppress_tokens=[tokenizer.pad_token_id])
+                                               suppress_tokens=[tokenizer.pad_token_id] + (
+                                                   [tokenizer.eos_token_id] if suppress_eos else []))
     return model
 
 
@@ -91,8 +116,38 @@ def addition_reward(prompts: list[str], completions: list[str]) -> list[float]:
     return rewards
 
 
+def sum_prompts(n: int, seed: int = 0) -> list[tuple[str, str]]:
+    """``n`` (prompt, answer) pairs of two-digit addition: ``"07+38="`` -> ``"045"``."""
+    rng = random.Random(seed)
+    out = []
+    for _ in range(n):
+        a, b = rng.randrange(100), rng.randrange(100)
+        out.append((f"{a:02d}+{b:02d}=", f"{a + b:03d}"))
+    return out
+
+
+def sum_reward(prompts: list[str], completions: list[str]) -> list[float]:
+    """Graded credit for ``add2``: the fraction of the three answer digits in place (0, 1/3, 2/3, 1)."""
+    rewards = []
+    for p, c in zip(prompts, completions):
+        target = f"{int(p[0:2]) + int(p[3:5]):03d}"
+        got = c.replace(" ", "")[:3]
+        rewards.append(sum(1 for x, y in zip(got, target) if x == y) / 3.0)
+    return rewards
+
+
+def _pairs(task: str, n: int, seed: int) -> list[tuple[str, str]]:
+    if task not in TASKS:
+        raise ValueError(f"task={task!r}; choose one of {TASKS}")
+    return addition_prompts(n, seed) if task == "add1" else sum_prompts(n, seed)
+
+
+def _reward(task: str) -> Any:
+    return addition_reward if task == "add1" else sum_reward
+
+
 def warm_up(model: Any, tokenizer: Any, steps: int = 500, batch_size: int = 64, lr: float = 1e-3,
-            seed: int = 0, label_noise: float = 0.0) -> float:
+            seed: int = 0, label_noise: float = 0.0, task: str = "add1") -> float:
     """Supervised warm-up on generated ``a+b=c<eos>`` lines; returns the final loss.
 
     Modular addition has a loss plateau: the 2-layer, 64-wide GPT-2 stays at chance for about
@@ -100,23 +155,28 @@ def warm_up(model: Any, tokenizer: Any, steps: int = 500, batch_size: int = 64, 
     prompts (torch 2.13, CPU; seed 0): 0.125 at 400 steps, 0.54 at 500, 0.80 at 600, 0.86 at 700,
     0.91 at 750, 0.97 at 800 and 1.0 at 900. The default 500 stops on the climb, so RL starts from
     a policy that is right about half the time (sampled at temperature 1, about a quarter).
-    ``label_noise`` replaces that fraction of answers by a random digit.
+    ``label_noise`` replaces that fraction of answers by a random digit (``add1`` only).
+    ``task="add2"`` trains on ``"07+38=045"`` lines (no end-of-sequence: the answer has a
+    fixed width); see ``benchmarks/lm_task.py`` for its warm-up curve.
     """
     rng = random.Random(seed)
     torch.manual_seed(seed)
     opt = torch.optim.AdamW(model.parameters(), lr=lr)
     model.train()
     loss = torch.tensor(float("nan"))
+    _pairs(task, 0, 0)
+    prompt_len = 4 if task == "add1" else 6
+    stop = [tokenizer.eos_token_id] if task == "add1" else []
     for _ in range(steps):
         texts = []
-        for p, ans in addition_prompts(batch_size, seed=rng.randrange(1 << 30)):
-            if rng.random() < label_noise:
+        for p, ans in _pairs(task, batch_size, seed=rng.randrange(1 << 30)):
+            if task == "add1" and rng.random() < label_noise:
                 ans = str(rng.randrange(10))
             texts.append(p + ans)
         enc = tokenizer(texts, add_special_tokens=False)
-        ids = torch.tensor([x + [tokenizer.eos_token_id] for x in enc["input_ids"]])
+        ids = torch.tensor([x + stop for x in enc["input_ids"]])
         labels = ids.clone()
-        labels[:, :4] = -100  # learn the answer and the stop, not the random prompt digits
+        labels[:, :prompt_len] = -100  # learn the answer (and the stop), not the random prompt
         loss = model(input_ids=ids, labels=labels).loss
         opt.zero_grad()
         loss.backward()
@@ -125,20 +185,22 @@ def warm_up(model: Any, tokenizer: Any, steps: int = 500, batch_size: int = 64, 
     return float(loss.detach())
 
 
-def prompt_dataset(tokenizer: Any, n: int = 64, seed: int = 0) -> Any:
+def prompt_dataset(tokenizer: Any, n: int = 64, seed: int = 0, task: str = "add1") -> Any:
     """A ``datasets.Dataset`` of tokenised prompts (``input_ids``) plus ``prompt`` text for GRPO."""
     from datasets import Dataset
 
-    pairs = addition_prompts(n, seed)
+    pairs = _pairs(task, n, seed)
     prompts = [p for p, _ in pairs]
     ids = tokenizer(prompts, add_special_tokens=False)["input_ids"]
     return Dataset.from_dict({"input_ids": ids, "prompt": prompts})
 
 
 @torch.no_grad()
-def accuracy(model: Any, tokenizer: Any, n: int = 200, seed: int = 12345) -> float:
-    """Greedy-decoding accuracy of ``model`` on ``n`` fresh addition prompts."""
-    pairs = addition_prompts(n, seed)
+def score(model: Any, tokenizer: Any, n: int = 200, seed: int = 12345, task: str = "add1",
+          exact: bool = False) -> float:
+    """Greedy decoding on ``n`` fresh prompts: the task's mean reward, or (``exact``) the
+    fraction answered exactly right. Seed 12345 is never a training seed here."""
+    pairs = _pairs(task, n, seed)
     ids = torch.tensor(tokenizer([p for p, _ in pairs], add_special_tokens=False)["input_ids"])
     was_training = model.training
     model.eval()
@@ -147,4 +209,10 @@ def accuracy(model: Any, tokenizer: Any, n: int = 200, seed: int = 12345) -> flo
                          eos_token_id=tokenizer.eos_token_id)
     model.train(was_training)
     completions = tokenizer.batch_decode(out[:, ids.shape[1]:], skip_special_tokens=True)
-    return sum(addition_reward([p for p, _ in pairs], completions)) / n
+    rewards = _reward(task)([p for p, _ in pairs], completions)
+    return sum(1.0 for r in rewards if r == 1.0) / n if exact else sum(rewards) / n
+
+
+def accuracy(model: Any, tokenizer: Any, n: int = 200, seed: int = 12345, task: str = "add1") -> float:
+    """Greedy-decoding accuracy (exactly right answers) of ``model`` on ``n`` fresh prompts."""
+    return score(model, tokenizer, n, seed, task, exact=True)

@@ -1,0 +1,111 @@
+"""What PPOBRTrainer and GRPOBRTrainer share, free of TRL's PPO so GRPO works on any TRL.
+
+* :func:`token_entropy` — the entropy of a categorical distribution at every position;
+* :class:`TokenEntropyNormaliser` — what a token's entropy is divided by to give PPO-BR's phi;
+* checkpoint helpers for the schedule state (``SCHEDULE_FILE``).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from typing import Any
+
+import torch
+
+__all__ = ["SCHEDULE_FILE", "NORMALISERS", "TokenEntropyNormaliser", "token_entropy",
+           "restore_schedule", "write_schedule", "check_threshold"]
+
+SCHEDULE_FILE = "ppobr_schedule.json"
+"""Name of the schedule-state file inside each TRL checkpoint folder."""
+
+NORMALISERS = ("initial", "log_vocab")
+
+
+def token_entropy(logits: torch.Tensor) -> torch.Tensor:
+    """Entropy (nats) of the categorical distribution at every position: ``[..., V] -> [...]``.
+
+    Logits of ``-inf`` (tokens a logits processor suppressed) count as probability 0, not NaN.
+    """
+    logp = torch.log_softmax(logits.float(), dim=-1)
+    p = logp.exp()
+    return -torch.where(p > 0, p * logp, torch.zeros_like(p)).sum(-1)
+
+
+class TokenEntropyNormaliser:
+    """The scale a token entropy is divided by before PPO-BR's ``tanh(phi)``.
+
+    * ``"initial"`` (default): the mean per-token entropy of the first rollout, i.e. of the
+      policy training starts from; ``phi = min(1, H / H_0)``. A language model's entropy sits far
+      below ``log V`` (about 1 nat against 11.9 for V = 151k), so dividing by ``log V`` keeps
+      ``phi`` under 0.1 and the entropy term inert; relative to the start, ``phi`` is 1 at the
+      start and falls as the policy sharpens, whatever the vocabulary. Tokens have
+      non-negative entropy, so the plain ratio is used (the Gaussian case needs
+      ``exp(H - H_0)`` because a density's entropy can be negative).
+    * ``"log_vocab"``: ``log V``, the uniform next-token distribution (PPO-BR's discrete-action
+      reading, kept for comparison).
+
+    The reference is saved in every checkpoint (``state_dict``), so a resumed run keeps it.
+    """
+
+    def __init__(self, kind: str = "initial") -> None:
+        if kind not in NORMALISERS:
+            raise ValueError(f"entropy_normaliser={kind!r}; choose one of {NORMALISERS}")
+        self.kind = kind
+        self.reference: float | None = None
+
+    def scale(self, mean_entropy: float, vocab_size: int) -> float:
+        """The divisor for this iteration; the first call fixes the ``"initial"`` reference."""
+        if self.kind == "log_vocab":
+            return math.log(int(vocab_size))
+        if self.reference is None:
+            if not math.isfinite(mean_entropy) or mean_entropy < 0:
+                raise ValueError(f"the first rollout's mean token entropy is {mean_entropy!r}; "
+                                 "it must be finite and >= 0 to serve as the reference")
+            # A deterministic start has no entropy to be relative to: phi is then 0 throughout
+            # (the schedule treats a non-positive scale as a one-action space).
+            self.reference = float(mean_entropy)
+        return self.reference
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"kind": self.kind, "reference": self.reference}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        if state.get("kind", self.kind) != self.kind:
+            raise ValueError(f"checkpoint was trained with entropy_normaliser={state['kind']!r}, "
+                             f"this trainer has {self.kind!r}; construct it with the same one")
+        ref = state.get("reference")
+        self.reference = None if ref is None else float(ref)
+
+
+def check_threshold(eps: float) -> float:
+    if not (math.isfinite(eps) and eps > 0):
+        raise ValueError(f"the schedule returned clip threshold {eps!r}; it must be finite > 0")
+    return float(eps)
+
+
+def write_schedule(trainer: Any, folder: str, **extra: Any) -> None:
+    """Write the schedule, the iteration counter and the normaliser into ``folder``."""
+    state = {"schedule": trainer.schedule.state_dict(), "iteration": trainer.ppobr_iteration,
+             "token_level": trainer.token_level, "normaliser": trainer.normaliser.state_dict(),
+             **extra}
+    with open(os.path.join(folder, SCHEDULE_FILE), "w", encoding="utf-8") as f:
+        json.dump(state, f)
+
+
+def restore_schedule(trainer: Any, checkpoint: str) -> dict[str, Any]:
+    """Load ``SCHEDULE_FILE`` from a checkpoint into ``trainer.schedule``, its iteration
+    counter and its normaliser; return the saved dict."""
+    path = os.path.join(checkpoint, SCHEDULE_FILE)
+    if not os.path.isfile(path):
+        raise FileNotFoundError(
+            f"{checkpoint} has no {SCHEDULE_FILE}: it was not written by {type(trainer).__name__}, "
+            "so the schedule state cannot be restored; start a fresh run instead")
+    with open(path, encoding="utf-8") as f:
+        saved = json.load(f)
+    trainer.schedule.load_state_dict(saved["schedule"])
+    trainer.ppobr_iteration = int(saved["iteration"])
+    if "normaliser" in saved:
+        trainer.normaliser.load_state_dict(saved["normaliser"])
+    return saved
