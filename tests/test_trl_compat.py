@@ -1,23 +1,32 @@
-"""A TRL without PPO gets a message that names the versions which carry it."""
+"""Which TRL carries what: GRPO on any supported TRL, PPO only on 1.12.x, one clear error otherwise."""
 
 from __future__ import annotations
 
+import subprocess
 import sys
 
 import pytest
 
-pytest.importorskip("trl")
+trl = pytest.importorskip("trl")
 
 from ppobr_trl import _compat  # noqa: E402
 
+try:
+    import trl.experimental.ppo  # noqa: F401
 
-def test_trl_without_ppo_names_the_versions_that_carry_it(monkeypatch):
+    HAS_PPO = True
+except ImportError:
+    HAS_PPO = False
+
+
+def test_trl_without_ppo_names_the_version_to_install(monkeypatch):
     # A None entry in sys.modules makes `import trl.experimental.ppo` fail, as on TRL >= 1.13.
     monkeypatch.setitem(sys.modules, "trl.experimental.ppo", None)
     with pytest.raises(ImportError) as info:
         _compat.load_ppo()
     msg = str(info.value)
     assert "has no PPOTrainer" in msg and "1.12" in msg and "1.13" in msg and "pip install" in msg
+    assert "\n" not in msg and info.value.__cause__ is None  # one line, no chained traceback
 
 
 def test_missing_trl_is_reported(monkeypatch):
@@ -26,6 +35,27 @@ def test_missing_trl_is_reported(monkeypatch):
         _compat.load_ppo()
 
 
+def _python(code: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+
+
+def test_grpo_never_loads_trls_ppo():
+    res = _python("import sys, ppobr_trl; from ppobr_trl import GRPOBRTrainer, RewardFunctionModel; "
+                  "print('trl.experimental.ppo' in sys.modules)")
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert res.stdout.strip() == "False"
+
+
+@pytest.mark.skipif(HAS_PPO, reason=f"TRL {trl.__version__} ships PPOTrainer; the error is for TRL >= 1.13")
+def test_ppobr_trainer_on_a_trl_without_ppo_fails_in_one_line():
+    res = _python("from ppobr_trl import PPOBRTrainer")
+    assert res.returncode != 0
+    last = res.stderr.strip().splitlines()[-1]
+    assert last.startswith("ImportError: TRL ") and "pip install 'trl>=1.12,<1.13'" in last
+    assert "During handling of the above exception" not in res.stderr
+
+
+@pytest.mark.skipif(not HAS_PPO, reason=f"TRL {trl.__version__} has no PPOTrainer (removed in 1.13)")
 def test_installed_trl_carries_ppo():
     trainer, config = _compat.load_ppo()
     assert trainer.__name__ == "PPOTrainer" and config.__name__ == "PPOConfig"

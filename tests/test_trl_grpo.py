@@ -6,6 +6,7 @@ import copy
 import json
 import random
 import sys
+import warnings
 
 import numpy as np
 import pytest
@@ -17,7 +18,7 @@ from trl import GRPOConfig, GRPOTrainer  # noqa: E402
 
 from ppobr.schedules import PPOBRSchedule  # noqa: E402
 from ppobr_trl import GRPOBRTrainer, grpo_reward  # noqa: E402
-from ppobr_trl.ppo import SCHEDULE_FILE  # noqa: E402
+from ppobr_trl._common import SCHEDULE_FILE  # noqa: E402
 from ppobr_trl.toy import addition_reward, char_tokenizer, prompt_dataset, tiny_gpt2, warm_up  # noqa: E402
 
 torch.set_num_threads(1)
@@ -177,3 +178,99 @@ def test_bad_configuration_is_refused(parts, tmp_path):
         with pytest.raises(ValueError, match=needle):
             GRPOBRTrainer(model=copy.deepcopy(base), reward_funcs=[grpo_reward(addition_reward)],
                           args=cfg, train_dataset=ds, processing_class=tok)
+
+
+@pytest.mark.parametrize("loss_type, level, epsilon_high", [
+    ("grpo", "token", None), ("bnpo", "token", None), ("dr_grpo", "token", None),
+    ("dapo", "token", 0.28),  # DAPO's clip-higher: PPO-BR scales both bounds, keeping 0.28 / 0.2
+    ("grpo", "sequence", 4e-4 / 3e-4 * 0.2),  # GSPO's sequence-level ratio and its 4 : 3 asymmetry
+])
+def test_threshold_drives_the_clip_under_every_clipped_loss_type(parts, tmp_path, monkeypatch, loss_type,
+                                                                 level, epsilon_high):
+    spy = ClampSpy(monkeypatch)
+    sched = TracedSchedule(window=1)
+    tok, base, ds = parts
+    cfg = GRPOConfig(output_dir=str(tmp_path), per_device_train_batch_size=8, num_generations=4,
+                     max_completion_length=4, num_iterations=2, max_steps=4, report_to="none",
+                     logging_steps=1, bf16=False, disable_tqdm=True, learning_rate=3e-3, seed=0,
+                     beta=0.0, epsilon_high=epsilon_high, save_strategy="no", loss_type=loss_type,
+                     importance_sampling_level=level)
+    t = GRPOBRTrainer(model=copy.deepcopy(base), reward_funcs=[grpo_reward(addition_reward)], args=cfg,
+                      train_dataset=ds, processing_class=tok, epsilon=sched)
+    t.train()
+    ratio = 1.0 if epsilon_high is None else epsilon_high / 0.2
+    assert len(spy.bounds) == 4 and len(sched.outputs) == 2
+    for step, (lo, hi) in enumerate(spy.bounds):
+        eps = sched.outputs[step // 2]
+        assert lo == pytest.approx(1 - eps) and hi == pytest.approx(1 + ratio * eps)
+
+
+@pytest.fixture(scope="module")
+def saved_base(parts, tmp_path_factory):
+    # beta > 0 makes TRL load a reference model from the policy's name: a local folder here
+    folder = tmp_path_factory.mktemp("base")
+    parts[1].save_pretrained(folder)
+    return str(folder)
+
+
+class EntropySchedule(PPOBRSchedule):
+    def __init__(self, **kw):
+        super().__init__(**kw)
+        self.entropies = []
+
+    def update(self, signals):
+        self.entropies.append(signals.entropy)
+        return super().update(signals)
+
+
+@pytest.mark.parametrize("num_iterations", [1, 2])
+def test_schedule_entropy_is_trls_logged_policy_entropy_with_beta(parts, saved_base, tmp_path, monkeypatch,
+                                                                  num_iterations):
+    # The audit's case: with beta > 0 TRL also runs the reference model during generation, and
+    # on-policy (one iteration) that is the only forward there; its entropy must not be taken.
+    tok, _, ds = parts
+    cfg = GRPOConfig(output_dir=str(tmp_path), per_device_train_batch_size=8, num_generations=4,
+                     max_completion_length=4, num_iterations=num_iterations, max_steps=6, report_to="none",
+                     logging_steps=1, bf16=False, disable_tqdm=True, learning_rate=3e-3, seed=0, beta=0.04,
+                     disable_dropout=True, save_strategy="no")
+    sched = EntropySchedule(window=1)
+    entropy_asked = []
+    real = GRPOTrainer._get_per_token_logps_and_entropies
+
+    def spy(self, model, *args, compute_entropy=False, **kw):
+        entropy_asked.append((model is self.ref_model, compute_entropy))
+        return real(self, model, *args, compute_entropy=compute_entropy, **kw)
+
+    monkeypatch.setattr(GRPOTrainer, "_get_per_token_logps_and_entropies", spy)
+    with pytest.warns(UserWarning) if num_iterations == 1 else _no_warning():
+        t = GRPOBRTrainer(model=saved_base, reward_funcs=[grpo_reward(addition_reward)], args=cfg,
+                          train_dataset=ds, processing_class=tok, epsilon=sched)
+    assert t.ref_model is not None
+    t.train()
+    logged = [h["entropy"] for h in t.state.log_history if "entropy" in h]
+    assert len(logged) == 6 and len(sched.entropies) == 6 // num_iterations
+    # one update per generation batch, from the policy that generated it: TRL's logged entropy
+    # at the first step on that batch (the policy has not changed yet; no dropout)
+    assert sched.entropies == pytest.approx(logged[::num_iterations], rel=1e-5)
+    assert len(set(round(e, 4) for e in sched.entropies)) > 1
+    assert (True, True) not in entropy_asked  # the reference pass computes no entropy
+
+
+class _no_warning:
+    def __enter__(self):
+        self._cm = warnings.catch_warnings(record=True)
+        self.records = self._cm.__enter__()
+        warnings.simplefilter("always")
+
+    def __exit__(self, *exc):
+        self._cm.__exit__(*exc)
+        assert not [w for w in self.records if "never acts" in str(w.message)]
+
+
+def test_on_policy_single_iteration_warns_in_one_line(parts, tmp_path):
+    with pytest.warns(UserWarning, match="never acts") as rec:
+        make(GRPOBRTrainer, parts, tmp_path / "a", num_iterations=1, epsilon=PPOBRSchedule())
+    msg = [str(w.message) for w in rec if "never acts" in str(w.message)]
+    assert len(msg) == 1 and "\n" not in msg[0] and "num_iterations >= 2" in msg[0]
+    with _no_warning():
+        make(GRPOBRTrainer, parts, tmp_path / "b", num_iterations=2, epsilon=PPOBRSchedule())

@@ -11,9 +11,12 @@ import numpy as np
 import pytest
 import torch
 
-pytest.importorskip("trl")
-
-from trl.experimental.ppo import PPOConfig, PPOTrainer  # noqa: E402
+trl = pytest.importorskip("trl")
+try:
+    from trl.experimental.ppo import PPOConfig, PPOTrainer
+except ImportError:
+    pytest.skip(f"TRL {trl.__version__} has no PPOTrainer (removed in 1.13); PPOBRTrainer's tests "
+                "need the 1.12.x line: pip install -e '.[trl-ppo]'", allow_module_level=True)
 
 import ppobr_trl.ppo as ppo_module  # noqa: E402
 from ppobr.schedules import ConstantSchedule, PPOBRSchedule  # noqa: E402
@@ -98,9 +101,34 @@ def test_constant_schedule_reproduces_trl_ppo_exactly(parts, tmp_path):
     assert max_diff(params(parent), params(ours)) == 0.0
     # The trainer really moved: equality is not two untouched copies.
     assert max_diff(params(ours), [p.detach() for p in parts[1].parameters()]) > 1e-4
+    # Every metric both log means the same: TRL's definitions (entropy and ratio over every
+    # response position, padding included), not only the same name.
+    shared = 0
     for a, b in zip(parent.state.log_history, ours.state.log_history):
         assert a["objective/scores"] == b["objective/scores"]
-        assert a["loss/policy_avg"] == pytest.approx(b["loss/policy_avg"], abs=1e-7)
+        for key in set(a) & set(b) - {"eps", "lr", "episode", "epoch", "step"}:
+            shared += 1
+            assert b[key] == pytest.approx(a[key], rel=1e-5, abs=1e-6), key
+    assert shared >= 3 * 14
+
+
+@pytest.mark.parametrize("prompts, save_at", [(32, 2), (8, 3)])  # mid-pass; past a reshuffle of the prompts
+def test_resumed_run_equals_the_uninterrupted_one(parts, tmp_path, prompts, save_at):
+    tok, base, ds = parts
+    small = (tok, base, ds.select(range(prompts)))
+    full = make(PPOBRTrainer, small, tmp_path / "a", episodes=20, save_steps=save_at,
+                epsilon=PPOBRSchedule(window=1), token_level=True)
+    full.train()
+    resumed = make(PPOBRTrainer, small, tmp_path / "b", episodes=20, epsilon=PPOBRSchedule(window=1),
+                   token_level=True)
+    # the constructor seeds every generator; burn some so that only the checkpoint can restore them
+    torch.rand(7), np.random.rand(3), random.random()
+    resumed.train(resume_from_checkpoint=str(tmp_path / "a" / f"checkpoint-{save_at}"))
+    assert resumed.state.global_step == full.state.global_step == 5
+    assert max_diff(params(full), params(resumed)) == 0.0
+    tail = [(h["objective/scores"], h["epsilon_mean"]) for h in full.state.log_history if "epsilon_mean" in h]
+    again = [(h["objective/scores"], h["epsilon_mean"]) for h in resumed.state.log_history if "epsilon_mean" in h]
+    assert again[-(5 - save_at):] == tail[-(5 - save_at):]
 
 
 def test_token_level_with_equal_thresholds_equals_scalar_loss(parts, tmp_path):

@@ -1,7 +1,7 @@
 """Python reward functions for TRL: one function feeds both PPO (as a "reward model") and GRPO.
 
 TRL's PPO wants a reward *model*: something with ``base_model_prefix``, a backbone that returns
-``hidden_states`` and a ``score`` head, read at the last response token (``trl``'s
+``hidden_states`` (or ``last_hidden_state``) and a ``score`` head, read at the last response token (``trl``'s
 ``get_reward``). :class:`RewardFunctionModel` is that shape around a plain function
 ``(prompts, completions) -> list[float]``: its backbone decodes the token ids, calls the
 function, and emits the score at every position, and ``score`` is the identity, so whichever
@@ -94,7 +94,8 @@ class _Backbone(nn.Module):
         rewards = call_reward_function(owner.reward_fn, prompts, completions)
         scores = torch.tensor(rewards, dtype=owner.dtype, device=input_ids.device)
         hidden = scores.view(-1, 1, 1).expand(input_ids.shape[0], input_ids.shape[1], 1)
-        return SimpleNamespace(hidden_states=(hidden,))
+        # TRL 1.12's get_reward reads hidden_states[-1], newer TRLs read last_hidden_state
+        return SimpleNamespace(hidden_states=(hidden,), last_hidden_state=hidden)
 
 
 class RewardFunctionModel(nn.Module):
