@@ -40,6 +40,7 @@ from typing import Any
 METHODS = ("trl-ppo", "ppobr-ppo", "ppobr-ppo-token", "grpo", "dapo", "gspo", "grpo-ppobr",
            "grpo-ppobr-token")
 GRPO_FAMILY = ("grpo", "dapo", "gspo", "grpo-ppobr", "grpo-ppobr-token")
+NORMALISERS = ("initial", "log_vocab")
 # The published settings of each GRPO-family variant (TRL's GRPOConfig fields).
 GRPO_SETTINGS: dict[str, dict[str, Any]] = {
     "grpo": {},
@@ -85,11 +86,14 @@ def _rows_from_logs(logs: list[dict[str, Any]], grpo: bool, t0: float) -> list[d
 
 def run(method: str, iterations: int, seed: int, run_dir: str, warmup_steps: int = 900,
         temperature: float | None = None, grpo_epochs: int = 2, grpo_minibatches: int = 1,
-        task: str = "add1", disable_dropout: bool = False) -> dict[str, Any]:
+        task: str = "add1", disable_dropout: bool = False, pad_vocab: int = 0,
+        entropy_normaliser: str = "initial") -> dict[str, Any]:
     """One run of ``iterations`` batches of 16 completions.
 
     ``disable_dropout``: GRPO without dropout, as TRL's PPO always runs (GRPO's default keeps
     it, and then the ratio of the unchanged policy already differs from 1).
+    ``pad_vocab`` widens the vocabulary with unused tokens (a realistic ``log V`` on the tiny
+    model); ``entropy_normaliser`` is PPO-BR's token normaliser (``ppobr_trl.TokenEntropyNormaliser``).
     ``temperature=None`` keeps each trainer's default (TRL: 0.7 PPO, 1.0 GRPO). GRPO passes
     ``grpo_epochs`` times over each batch in ``grpo_minibatches`` minibatches (PPO here: 4 x 2).
     """
@@ -97,6 +101,10 @@ def run(method: str, iterations: int, seed: int, run_dir: str, warmup_steps: int
         raise ValueError(f"unknown method {method!r}; choose one of {METHODS}")
     if task not in ("add1", "add2"):
         raise ValueError(f"--task={task!r}; choose add1 or add2")
+    if pad_vocab < 0:
+        raise ValueError(f"--pad-vocab={pad_vocab} must be >= 0")
+    if entropy_normaliser not in NORMALISERS:
+        raise ValueError(f"--entropy-normaliser={entropy_normaliser!r}; choose one of {NORMALISERS}")
     if iterations < 1:
         raise ValueError(f"--iterations={iterations} must be >= 1")
     if warmup_steps < 0:
@@ -126,11 +134,12 @@ def run(method: str, iterations: int, seed: int, run_dir: str, warmup_steps: int
                                                  "seed": seed, "batch": BATCH, "warmup_steps": warmup_steps,
                                                  "temperature": temperature, "task": task,
                                                  "grpo_epochs": grpo_epochs, "grpo_minibatches": grpo_minibatches,
-                                                 "disable_dropout": disable_dropout}, indent=2) + "\n")
+                                                 "disable_dropout": disable_dropout, "pad_vocab": pad_vocab,
+                                                 "entropy_normaliser": entropy_normaliser}, indent=2) + "\n")
     random.seed(seed)
     np.random.seed(seed)
     torch.manual_seed(seed)
-    tok = char_tokenizer()
+    tok = char_tokenizer(pad_vocab=pad_vocab)
     reward = addition_reward if task == "add1" else sum_reward
     # the same start for every method and seed; add2's answers have a fixed width, no stop token
     policy = tiny_gpt2(tok, seed=0, suppress_eos=task == "add2")
@@ -162,7 +171,7 @@ def run(method: str, iterations: int, seed: int, run_dir: str, warmup_steps: int
                              **sampling, **GRPO_SETTINGS[method])
             trainer = GRPOBRTrainer(model=policy, reward_funcs=[grpo_reward(reward)], args=cfg,
                                     train_dataset=ds, processing_class=tok, epsilon=schedule,
-                                    token_level=token)
+                                    token_level=token, entropy_normaliser=entropy_normaliser)
         else:
             from trl.experimental.ppo import PPOConfig
 
@@ -178,7 +187,8 @@ def run(method: str, iterations: int, seed: int, run_dir: str, warmup_steps: int
                                    ref_model=copy.deepcopy(policy),
                                    reward_model=RewardFunctionModel(reward, tok, prompts=train["input_ids"]),
                                    value_model=tiny_value_model(policy), train_dataset=train,
-                                   epsilon=schedule, token_level=token)
+                                   epsilon=schedule, token_level=token,
+                                   entropy_normaliser=entropy_normaliser)
         trainer.train()
         wall = time.time() - t0
         model = trainer.accelerator.unwrap_model(trainer.model)
@@ -223,10 +233,14 @@ def main(argv: Sequence[str] | None = None) -> int:
                    help="add1: one-digit addition mod 10; add2: two-digit addition, graded credit")
     p.add_argument("--disable-dropout", action="store_true",
                    help="GRPO without dropout (TRL's PPO always disables it)")
+    p.add_argument("--pad-vocab", type=int, default=0,
+                   help="add this many unused tokens to the vocabulary (e.g. 32000 for a realistic log V)")
+    p.add_argument("--entropy-normaliser", default="initial", choices=NORMALISERS,
+                   help="PPO-BR's token-entropy normaliser: the first rollout's mean entropy, or log V")
     args = p.parse_args(argv)
     print(json.dumps(run(args.method, args.iterations, args.seed, args.run_dir, args.warmup_steps,
                          args.temperature, args.grpo_epochs, args.grpo_minibatches, args.task,
-                         args.disable_dropout)))
+                         args.disable_dropout, args.pad_vocab, args.entropy_normaliser)))
     return 0
 
 

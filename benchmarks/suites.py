@@ -82,6 +82,8 @@ LM_METHODS = {
         Method("gspo", "lm", ("--method", "gspo"), "GSPO: sequence-level ratio, clip 3e-4 / 4e-4"),
         Method("grpo-ppobr", "lm", ("--method", "grpo-ppobr")),
         Method("grpo-ppobr-token", "lm", ("--method", "grpo-ppobr-token")),
+        Method("grpo-ppobr-token-logv", "lm", ("--method", "grpo-ppobr-token", "--entropy-normaliser", "log_vocab"),
+               "GRPO + per-token PPO-BR, entropy normalised by log V instead of the initial entropy"),
     ]
 }
 METHODS: dict[str, Method] = {**GYM_METHODS, **MARL_METHODS, **LM_METHODS}
@@ -129,6 +131,12 @@ TASKS: dict[str, Task] = {t.name: t for t in [
     Task("lm-add2", "lm", "ppobr_trl.toy", {"smoke": 2, "small": 300, "paper": 1000},
          {"smoke": 1, "small": 5, "paper": 5},
          ("--task", "add2", "--warmup-steps", "600", "--temperature", "1.0", "--disable-dropout")),
+    # lm-add2 on a 32,016-token vocabulary (the tiny model's own 16 plus 32,000 unused): does the
+    # per-token threshold move on a realistic log V (10.4 nats)? One seed per normaliser.
+    Task("lm-add2-vocab32k", "lm", "ppobr_trl.toy", {"smoke": 2, "small": 150, "paper": 300},
+         {"smoke": 1, "small": 1, "paper": 3},
+         ("--task", "add2", "--warmup-steps", "600", "--temperature", "1.0", "--disable-dropout",
+          "--pad-vocab", "32000")),
 ]}
 
 
@@ -155,7 +163,12 @@ SUITES: dict[str, Suite] = {s.name: s for s in [
     Suite("lm", ("lm-arith", "lm-arith-cold"),
           {"lm": ("trl-ppo", "ppobr-ppo", "ppobr-ppo-token", "grpo", "grpo-ppobr", "grpo-ppobr-token")},
           "language models: TRL PPO vs PPO-BR PPO (scalar, token), GRPO vs GRPO + PPO-BR"),
-    Suite("lm-add2", ("lm-add2",), {"lm": tuple(LM_METHODS)},
+    Suite("lm-vocab", ("lm-add2-vocab32k",),
+          {"lm": ("grpo-ppobr-token", "grpo-ppobr-token-logv")},
+          "the token normaliser on a 32k vocabulary: relative to the initial entropy vs log V"),
+    Suite("lm-add2", ("lm-add2",),
+          {"lm": ("trl-ppo", "ppobr-ppo", "ppobr-ppo-token", "grpo", "dapo", "gspo", "grpo-ppobr",
+                  "grpo-ppobr-token")},
           "language models, a task that separates methods: TRL PPO, PPO-BR PPO (scalar, token), "
           "GRPO, DAPO clip-higher, GSPO, GRPO + PPO-BR (scalar, token)"),
 ]}
