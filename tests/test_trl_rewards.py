@@ -92,3 +92,26 @@ def test_constructor_checks(tok):
     with pytest.raises(ValueError, match="needs the prompts"):
         RewardFunctionModel(addition_reward, tok, prompts=[])
     assert check_rewards(torch.tensor([1.0, 2.0]), 2, addition_reward) == [1.0, 2.0]
+
+
+def test_two_digit_task_gives_graded_credit():
+    from ppobr_trl.toy import sum_prompts, sum_reward
+
+    assert sum_prompts(1, seed=3)[0][0][2] == "+" and len(sum_prompts(1, seed=3)[0][1]) == 3
+    prompts = ["07+38="] * 5
+    assert sum_reward(prompts, ["045", "046", "145", "999", "04"]) == pytest.approx([1, 2 / 3, 2 / 3, 0, 2 / 3])
+
+
+def test_sampled_score_is_reproducible_and_leaves_the_callers_rng_alone(tok):
+    from ppobr_trl.toy import score, tiny_gpt2
+
+    model = tiny_gpt2(tok, seed=0, suppress_eos=True)
+    torch.manual_seed(5)
+    state = torch.random.get_rng_state()
+    a = score(model, tok, n=20, task="add2", temperature=1.0, samples=2)
+    assert torch.equal(torch.random.get_rng_state(), state)
+    assert a == score(model, tok, n=20, task="add2", temperature=1.0, samples=2)
+    with pytest.raises(ValueError, match="temperature=0"):
+        score(model, tok, n=2, task="add2", temperature=0, samples=2)
+    with pytest.raises(ValueError, match="task='add3'"):
+        score(model, tok, n=2, task="add3")

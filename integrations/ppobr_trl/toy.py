@@ -197,20 +197,36 @@ def prompt_dataset(tokenizer: Any, n: int = 64, seed: int = 0, task: str = "add1
 
 @torch.no_grad()
 def score(model: Any, tokenizer: Any, n: int = 200, seed: int = 12345, task: str = "add1",
-          exact: bool = False) -> float:
-    """Greedy decoding on ``n`` fresh prompts: the task's mean reward, or (``exact``) the
-    fraction answered exactly right. Seed 12345 is never a training seed here."""
+          exact: bool = False, temperature: float | None = None, samples: int = 1) -> float:
+    """The task's mean reward on ``n`` fresh prompts (seed 12345 is never a training seed here),
+    or (``exact``) the fraction answered exactly right.
+
+    Greedy decoding by default; with ``temperature``, ``samples`` sampled completions per prompt
+    (what RL optimises), drawn from a generator of their own so the caller's RNG is untouched.
+    """
     pairs = _pairs(task, n, seed)
     ids = torch.tensor(tokenizer([p for p, _ in pairs], add_special_tokens=False)["input_ids"])
     was_training = model.training
     model.eval()
-    out = model.generate(input_ids=ids, attention_mask=torch.ones_like(ids), max_new_tokens=3,
-                         do_sample=False, pad_token_id=tokenizer.pad_token_id,
-                         eos_token_id=tokenizer.eos_token_id)
-    model.train(was_training)
+    sampling: dict[str, Any] = {"do_sample": False}
+    if temperature is not None:
+        if not temperature > 0 or samples < 1:
+            raise ValueError(f"temperature={temperature} must be > 0 and samples={samples} >= 1")
+        ids = ids.repeat_interleave(samples, dim=0)
+        sampling = {"do_sample": True, "temperature": temperature, "top_k": 0, "top_p": 1.0}
+    rng = torch.random.get_rng_state()
+    torch.manual_seed(seed)
+    try:
+        out = model.generate(input_ids=ids, attention_mask=torch.ones_like(ids), max_new_tokens=3,
+                             pad_token_id=tokenizer.pad_token_id, eos_token_id=tokenizer.eos_token_id,
+                             **sampling)
+    finally:
+        torch.random.set_rng_state(rng)
+        model.train(was_training)
     completions = tokenizer.batch_decode(out[:, ids.shape[1]:], skip_special_tokens=True)
-    rewards = _reward(task)([p for p, _ in pairs], completions)
-    return sum(1.0 for r in rewards if r == 1.0) / n if exact else sum(rewards) / n
+    prompts = [p for p, _ in pairs for _ in range(samples if temperature is not None else 1)]
+    rewards = _reward(task)(prompts, completions)
+    return sum(1.0 for r in rewards if r == 1.0) / len(rewards) if exact else sum(rewards) / len(rewards)
 
 
 def accuracy(model: Any, tokenizer: Any, n: int = 200, seed: int = 12345, task: str = "add1") -> float:
