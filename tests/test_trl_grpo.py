@@ -274,3 +274,13 @@ def test_on_policy_single_iteration_warns_in_one_line(parts, tmp_path):
     assert len(msg) == 1 and "\n" not in msg[0] and "num_iterations >= 2" in msg[0]
     with _no_warning():
         make(GRPOBRTrainer, parts, tmp_path / "b", num_iterations=2, epsilon=PPOBRSchedule())
+
+
+def test_a_schedule_far_from_the_configs_scale_warns(parts, tmp_path):
+    tok, base, ds = parts
+    cfg = GRPOConfig(output_dir=str(tmp_path), report_to="none", bf16=False, per_device_train_batch_size=8,
+                     num_generations=4, num_iterations=2, importance_sampling_level="sequence", loss_type="grpo",
+                     epsilon=3e-4, epsilon_high=4e-4)
+    with pytest.warns(UserWarning, match=r"PPOBRSchedule\(eps0=0.0003\)"):
+        GRPOBRTrainer(model=copy.deepcopy(base), reward_funcs=[grpo_reward(addition_reward)], args=cfg,
+                      train_dataset=ds, processing_class=tok, epsilon=PPOBRSchedule())

@@ -142,6 +142,13 @@ class GRPOBRTrainer(GRPOTrainer):  # type: ignore[misc,valid-type]
                 "and the clip (PPO-BR's threshold) never acts; set num_iterations >= 2 or "
                 "steps_per_generation * num_iterations > gradient_accumulation_steps",
                 UserWarning, stacklevel=2)
+        start = float(self.schedule.value)
+        if not 0.1 <= start / float(config.epsilon) <= 10:
+            # e.g. PPOBRSchedule() (eps0 0.2) on a GSPO config (epsilon 3e-4): almost surely a slip
+            warnings.warn(
+                f"GRPOBRTrainer: the schedule starts at clip {start:g} but args.epsilon is "
+                f"{config.epsilon:g} (GSPO uses about 3e-4); give the schedule that scale, e.g. "
+                f"PPOBRSchedule(eps0={config.epsilon:g})", UserWarning, stacklevel=2)
         high = config.epsilon if config.epsilon_high is None else config.epsilon_high
         self._high_ratio = float(high) / float(config.epsilon)
         self.ppobr_iteration = 0
