@@ -135,10 +135,18 @@ LM_METHODS = {
                "PPO with a per-token PPO-BR threshold", role="treatment", versus=("trl-ppo",)),
         Method("grpo", "lm", ("--method", "grpo"), "GRPO, constant clip (GRPOBRTrainer without a schedule)",
                role="baseline", versus=("trl-ppo",)),
+        Method("dapo", "lm", ("--method", "dapo"), "GRPO with DAPO's clip-higher (0.2 / 0.28)",
+               role="alternative", versus=("grpo",)),
+        Method("gspo", "lm", ("--method", "gspo"), "GSPO: sequence-level ratio, clip 3e-4 / 4e-4",
+               role="alternative", versus=("grpo",)),
+        # PPO-BR on GRPO against its constant baseline and against today's clipping variants
         Method("grpo-ppobr", "lm", ("--method", "grpo-ppobr"), "GRPO with a scalar PPO-BR threshold",
-               role="treatment", versus=("grpo",)),
+               role="treatment", versus=("grpo", "dapo", "gspo")),
         Method("grpo-ppobr-token", "lm", ("--method", "grpo-ppobr-token"),
-               "GRPO with a per-token PPO-BR threshold", role="treatment", versus=("grpo",)),
+               "GRPO with a per-token PPO-BR threshold", role="treatment", versus=("grpo", "dapo", "gspo")),
+        Method("grpo-ppobr-token-logv", "lm", ("--method", "grpo-ppobr-token", "--entropy-normaliser", "log_vocab"),
+               "GRPO + per-token PPO-BR, entropy normalised by log V instead of the initial entropy",
+               role="ablation", versus=("grpo", "grpo-ppobr-token")),
     ]
 }
 METHODS: dict[str, Method] = {**GYM_METHODS, **MARL_METHODS, **LM_METHODS}
@@ -209,6 +217,20 @@ TASKS: dict[str, Task] = {t.name: t for t in [
     # families sample at temperature 1.0, so there is room to learn and the families compare
     Task("lm-arith-cold", "lm", "ppobr_trl.toy", {"smoke": 2, "small": 200, "paper": 600},
          {"smoke": 1, "small": 5, "paper": 5}, ("--warmup-steps", "500", "--temperature", "1.0")),
+    # lm-add2: two-digit addition, graded credit (fraction of the three answer digits right),
+    # fixed-length answers (every method generates 3 tokens per completion), temperature 1.0 for
+    # both families, no dropout in GRPO (TRL's PPO never has it). 600 warm-up steps: greedy
+    # exact accuracy 0.58, sampled reward about 0.6, so groups have a reward spread and the
+    # carry into the tens digit is still to learn. small: 300 iterations, about 35 min at --jobs 2.
+    Task("lm-add2", "lm", "ppobr_trl.toy", {"smoke": 2, "small": 300, "paper": 1000},
+         {"smoke": 1, "small": 5, "paper": 5},
+         ("--task", "add2", "--warmup-steps", "600", "--temperature", "1.0", "--disable-dropout")),
+    # lm-add2 on a 32,016-token vocabulary (the tiny model's own 16 plus 32,000 unused): does the
+    # per-token threshold move on a realistic log V (10.4 nats)? One seed per normaliser.
+    Task("lm-add2-vocab32k", "lm", "ppobr_trl.toy", {"smoke": 2, "small": 150, "paper": 300},
+         {"smoke": 1, "small": 1, "paper": 3},
+         ("--task", "add2", "--warmup-steps", "600", "--temperature", "1.0", "--disable-dropout",
+          "--pad-vocab", "32000")),
 ]}
 
 
@@ -232,8 +254,17 @@ SUITES: dict[str, Suite] = {s.name: s for s in [
           "ppobr vs CleanRL's reference returns (use with --scale paper: 500k / 1M steps)"),
     Suite("marl", ("simple_spread", "multiwalker"), {"marl": tuple(MARL_METHODS)},
           "multi-agent: constant vs shared vs per-agent PPO-BR, IPPO and MAPPO"),
-    Suite("lm", ("lm-arith", "lm-arith-cold"), {"lm": tuple(LM_METHODS)},
+    Suite("lm", ("lm-arith", "lm-arith-cold"),
+          {"lm": ("trl-ppo", "ppobr-ppo", "ppobr-ppo-token", "grpo", "grpo-ppobr", "grpo-ppobr-token")},
           "language models: TRL PPO vs PPO-BR PPO (scalar, token), GRPO vs GRPO + PPO-BR"),
+    Suite("lm-vocab", ("lm-add2-vocab32k",),
+          {"lm": ("grpo-ppobr-token", "grpo-ppobr-token-logv")},
+          "the token normaliser on a 32k vocabulary: relative to the initial entropy vs log V"),
+    Suite("lm-add2", ("lm-add2",),
+          {"lm": ("trl-ppo", "ppobr-ppo", "ppobr-ppo-token", "grpo", "dapo", "gspo", "grpo-ppobr",
+                  "grpo-ppobr-token")},
+          "language models, a task that separates methods: TRL PPO, PPO-BR PPO (scalar, token), "
+          "GRPO, DAPO clip-higher, GSPO, GRPO + PPO-BR (scalar, token)"),
 ]}
 SUITES["all"] = Suite("all", SUITES["paper"].tasks + SUITES["marl"].tasks + SUITES["lm"].tasks,
                       {"gym": _ALL_GYM, "marl": tuple(MARL_METHODS), "lm": tuple(LM_METHODS)},
