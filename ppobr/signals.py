@@ -7,8 +7,10 @@ entropies element-wise for token-level thresholds.
 Choices the paper leaves open, and what ppobr does
 --------------------------------------------------
 phi (entropy -> [0, 1])
-    * Discrete actions (the trainer passes ``max_entropy = log(n_actions)``, or ``log(vocab)``
-      for language models): ``phi = H / H_max``. A uniform policy gives 1, a deterministic one 0.
+    * Discrete actions (the trainer passes ``max_entropy = log(n_actions)``): ``phi = H / H_max``.
+      A uniform policy gives 1, a deterministic one 0. Language models: the TRL trainers pass
+      the first rollout's mean token entropy as ``max_entropy`` by default (``log(vocab)`` makes
+      the term inert on real vocabularies: 1 nat / log 151k = 0.08), or ``log(vocab)`` on request.
     * Continuous actions (Gaussian policies, ``max_entropy`` is ``None``): a Gaussian's entropy
       is unbounded below and depends on the action dimension, so a ratio is meaningless.
       ppobr uses ``phi = min(1, exp((H - H_ref) / d))`` where ``d`` is the action dimension and

@@ -93,6 +93,21 @@ class TracedSchedule(PPOBRSchedule):
         return eps
 
 
+class _ScalarOnly:
+    """A schedule that follows the protocol but has no element-wise form."""
+
+    value = 0.2
+
+    def update(self, signals):
+        return self.value
+
+    def state_dict(self):
+        return {}
+
+    def load_state_dict(self, state):
+        pass
+
+
 def test_constant_schedule_reproduces_trl_ppo_exactly(parts, tmp_path):
     parent = make(PPOTrainer, parts, tmp_path / "parent")
     parent.train()
@@ -221,8 +236,8 @@ def test_checkpoint_then_resume_restores_the_schedule(parts, tmp_path):
 def test_bad_inputs_fail_at_construction(parts, tmp_path):
     with pytest.raises(TypeError, match="EpsilonSchedule"):
         make(PPOBRTrainer, parts, tmp_path / "x", epsilon="ppobr")
-    with pytest.raises(TypeError, match="PPOBRSchedule"):
-        make(PPOBRTrainer, parts, tmp_path / "x", epsilon=0.2, token_level=True)
+    with pytest.raises(TypeError, match="ElementwiseSchedule"):
+        make(PPOBRTrainer, parts, tmp_path / "x", epsilon=_ScalarOnly(), token_level=True)
 
 
 @pytest.mark.parametrize("bad, err", [(lambda p, c: [float("nan")] * len(c), "finite"),

@@ -57,7 +57,7 @@ from typing import Any
 
 import torch
 
-from ppobr.schedules import EpsilonSchedule, PPOBRSchedule, TrainingSignals, as_schedule
+from ppobr.schedules import ElementwiseSchedule, EpsilonSchedule, TrainingSignals, as_schedule, checked_update
 from ppobr_trl._common import (  # noqa: F401  (SCHEDULE_FILE, token_entropy re-exported)
     SCHEDULE_FILE,
     TokenEntropyNormaliser,
@@ -126,8 +126,9 @@ class GRPOBRTrainer(GRPOTrainer):  # type: ignore[misc,valid-type]
             raise TypeError(f"token_level must be a bool, got {type(token_level).__name__}")
         self.schedule: EpsilonSchedule = as_schedule(config.epsilon if epsilon is None else epsilon)
         if token_level:
-            if not isinstance(self.schedule, PPOBRSchedule):
-                raise TypeError(f"token_level=True needs a PPOBRSchedule (element-wise formula); got "
+            if not isinstance(self.schedule, ElementwiseSchedule):
+                raise TypeError(f"token_level=True needs a schedule with elementwise() (the "
+                                f"ElementwiseSchedule protocol, e.g. PPOBRSchedule); got "
                                 f"{type(self.schedule).__name__}")
             if config.importance_sampling_level != "token":
                 raise ValueError("token_level=True needs importance_sampling_level='token' (a "
@@ -187,7 +188,7 @@ class GRPOBRTrainer(GRPOTrainer):  # type: ignore[misc,valid-type]
             iteration=self.ppobr_iteration, progress=min(1.0, self.state.global_step / steps),
             entropy=mean_entropy, max_entropy=self._entropy_scale,
             episode_returns=tuple(rewards.float().cpu().tolist()))
-        self._set_scalar(float(self.schedule.update(signals)))
+        self._set_scalar(checked_update(self.schedule, signals))
         self.ppobr_iteration += 1
         self._pending_update = False
         self.ppobr_seconds += time.perf_counter() - t0
@@ -253,7 +254,7 @@ class GRPOBRTrainer(GRPOTrainer):  # type: ignore[misc,valid-type]
 
     def _install_token_eps(self, entropy: torch.Tensor, mask: torch.Tensor) -> None:
         t0 = time.perf_counter()
-        assert isinstance(self.schedule, PPOBRSchedule)
+        assert isinstance(self.schedule, ElementwiseSchedule)
         eps = self.schedule.elementwise(entropy.float(), max_entropy=self._entropy_scale)
         self.epsilon_low = eps
         self.epsilon_high = eps * self._high_ratio

@@ -32,7 +32,6 @@ resumed with ``train(resume_from_checkpoint=...)`` equals the uninterrupted one 
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import time
@@ -44,11 +43,10 @@ import torch
 
 from ppobr.gae import compute_gae
 from ppobr.losses import clipped_surrogate, masked_mean, value_loss
-from ppobr.schedules import EpsilonSchedule, PPOBRSchedule, TrainingSignals, as_schedule
+from ppobr.schedules import ElementwiseSchedule, EpsilonSchedule, TrainingSignals, as_schedule, checked_update
 from ppobr_trl._common import (
     SCHEDULE_FILE,
     TokenEntropyNormaliser,
-    check_threshold,
     restore_schedule,
     token_entropy,
     write_schedule,
@@ -122,10 +120,11 @@ class PPOBRTrainer(PPOTrainer):  # type: ignore[misc,valid-type]
         self.schedule: EpsilonSchedule = as_schedule(config.cliprange if epsilon is None else epsilon)
         if not isinstance(token_level, bool):
             raise TypeError(f"token_level must be a bool, got {type(token_level).__name__}")
-        if token_level and not isinstance(self.schedule, PPOBRSchedule):
+        if token_level and not isinstance(self.schedule, ElementwiseSchedule):
             raise TypeError(
-                f"token_level=True needs a PPOBRSchedule (it has the element-wise formula); got "
-                f"{type(self.schedule).__name__}. Use token_level=False for other schedules."
+                f"token_level=True needs a schedule with elementwise() (the ElementwiseSchedule "
+                f"protocol, e.g. PPOBRSchedule); got {type(self.schedule).__name__}. Use "
+                "token_level=False for other schedules."
             )
         self.token_level = token_level
         self.normaliser = TokenEntropyNormaliser(entropy_normaliser)
@@ -324,11 +323,11 @@ class PPOBRTrainer(PPOTrainer):  # type: ignore[misc,valid-type]
             iteration=self.ppobr_iteration,
             progress=min(1.0, (update - 1) / max(1, self.args.num_total_batches)),
             entropy=mean_entropy, max_entropy=max_entropy, episode_returns=tuple(scores))
-        eps = check_threshold(float(self.schedule.update(signals)))
+        eps = checked_update(self.schedule, signals)
         self._last_entropy = mean_entropy
         if not self.token_level:
             return eps
-        assert isinstance(self.schedule, PPOBRSchedule)
+        assert isinstance(self.schedule, ElementwiseSchedule)
         return self.schedule.elementwise(r.entropy, max_entropy=max_entropy)
 
     # ------------------------------------------------------------------------------ 4. epochs
