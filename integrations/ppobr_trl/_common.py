@@ -15,7 +15,7 @@ from typing import Any
 import torch
 
 __all__ = ["SCHEDULE_FILE", "NORMALISERS", "TokenEntropyNormaliser", "token_entropy",
-           "restore_schedule", "write_schedule", "check_threshold"]
+           "restore_schedule", "write_schedule", "save_schedule_with_checkpoint", "check_threshold"]
 
 SCHEDULE_FILE = "ppobr_schedule.json"
 """Name of the schedule-state file inside each TRL checkpoint folder."""
@@ -83,6 +83,19 @@ def check_threshold(eps: float) -> float:
     if not (math.isfinite(eps) and eps > 0):
         raise ValueError(f"the schedule returned clip threshold {eps!r}; it must be finite > 0")
     return float(eps)
+
+
+def save_schedule_with_checkpoint(trainer: Any, trial: Any, **extra: Any) -> str | None:
+    """After TRL's own ``_save_checkpoint``: the schedule's file next to that checkpoint.
+    Returns the checkpoint folder (None on a process that does not save)."""
+    if not trainer.args.should_save:
+        return None
+    from transformers.trainer_utils import PREFIX_CHECKPOINT_DIR
+
+    folder = os.path.join(trainer._get_output_dir(trial=trial),
+                          f"{PREFIX_CHECKPOINT_DIR}-{trainer.state.global_step}")
+    write_schedule(trainer, folder, **extra)
+    return folder
 
 
 def write_schedule(trainer: Any, folder: str, **extra: Any) -> None:

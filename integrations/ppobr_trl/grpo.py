@@ -50,7 +50,6 @@ outside it. Metrics: ``epsilon`` (scalar) or ``epsilon_mean|min|max`` (token), r
 from __future__ import annotations
 
 import math
-import os
 import time
 import warnings
 from typing import Any
@@ -64,13 +63,12 @@ from ppobr_trl._common import (  # noqa: F401  (SCHEDULE_FILE, token_entropy re-
     check_threshold,
     restore_schedule,
     token_entropy,
+    save_schedule_with_checkpoint,
     write_schedule,
 )
 from ppobr_trl._compat import load_grpo
 
 GRPOTrainer, GRPOConfig = load_grpo()
-
-from transformers.trainer_utils import PREFIX_CHECKPOINT_DIR  # noqa: E402
 
 __all__ = ["GRPOBRTrainer", "CLIPPED_LOSSES", "clip_never_acts"]
 
@@ -293,11 +291,7 @@ class GRPOBRTrainer(GRPOTrainer):  # type: ignore[misc,valid-type]
     # ------------------------------------------------------------------------------ checkpoints
     def _save_checkpoint(self, model: Any, trial: Any) -> None:
         super()._save_checkpoint(model, trial)
-        if not self.args.should_save:
-            return
-        folder = os.path.join(self._get_output_dir(trial=trial),
-                              f"{PREFIX_CHECKPOINT_DIR}-{self.state.global_step}")
-        write_schedule(self, folder, entropy_scale=self._entropy_scale)
+        save_schedule_with_checkpoint(self, trial, entropy_scale=self._entropy_scale)
 
     def _load_optimizer_and_scheduler(self, checkpoint: str | None) -> None:
         super()._load_optimizer_and_scheduler(checkpoint)

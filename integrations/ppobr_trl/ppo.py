@@ -49,7 +49,7 @@ from ppobr_trl._common import (
     TokenEntropyNormaliser,
     restore_schedule,
     token_entropy,
-    write_schedule,
+    save_schedule_with_checkpoint,
 )
 from ppobr_trl._compat import load_ppo
 
@@ -68,7 +68,6 @@ from trl.experimental.utils import first_true_indices, get_reward  # noqa: E402
 from trl.models.utils import unwrap_model_for_generation  # noqa: E402
 from trl.trainer.utils import selective_log_softmax  # noqa: E402
 from transformers import GenerationConfig  # noqa: E402
-from transformers.trainer_utils import PREFIX_CHECKPOINT_DIR  # noqa: E402
 
 __all__ = ["PPOBRTrainer", "SCHEDULE_FILE", "VALUE_MODEL_FILE", "DATA_ORDER_FILE", "token_entropy",
            "restore_schedule"]
@@ -430,11 +429,9 @@ class PPOBRTrainer(PPOTrainer):  # type: ignore[misc,valid-type]
     # ------------------------------------------------------------------------------ checkpoints
     def _save_checkpoint(self, model: Any, trial: Any) -> None:
         super()._save_checkpoint(model, trial)
-        if not self.args.should_save:
+        folder = save_schedule_with_checkpoint(self, trial, episode=self.state.episode)
+        if folder is None:
             return
-        folder = os.path.join(self._get_output_dir(trial=trial),
-                              f"{PREFIX_CHECKPOINT_DIR}-{self.state.global_step}")
-        write_schedule(self, folder, episode=self.state.episode)
         if self._epoch_rng is not None:
             torch.save({"epoch_rng": self._epoch_rng, "offset": self._epoch_offset},
                        os.path.join(folder, DATA_ORDER_FILE))
