@@ -229,8 +229,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--grpo-epochs", type=int, default=2, help="GRPO's num_iterations over each batch")
     p.add_argument("--grpo-minibatches", type=int, default=1,
                    help="GRPO optimizer steps per pass over a batch (steps_per_generation)")
-    p.add_argument("--task", default="add1", choices=("add1", "add2"),
-                   help="add1: one-digit addition mod 10; add2: two-digit addition, graded credit")
+    p.add_argument("--task", default="add1", choices=("add1", "add2", "rlhf"),
+                   help="add1: one-digit addition mod 10; add2: two-digit addition, graded credit; "
+                        "rlhf: add2 against a learned reward model (benchmarks/rlhf_task.py)")
+    p.add_argument("--probe-every", type=int, default=10,
+                   help="rlhf only: iterations between proxy / gold / KL probes")
+    p.add_argument("--learning-rate", type=float, default=None,
+                   help="rlhf only: both families' learning rate (default 3e-4, as the other tasks)")
+    p.add_argument("--kl-coef", type=float, default=None,
+                   help="rlhf only: PPO's KL coefficient (default 0.02, as the other tasks)")
     p.add_argument("--disable-dropout", action="store_true",
                    help="GRPO without dropout (TRL's PPO always disables it)")
     p.add_argument("--pad-vocab", type=int, default=0,
@@ -238,6 +245,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--entropy-normaliser", default="initial", choices=NORMALISERS,
                    help="PPO-BR's token-entropy normaliser: the first rollout's mean entropy, or log V")
     args = p.parse_args(argv)
+    if args.task == "rlhf":
+        from benchmarks.rlhf_task import run as run_rlhf
+
+        lr = 3e-4 if args.learning_rate is None else args.learning_rate
+        kl = 0.02 if args.kl_coef is None else args.kl_coef
+        print(json.dumps(run_rlhf(args.method, args.iterations, args.seed, args.run_dir,
+                                  args.probe_every, learning_rate=lr, kl_coef=kl)))
+        return 0
+    if args.learning_rate is not None or args.kl_coef is not None:
+        p.error("--learning-rate and --kl-coef are for --task rlhf only (the add tasks fix 3e-4 / 0.02)")
     print(json.dumps(run(args.method, args.iterations, args.seed, args.run_dir, args.warmup_steps,
                          args.temperature, args.grpo_epochs, args.grpo_minibatches, args.task,
                          args.disable_dropout, args.pad_vocab, args.entropy_normaliser)))

@@ -227,6 +227,13 @@ TASKS: dict[str, Task] = {t.name: t for t in [
          ("--task", "add2", "--warmup-steps", "600", "--temperature", "1.0", "--disable-dropout")),
     # lm-add2 on a 32,016-token vocabulary (the tiny model's own 16 plus 32,000 unused): does the
     # per-token threshold move on a realistic log V (10.4 nats)? One seed per normaliser.
+    # lm-rlhf: RL against a learned reward model (benchmarks/rlhf_task.py): SFT with TRL's
+    # SFTTrainer, a reward model from TRL's RewardTrainer on preference pairs ranked by the hidden
+    # gold rule (held-out pair accuracy 0.868), proxy / gold / KL-to-reference probed every 10
+    # iterations. lr 5e-5 (3e-4 collapses gold within 10 iterations), PPO KL coefficient 0.1.
+    Task("lm-rlhf", "lm", "ppobr_trl.rlhf_toy", {"smoke": 2, "small": 300, "paper": 1000},
+         {"smoke": 1, "small": 5, "paper": 5},
+         ("--task", "rlhf", "--learning-rate", "5e-5", "--kl-coef", "0.1")),
     Task("lm-add2-vocab32k", "lm", "ppobr_trl.toy", {"smoke": 2, "small": 150, "paper": 300},
          {"smoke": 1, "small": 1, "paper": 3},
          ("--task", "add2", "--warmup-steps", "600", "--temperature", "1.0", "--disable-dropout",
@@ -260,6 +267,10 @@ SUITES: dict[str, Suite] = {s.name: s for s in [
     Suite("lm-vocab", ("lm-add2-vocab32k",),
           {"lm": ("grpo-ppobr-token", "grpo-ppobr-token-logv")},
           "the token normaliser on a 32k vocabulary: relative to the initial entropy vs log V"),
+    Suite("lm-rlhf", ("lm-rlhf",),
+          {"lm": ("trl-ppo", "ppobr-ppo", "ppobr-ppo-token", "grpo", "grpo-ppobr", "grpo-ppobr-token")},
+          "RLHF against a learned reward model: proxy vs gold reward (over-optimisation), TRL PPO vs "
+          "PPO-BR PPO (scalar, token), GRPO vs GRPO + PPO-BR (scalar, token)"),
     Suite("lm-add2", ("lm-add2",),
           {"lm": ("trl-ppo", "ppobr-ppo", "ppobr-ppo-token", "grpo", "dapo", "gspo", "grpo-ppobr",
                   "grpo-ppobr-token")},

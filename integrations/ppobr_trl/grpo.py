@@ -49,6 +49,7 @@ outside it. Metrics: ``epsilon`` (scalar) or ``epsilon_mean|min|max`` (token), r
 
 from __future__ import annotations
 
+import inspect
 import math
 import os
 import time
@@ -67,6 +68,7 @@ from ppobr_trl._common import (  # noqa: F401  (SCHEDULE_FILE, token_entropy re-
     write_schedule,
 )
 from ppobr_trl._compat import load_grpo
+from ppobr_trl.reward_model import check_grpo_reward_models
 
 GRPOTrainer, GRPOConfig = load_grpo()
 
@@ -133,6 +135,8 @@ class GRPOBRTrainer(GRPOTrainer):  # type: ignore[misc,valid-type]
             if config.importance_sampling_level != "token":
                 raise ValueError("token_level=True needs importance_sampling_level='token' (a "
                                  "sequence-level ratio has no per-token clip)")
+        given = inspect.signature(GRPOTrainer.__init__).bind_partial(None, *args, **kwargs).arguments
+        check_grpo_reward_models(given.get("reward_funcs"), given.get("reward_processing_classes"))
         self.token_level = token_level
         self.normaliser = TokenEntropyNormaliser(entropy_normaliser)
         if clip_never_acts(config):

@@ -32,6 +32,7 @@ resumed with ``train(resume_from_checkpoint=...)`` equals the uninterrupted one 
 
 from __future__ import annotations
 
+import inspect
 import math
 import os
 import time
@@ -52,6 +53,7 @@ from ppobr_trl._common import (
     write_schedule,
 )
 from ppobr_trl._compat import load_ppo
+from ppobr_trl.reward_model import check_reward_tokenizer
 
 PPOTrainer, PPOConfig = load_ppo()
 
@@ -109,11 +111,15 @@ class PPOBRTrainer(PPOTrainer):  # type: ignore[misc,valid-type]
             ``PPOBRSchedule`` or a subclass: anything with ``elementwise``).
         entropy_normaliser: ``"initial"`` (phi relative to the first rollout's mean token
             entropy) or ``"log_vocab"`` (phi = H / log V); see ``TokenEntropyNormaliser``.
+        reward_processing_class: the tokenizer a learned (``PreTrainedModel``) reward model was
+            trained with; it must equal the policy's, since TRL's PPO feeds the reward model the
+            policy's token ids (``ppobr_trl.reward_model.check_reward_tokenizer``). Without it,
+            the reward model's vocabulary size is checked against the policy's.
     """
 
     def __init__(self, *args: Any, epsilon: float | EpsilonSchedule | None = None,
                  token_level: bool = False, entropy_normaliser: str = "initial",
-                 **kwargs: Any) -> None:
+                 reward_processing_class: Any = None, **kwargs: Any) -> None:
         config = kwargs.get("args", args[0] if args else None)
         if not isinstance(config, PPOConfig):
             raise TypeError(f"args must be a trl.experimental.ppo.PPOConfig, got {type(config).__name__}")
@@ -126,6 +132,9 @@ class PPOBRTrainer(PPOTrainer):  # type: ignore[misc,valid-type]
                 f"protocol, e.g. PPOBRSchedule); got {type(self.schedule).__name__}. Use "
                 "token_level=False for other schedules."
             )
+        given = inspect.signature(PPOTrainer.__init__).bind_partial(None, *args, **kwargs).arguments
+        check_reward_tokenizer(given.get("reward_model"), given.get("processing_class"),
+                               given.get("model"), reward_processing_class)
         self.token_level = token_level
         self.normaliser = TokenEntropyNormaliser(entropy_normaliser)
         self.ppobr_iteration = 0
