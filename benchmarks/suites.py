@@ -234,6 +234,11 @@ TASKS: dict[str, Task] = {t.name: t for t in [
     Task("lm-rlhf", "lm", "ppobr_trl.rlhf_toy", {"smoke": 2, "small": 300, "paper": 1000},
          {"smoke": 1, "small": 5, "paper": 5},
          ("--task", "rlhf", "--learning-rate", "5e-5", "--kl-coef", "0.1")),
+    # lm-rlhf-hot: the same at lr 3e-4 (the other LM tasks' rate), 150 iterations: the reward
+    # model is over-optimised hard and fast, and the clip acts far more often
+    Task("lm-rlhf-hot", "lm", "ppobr_trl.rlhf_toy", {"smoke": 2, "small": 150, "paper": 600},
+         {"smoke": 1, "small": 5, "paper": 5},
+         ("--task", "rlhf", "--learning-rate", "3e-4", "--kl-coef", "0.1")),
     Task("lm-add2-vocab32k", "lm", "ppobr_trl.toy", {"smoke": 2, "small": 150, "paper": 300},
          {"smoke": 1, "small": 1, "paper": 3},
          ("--task", "add2", "--warmup-steps", "600", "--temperature", "1.0", "--disable-dropout",
@@ -271,6 +276,9 @@ SUITES: dict[str, Suite] = {s.name: s for s in [
           {"lm": ("trl-ppo", "ppobr-ppo", "ppobr-ppo-token", "grpo", "grpo-ppobr", "grpo-ppobr-token")},
           "RLHF against a learned reward model: proxy vs gold reward (over-optimisation), TRL PPO vs "
           "PPO-BR PPO (scalar, token), GRPO vs GRPO + PPO-BR (scalar, token)"),
+    Suite("lm-rlhf-hot", ("lm-rlhf-hot",),
+          {"lm": ("trl-ppo", "ppobr-ppo", "ppobr-ppo-token", "grpo", "grpo-ppobr", "grpo-ppobr-token")},
+          "lm-rlhf at learning rate 3e-4: hard over-optimisation of the learned reward"),
     Suite("lm-add2", ("lm-add2",),
           {"lm": ("trl-ppo", "ppobr-ppo", "ppobr-ppo-token", "grpo", "dapo", "gspo", "grpo-ppobr",
                   "grpo-ppobr-token")},
