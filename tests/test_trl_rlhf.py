@@ -210,3 +210,27 @@ def test_grpo_retokenises_for_a_reward_model_with_its_own_tokenizer(parts, tmp_p
     assert all(len(s) == 9 and s[2] == "+" and s[5] == "=" for s in texts)
     assert other(texts, add_special_tokens=False)["input_ids"] == [
         [i for i in row if i != other.pad_token_id] for row in seen[0].tolist()]
+
+
+# ---------------------------------------------------------------------------- the example
+def test_rlhf_example_runs_end_to_end_and_reports_proxy_and_gold():
+    """Tiny settings (at its defaults it takes about 2.5 minutes: docs/integrations.md)."""
+    import re
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    res = subprocess.run([sys.executable, str(root / "examples" / "rlhf_pipeline.py"), "--sft-steps", "5",
+                          "--pairs", "64", "--ppo-iterations", "2", "--grpo-iterations", "2"],
+                         capture_output=True, text=True, timeout=600, cwd=root)
+    assert res.returncode == 0, res.stderr[-3000:]
+    acc = re.search(r"held-out pair accuracy (\d\.\d+)", res.stdout)
+    assert acc and 0.0 <= float(acc.group(1)) <= 1.0, res.stdout
+    row = r"proxy ([+-]\d+\.\d+)\s+gold (\d\.\d+)\s+KL to SFT (-?\d+\.\d+)"
+    for name in ("SFT policy \\(before RL\\)", "PPO \\+ PPO-BR \\(after\\)", "GRPO \\+ PPO-BR \\(after\\)"):
+        m = re.search(name + r"\s+" + row, res.stdout)
+        assert m and 0.0 <= float(m.group(2)) <= 1.0, (name, res.stdout)
+    # after RL the policy has moved away from the SFT model
+    kls = [float(k) for k in re.findall(r"KL to SFT (-?\d+\.\d+)", res.stdout)]
+    assert kls[0] == 0.0 and all(k != 0.0 for k in kls[1:]), res.stdout
