@@ -13,13 +13,12 @@ import torch
 trl = pytest.importorskip("trl")
 try:
     from trl.experimental.ppo import PPOConfig
-except ImportError:
-    pytest.skip(f"TRL {trl.__version__} has no PPOTrainer (removed in 1.13); these tests need the "
-                "1.12.x line: pip install -e '.[trl-ppo]'", allow_module_level=True)
+except ImportError:  # TRL >= 1.13: the GRPO tests still run
+    PPOConfig = None
 from trl import GRPOConfig  # noqa: E402
 
 from ppobr.schedules import PPOBRSchedule  # noqa: E402
-from ppobr_trl import GRPOBRTrainer, PPOBRTrainer  # noqa: E402
+from ppobr_trl import GRPOBRTrainer  # noqa: E402
 from ppobr_trl.reward_model import RewardTokenizerMismatch  # noqa: E402
 from ppobr_trl.rlhf_toy import (  # noqa: E402
     _sequence_kl,
@@ -54,7 +53,14 @@ def _seed() -> None:
     torch.manual_seed(0)
 
 
+needs_ppo = pytest.mark.skipif(
+    PPOConfig is None, reason=f"TRL {trl.__version__} has no PPOTrainer (removed in 1.13); the PPO "
+    "tests need the 1.12.x line: pip install -e '.[trl-ppo]'")
+
+
 def make_ppo(parts, out, *, reward=None, save_steps=None, **kw):
+    from ppobr_trl import PPOBRTrainer
+
     tok, base, rm = parts
     _seed()
     ds = prompt_dataset(tok, 16, task="add2").remove_columns(["prompt"])
@@ -140,6 +146,7 @@ def test_evaluate_reports_proxy_gold_and_kl(parts):
 
 
 # ---------------------------------------------------------------------------- PPO
+@needs_ppo
 def test_ppo_trains_against_a_learned_reward_model_and_resumes(parts, tmp_path):
     full = make_ppo(parts, tmp_path / "a", save_steps=2, epsilon=PPOBRSchedule(window=1), token_level=True)
     calls = _count_calls(full.reward_model.score)  # TRL reads backbone + score, not forward
@@ -160,6 +167,7 @@ def test_ppo_trains_against_a_learned_reward_model_and_resumes(parts, tmp_path):
     assert again[-3:] == tail[-3:]
 
 
+@needs_ppo
 def test_ppo_refuses_a_reward_model_with_another_vocabulary(parts, tmp_path):
     tok, base, _ = parts
     other = char_tokenizer(pad_vocab=8)  # another tokenizer: 24 tokens, not 16
@@ -213,6 +221,7 @@ def test_grpo_retokenises_for_a_reward_model_with_its_own_tokenizer(parts, tmp_p
 
 
 # ---------------------------------------------------------------------------- the example
+@needs_ppo
 def test_rlhf_example_runs_end_to_end_and_reports_proxy_and_gold():
     """Tiny settings (at its defaults it takes about 2.5 minutes: docs/integrations.md)."""
     import re
