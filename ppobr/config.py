@@ -19,7 +19,7 @@ from typing import Annotated, Any, ClassVar, Literal, TypeVar
 
 import tyro
 
-from ppobr.schedules import ScheduleSpec
+from ppobr.schedules import KL_SHORTCUTS, ScheduleSpec
 
 __all__ = ["TrainConfig", "cli_config", "RESUME_IGNORED", "RESUME_EXTENDABLE"]
 
@@ -105,7 +105,7 @@ class TrainConfig:
     _check_on_init: ClassVar[bool] = True
 
     def __post_init__(self) -> None:
-        if self.schedule.strip().lower() in ("kl", "klppo", "kl-ppo"):
+        if self.schedule.strip().lower() in KL_SHORTCUTS:
             # the shortcut: the objective is its own setting, the schedule is then unused
             self.objective, self.schedule = "kl", "constant"
         if self._check_on_init:

@@ -14,7 +14,6 @@ collection and their batch layout; everything else lives here once:
 
 from __future__ import annotations
 
-import math
 import os
 import time
 from collections import deque
@@ -502,7 +501,3 @@ def upgrade_checkpoint(ck: dict[str, Any]) -> dict[str, Any]:
         raise CheckpointError(f"the checkpoint lacks {exc}; it is not a ppobr checkpoint") from None
     raise CheckpointError(f"unknown checkpoint kind {ck.get('kind')!r}")
 
-
-def check_finite_metric(name: str, value: float) -> None:
-    if not math.isfinite(value):
-        raise TrainingDivergedError(f"{name} became {value}")

@@ -21,6 +21,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from ppobr.schedules import KL_SHORTCUTS
+
 __all__ = ["RunDir", "MetricsLogger", "read_metrics", "ConfigMismatchError"]
 
 CHART_KEYS = ("episode_return", "episode_length", "episodes", "steps_per_second", "global_step")
@@ -76,7 +78,7 @@ class RunDir:
         for before, now in LEGACY_FIELDS.items():
             if before in old and now not in old:
                 old[now] = old.pop(before)
-        if str(old.get("schedule", "")).strip().lower() in ("kl", "klppo", "kl-ppo"):
+        if str(old.get("schedule", "")).strip().lower() in KL_SHORTCUTS:
             old = {**old, "schedule": "constant", "objective": "kl"}  # the shortcut, as configs read it
         # a field the saved config lacks was added to ppobr after the run started: the run used
         # what is now its default, so it is not a change

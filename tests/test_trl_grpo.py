@@ -10,6 +10,7 @@ import warnings
 
 import numpy as np
 import pytest
+from conftest import ScalarOnlySchedule
 import torch
 
 pytest.importorskip("trl")
@@ -84,21 +85,6 @@ class TracedSchedule(PPOBRSchedule):
 
 def params(t):
     return [p.detach().clone() for p in t.model.parameters()]
-
-
-class _ScalarOnly:
-    """A schedule that follows the protocol but has no element-wise form."""
-
-    value = 0.2
-
-    def update(self, signals):
-        return self.value
-
-    def state_dict(self):
-        return {}
-
-    def load_state_dict(self, state):
-        pass
 
 
 def test_constant_threshold_reproduces_trl_grpo_exactly(parts, tmp_path):
@@ -185,7 +171,7 @@ def test_bad_configuration_is_refused(parts, tmp_path):
     with pytest.raises(TypeError, match="EpsilonSchedule"):
         make(GRPOBRTrainer, parts, tmp_path / "x", epsilon=[0.2])
     with pytest.raises(TypeError, match="ElementwiseSchedule"):
-        make(GRPOBRTrainer, parts, tmp_path / "x", epsilon=_ScalarOnly(), token_level=True)
+        make(GRPOBRTrainer, parts, tmp_path / "x", epsilon=ScalarOnlySchedule(), token_level=True)
     tok, base, ds = parts
     for loss, needle in (("sapo", "soft gate"), ("cispo", "not a trust region"), ("vespo", "without a clip")):
         cfg = GRPOConfig(output_dir=str(tmp_path / "x"), loss_type=loss, report_to="none", bf16=False,

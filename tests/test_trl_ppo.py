@@ -9,6 +9,7 @@ import random
 
 import numpy as np
 import pytest
+from conftest import ScalarOnlySchedule
 import torch
 
 trl = pytest.importorskip("trl")
@@ -91,21 +92,6 @@ class TracedSchedule(PPOBRSchedule):
         eps = super().elementwise(entropy, max_entropy=max_entropy, action_dims=action_dims)
         self.token_outputs.append(eps.clone())
         return eps
-
-
-class _ScalarOnly:
-    """A schedule that follows the protocol but has no element-wise form."""
-
-    value = 0.2
-
-    def update(self, signals):
-        return self.value
-
-    def state_dict(self):
-        return {}
-
-    def load_state_dict(self, state):
-        pass
 
 
 def test_constant_schedule_reproduces_trl_ppo_exactly(parts, tmp_path):
@@ -237,7 +223,7 @@ def test_bad_inputs_fail_at_construction(parts, tmp_path):
     with pytest.raises(TypeError, match="EpsilonSchedule"):
         make(PPOBRTrainer, parts, tmp_path / "x", epsilon="ppobr")
     with pytest.raises(TypeError, match="ElementwiseSchedule"):
-        make(PPOBRTrainer, parts, tmp_path / "x", epsilon=_ScalarOnly(), token_level=True)
+        make(PPOBRTrainer, parts, tmp_path / "x", epsilon=ScalarOnlySchedule(), token_level=True)
 
 
 @pytest.mark.parametrize("bad, err", [(lambda p, c: [float("nan")] * len(c), "finite"),
