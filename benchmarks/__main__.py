@@ -30,6 +30,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     r.add_argument("--address", default=None, help="Ray cluster address (with --backend ray)")
     r.add_argument("--timeout", type=float, default=None, help="seconds per run before it counts as crashed")
     r.add_argument("--retry-crashed", action="store_true", help="run crashed runs again")
+    r.add_argument("--population", type=int, default=10,
+                   help="at most this many single-agent runs of one task per process, trained as a "
+                        "population (stacked parameters, batched updates); 1 runs each alone")
     r.add_argument("--no-report", action="store_true", help="do not write the report afterwards")
     rep = sub.add_parser("report", help="write RESULTS/report.md and RESULTS/figures/")
     rep.add_argument("results")
@@ -61,7 +64,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             results = args.results or f"benchmarks/results/_work/{args.suite}-{args.scale}"
             summaries = run_specs(specs, results, jobs=args.jobs, backend=args.backend,
                                   address=args.address, timeout=args.timeout,
-                                  retry_crashed=args.retry_crashed)
+                                  retry_crashed=args.retry_crashed, population=args.population)
             crashed = [s for s in summaries if s["status"] != "ok"]
             print(f"{len(summaries) - len(crashed)} ok, {len(crashed)} crashed; results in {results}")
             if not args.no_report:

@@ -1,4 +1,4 @@
-"""Runs (task x method x seed) as independent processes, locally or on a Ray cluster.
+"""Runs (task x method x seed) locally or on a Ray cluster, many to a process where they can be.
 
 Layout of a results directory::
 
@@ -10,6 +10,12 @@ Layout of a results directory::
 A run whose summary says ``ok`` is skipped, so an interrupted suite resumes; a run directory
 with a checkpoint but no summary is continued with ``--resume``. A run that fails is recorded
 with ``status: crashed`` and its error, and the report lists it; it is never silently dropped.
+
+Single-agent MLP runs of one task whose commands differ only in seed and schedule train as a
+population (:class:`ppobr.ppo.PPOPopulation`: one process, stacked parameters, batched
+updates), up to ``population`` members to a process; each member still has its own run
+directory and summary, so the layout is the same as for separate runs. The summary's
+``population`` says how many runs shared the process (and so its ``wall_s``).
 """
 
 from __future__ import annotations
@@ -153,6 +159,115 @@ def _finish(spec: RunSpec, cmd: list[str], run_dir: Path, rc: int | str, wall: f
     return summary
 
 
+# ---------------------------------------------------------------------------- populations
+_MEMBER_FLAGS = ("--seed", "--run-dir", "--schedule")
+
+
+def population_key(spec: RunSpec) -> tuple | None:
+    """Runs with the same key can train in one population (None: this run trains alone)."""
+    if spec.task.kind != "gym":
+        return None
+    from ppobr.ppo.envs import is_atari
+    from ppobr.schedules import KL_SHORTCUTS
+
+    if is_atari(spec.task.env):
+        return None  # the CNN trains eagerly, one run per process
+    cmd = spec.command("RUN")
+    shared, sched = [], None
+    i = 0
+    while i < len(cmd):
+        if cmd[i] in _MEMBER_FLAGS:
+            if cmd[i] == "--schedule":
+                sched = cmd[i + 1]
+            i += 2
+            continue
+        shared.append(cmd[i])
+        i += 1
+    objective = "kl" if sched in KL_SHORTCUTS else "clip"  # one objective per population
+    return (spec.task.name, objective, tuple(shared))
+
+
+def group_specs(todo: list[RunSpec], population: int) -> list[list[RunSpec]]:
+    """Split the runs to do into processes: populations of at most ``population`` runs that
+    share a :func:`population_key` (split evenly), the rest alone."""
+    groups: dict[tuple, list[RunSpec]] = {}
+    out: list[list[RunSpec]] = []
+    for spec in todo:
+        key = population_key(spec) if population > 1 else None
+        if key is None:
+            out.append([spec])
+        else:
+            groups.setdefault(key, []).append(spec)
+    for specs in groups.values():
+        chunks = -(-len(specs) // population)
+        out.extend(specs[i::chunks] for i in range(chunks))
+    return out
+
+
+def population_main(members: list[tuple[list[str], str]]) -> int:
+    """Train ``[(argv, run_dir), ...]`` (each argv a ``ppobr train ...`` command) as one
+    population; write each member's ``status.json``. Returns 0 if every member finished."""
+    from ppobr.config import cli_config
+    from ppobr.ppo import PPOConfig, PPOPopulation
+
+    configs = [cli_config(PPOConfig, argv[2:], prog="ppobr train") for argv, _ in members]
+    pop = PPOPopulation(configs)
+    try:
+        pop.train()
+    finally:
+        pop.close()
+    for k, (_, run_dir) in enumerate(members):
+        status = {"status": "crashed", "error": pop.failed[k]} if k in pop.failed else {"status": "ok"}
+        (Path(run_dir) / "status.json").write_text(json.dumps(status) + "\n")
+    return 1 if pop.failed else 0
+
+
+def _finish_member(spec: RunSpec, cmd: list[str], run_dir: Path, rc: int | str, wall: float,
+                   size: int, log: Path) -> dict[str, Any]:
+    status_file = run_dir / "status.json"
+    status = json.loads(status_file.read_text()) if status_file.is_file() else None
+    if log != run_dir / "output.log" and log.is_file():
+        shutil.copyfile(log, run_dir / "output.log")
+    if status is not None:
+        status_file.unlink()
+        rc = 0 if status["status"] == "ok" else "diverged"
+    out = _finish(spec, cmd, run_dir, rc, wall)
+    if status is not None and status["status"] != "ok":
+        out["error"] = status["error"]
+    if size > 1:
+        out["population"] = size
+    return out
+
+
+def _prepare_group(group: list[RunSpec], results: Path):
+    prepared = [_prepare(spec, results) for spec in group]
+    log = prepared[0][2] / "output.log" if len(group) == 1 else \
+        results / "logs" / f"{group[0].run_id.replace('/', '__')}+{len(group) - 1}.log"
+    log.parent.mkdir(parents=True, exist_ok=True)
+    return prepared, log
+
+
+def _execute_group(group: list[RunSpec], results: Path, timeout: float | None) -> list[dict[str, Any]]:
+    """Run one spec, or a population, in a fresh interpreter (the Ray backend)."""
+    if len(group) == 1:
+        return [_execute(group[0], results, timeout)]
+    prepared, log = _prepare_group(group, results)
+    members = results / "logs" / (log.stem + ".members.json")
+    members.write_text(json.dumps([[argv, str(run_dir)] for _, argv, run_dir in prepared]))
+    t0 = time.time()
+    with open(log, "a") as out:
+        try:
+            rc: int | str = subprocess.run(
+                [sys.executable, "-m", "benchmarks.runner", "population", str(members)],
+                stdout=out, stderr=subprocess.STDOUT, timeout=timeout,
+                cwd=Path(__file__).resolve().parent.parent).returncode
+        except subprocess.TimeoutExpired:
+            rc = "timeout"
+    wall = time.time() - t0
+    return [_finish_member(spec, cmd, run_dir, rc, wall, len(group), log)
+            for spec, (cmd, _, run_dir) in zip(group, prepared)]
+
+
 def _execute(spec: RunSpec, results: Path, timeout: float | None) -> dict[str, Any]:
     """Run one spec in a fresh interpreter (used by the Ray backend)."""
     cmd, argv, run_dir = _prepare(spec, results)
@@ -171,8 +286,9 @@ def _execute(spec: RunSpec, results: Path, timeout: float | None) -> dict[str, A
     return _finish(spec, cmd, run_dir, rc, time.time() - t0)
 
 
-def _child_main(argv: list[str], log_path: str) -> None:
-    """Body of a forked worker: output to the run's log, then the command's own entry point."""
+def _child_main(argv: list, log_path: str) -> None:
+    """Body of a forked worker: output to the run's log, then the command's own entry point
+    (``argv`` a command), or a population (``argv`` a list of ``(command, run_dir)``)."""
     fd = os.open(log_path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
     os.dup2(fd, 1)
     os.dup2(fd, 2)
@@ -182,7 +298,15 @@ def _child_main(argv: list[str], log_path: str) -> None:
     os.environ["TRL_EXPERIMENTAL_SILENCE"] = "1"
     rc = 1
     try:
-        if argv[0] == "ppobr":
+        if isinstance(argv[0], tuple):
+            from ppobr.cli import user_errors
+
+            try:
+                rc = population_main(argv)
+            except user_errors() as exc:
+                print(f"error: {str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__}")
+                rc = 2
+        elif argv[0] == "ppobr":
             from ppobr.cli import main as cli_main
 
             rc = cli_main(argv[1:])
@@ -202,8 +326,9 @@ def _child_main(argv: list[str], log_path: str) -> None:
         os._exit(rc)
 
 
-def _run_local(todo: list[RunSpec], results: Path, jobs: int, timeout: float | None, record) -> None:
-    """Fork one worker per run from this (single-threaded) process, ``jobs`` at a time.
+def _run_local(groups: list[list[RunSpec]], results: Path, jobs: int, timeout: float | None, record) -> None:
+    """Fork one worker per process-worth of runs (one run, or a population) from this
+    (single-threaded) process, ``jobs`` at a time.
 
     The parent imports the trainers once, so a forked run starts in milliseconds instead of
     paying the torch / gymnasium import on every run.
@@ -212,6 +337,7 @@ def _run_local(todo: list[RunSpec], results: Path, jobs: int, timeout: float | N
     from multiprocessing.connection import wait
 
     import ppobr.cli  # noqa: F401  (pre-import for the forked children)
+    import ppobr.ppo.population  # noqa: F401
     import ppobr.ppo.trainer  # noqa: F401
     try:  # the multi-agent trainer too, so every run of a suite uses the code it started with
         import ppobr.marl.trainer  # noqa: F401
@@ -219,28 +345,32 @@ def _run_local(todo: list[RunSpec], results: Path, jobs: int, timeout: float | N
         pass
 
     ctx = mp.get_context("fork")
-    queue = list(todo)
-    running: dict[int, tuple[Any, RunSpec, list[str], Path, float]] = {}
+    queue = list(groups)
+    running: dict[int, tuple[Any, list[RunSpec], list, Path, float]] = {}
     while queue or running:
         while queue and len(running) < max(1, jobs):
-            spec = queue.pop(0)
-            cmd, argv, run_dir = _prepare(spec, results)
-            proc = ctx.Process(target=_child_main, args=(argv, str(run_dir / "output.log")), daemon=False)
+            group = queue.pop(0)
+            prepared, log = _prepare_group(group, results)
+            if len(group) == 1:
+                args = (prepared[0][1], str(log))
+            else:
+                args = ([(argv, str(run_dir)) for _, argv, run_dir in prepared], str(log))
+            proc = ctx.Process(target=_child_main, args=args, daemon=False)
             proc.start()
-            running[proc.sentinel] = (proc, spec, cmd, run_dir, time.time())
+            running[proc.sentinel] = (proc, group, prepared, log, time.time())
         ready = wait(list(running), timeout=1.0)
         now = time.time()
         for sentinel in list(running):
-            proc, spec, cmd, run_dir, t0 = running[sentinel]
-            if sentinel not in ready and timeout is not None and now - t0 > timeout:
+            proc, group, prepared, log, t0 = running[sentinel]
+            timed_out = sentinel not in ready and timeout is not None and now - t0 > timeout
+            if timed_out:
                 proc.kill()
+            if timed_out or sentinel in ready:
                 proc.join()
                 del running[sentinel]
-                record(spec, _finish(spec, cmd, run_dir, "timeout", now - t0))
-            elif sentinel in ready:
-                proc.join()
-                del running[sentinel]
-                record(spec, _finish(spec, cmd, run_dir, proc.exitcode, now - t0))
+                rc = "timeout" if timed_out else proc.exitcode
+                for spec, (cmd, _, run_dir) in zip(group, prepared):
+                    record(spec, _finish_member(spec, cmd, run_dir, rc, now - t0, len(group), log))
 
 
 def _check_manifest(results: Path, suite: str, scale: str) -> None:
@@ -274,8 +404,10 @@ def _command() -> str:
 
 def run_specs(specs: list[RunSpec], results: str | os.PathLike[str], *, jobs: int = 2,
               backend: str = "local", address: str | None = None, timeout: float | None = None,
-              retry_crashed: bool = False) -> list[dict[str, Any]]:
-    """Run every spec not already finished; return all summaries (old and new)."""
+              retry_crashed: bool = False, population: int = 10) -> list[dict[str, Any]]:
+    """Run every spec not already finished; return all summaries (old and new). Runs that can
+    share a process train as populations of at most ``population`` (1: every run alone);
+    ``jobs`` processes run at a time, and ``timeout`` is per process."""
     results = Path(results)
     if not specs:
         raise ValueError("nothing to run: the selection of tasks and methods is empty")
@@ -290,7 +422,9 @@ def run_specs(specs: list[RunSpec], results: str | os.PathLike[str], *, jobs: in
                 done.append(s)
                 continue
         todo.append(spec)
-    print(f"{len(done)} runs already finished, {len(todo)} to run ({backend}, {jobs} at a time)", flush=True)
+    groups = group_specs(todo, population)
+    print(f"{len(done)} runs already finished, {len(todo)} to run in {len(groups)} processes "
+          f"({backend}, {jobs} at a time)", flush=True)
 
     def record(spec: RunSpec, summary: dict[str, Any]) -> None:
         tmp = summary_path(results, spec).with_suffix(".tmp")
@@ -310,14 +444,21 @@ def run_specs(specs: list[RunSpec], results: str | os.PathLike[str], *, jobs: in
         # (on a multi-node cluster, RESULTS must be on a filesystem every node mounts)
         results = results.resolve()
         ray.init(address=address)
-        remote = ray.remote(num_cpus=1)(_execute)
-        futures = {remote.remote(s, results, timeout): s for s in todo}
+        remote = ray.remote(num_cpus=1)(_execute_group)
+        futures = {remote.remote(g, results, timeout): g for g in groups}
         pending = list(futures)
         while pending:
             ready, pending = ray.wait(pending, num_returns=1)
-            record(futures[ready[0]], ray.get(ready[0]))
+            for spec, summary in zip(futures[ready[0]], ray.get(ready[0])):
+                record(spec, summary)
     elif backend == "local":
-        _run_local(todo, results, jobs, timeout, record)
+        _run_local(groups, results, jobs, timeout, record)
     else:
         raise ValueError(f"unknown backend {backend!r}; choose local or ray")
     return done
+
+
+if __name__ == "__main__":  # python -m benchmarks.runner population MEMBERS.json (the Ray backend)
+    if len(sys.argv) != 3 or sys.argv[1] != "population":
+        sys.exit("usage: python -m benchmarks.runner population MEMBERS.json")
+    sys.exit(population_main([(a, d) for a, d in json.loads(Path(sys.argv[2]).read_text())]))

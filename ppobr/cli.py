@@ -17,6 +17,7 @@ import json
 import os
 import sys
 from collections.abc import Callable, Sequence
+from pathlib import Path
 
 USAGE = __doc__.split("\n\n")[1]
 
@@ -77,6 +78,10 @@ def evaluate_main(argv: Sequence[str]) -> int:
         raise UsageError(f"--episodes={args.episodes} must be >= 1")
     from ppobr.runlog import RunDir
 
+    if (Path(args.run_dir) / "population.json").is_file() and not (Path(args.run_dir) / "config.json").exists():
+        members = sorted(p.name for p in Path(args.run_dir).glob("seed-*"))
+        raise UsageError(f"{args.run_dir} is a population of {len(members)} runs; evaluate one member, "
+                         f"e.g. ppobr evaluate {Path(args.run_dir) / (members[0] if members else 'seed-N')}")
     kind = RunDir(args.run_dir).read_config().get("kind", "ppo")
     if kind not in EVALUATORS:
         raise UsageError(f"{args.run_dir}: unknown run kind {kind!r}")

@@ -20,7 +20,7 @@ from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import Any, ClassVar, Protocol
 
 import numpy as np
 import torch
@@ -41,7 +41,7 @@ from ppobr.schedules import EpsilonSchedule, TrainingSignals, checked_update, sc
 
 __all__ = [
     "Objective", "ClipObjective", "KLPenaltyObjective", "OBJECTIVES", "make_objective",
-    "LossSettings", "update_epochs", "normalize_advantages", "clip_grad_norm", "explained_variance",
+    "LossSettings", "update_epochs", "update_members", "MemberUpdate", "normalize_advantages", "clip_grad_norm", "explained_variance",
     "BaseTrainer", "CHECKPOINT_FORMAT", "extend_if_asked", "upgrade_checkpoint",
 ]
 
@@ -59,6 +59,18 @@ class Objective:
 
     def loss(self, new_logp: torch.Tensor, old_logp: torch.Tensor, adv: torch.Tensor,
              epsilon: float | torch.Tensor, mask: torch.Tensor | None) -> SurrogateOutput:
+        raise NotImplementedError
+
+    def coefficient(self, epsilon: float | torch.Tensor) -> float | torch.Tensor:
+        """What :meth:`member_loss` takes per member: the clip threshold here (a number, or a
+        tensor that broadcasts against one member's samples, e.g. one threshold per agent)."""
+        return epsilon
+
+    def member_loss(self, new_logp: torch.Tensor, old_logp: torch.Tensor, adv: torch.Tensor,
+                    coef: torch.Tensor, mask: torch.Tensor | None
+                    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The loss of each member of ``[K, mb, ...]`` tensors, ``coef [K, 1, ...]``:
+        (loss [K], clip fraction [K], approx KL [K])."""
         raise NotImplementedError
 
     @property
@@ -84,6 +96,16 @@ class ClipObjective(Objective):
     def loss(self, new_logp, old_logp, adv, epsilon, mask):
         return clipped_surrogate(new_logp, old_logp, adv, epsilon, mask=mask)
 
+    def member_loss(self, new_logp, old_logp, adv, coef, mask):
+        log_ratio = new_logp - old_logp
+        ratio = log_ratio.exp()
+        lo, hi = 1.0 - coef, 1.0 + coef
+        objective = torch.minimum(ratio * adv, torch.minimum(torch.maximum(ratio, lo), hi) * adv)
+        with torch.no_grad():
+            clip_frac = _member_mean(((ratio < lo) | (ratio > hi)).to(ratio.dtype), mask)
+            approx_kl = _member_mean((ratio - 1.0) - log_ratio, mask)
+        return -_member_mean(objective, mask), clip_frac, approx_kl
+
 
 class KLPenaltyObjective(Objective):
     """KL-PPO: no clipping, an adaptive KL penalty (the PPO paper's section 4 rule)."""
@@ -96,6 +118,18 @@ class KLPenaltyObjective(Objective):
 
     def loss(self, new_logp, old_logp, adv, epsilon, mask):
         return self.penalty.loss(new_logp, old_logp, adv, mask=mask)
+
+    def coefficient(self, epsilon: float) -> float:
+        return self.penalty.beta
+
+    def member_loss(self, new_logp, old_logp, adv, coef, mask):
+        log_ratio = new_logp - old_logp
+        ratio = log_ratio.exp()
+        kl = (ratio - 1.0) - log_ratio
+        loss = -_member_mean(ratio * adv - coef * kl, mask)
+        with torch.no_grad():
+            approx_kl = _member_mean(kl, mask)
+        return loss, torch.zeros_like(approx_kl), approx_kl
 
     @property
     def needs_kl_after_update(self) -> bool:
@@ -190,6 +224,137 @@ Forward = Callable[[dict[str, torch.Tensor]], tuple[torch.Tensor, torch.Tensor, 
 _STATS = ("policy_loss", "value_loss", "entropy_loss", "approx_kl", "clip_fraction")
 
 
+def _member_mean(x: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
+    """Mean over each member's elements (every axis after the first of ``[K, mb, ...]``), over
+    the masked ones if given."""
+    if mask is None:
+        return x.flatten(1).mean(1)
+    m = mask.to(x.dtype)
+    return (x * m).flatten(1).sum(1) / m.flatten(1).sum(1).clamp(min=1.0)
+
+
+def _normalize_members(adv: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
+    """:func:`normalize_advantages` for each member of ``[K, mb, ...]`` on its own."""
+    dims = tuple(range(1, adv.dim()))
+    if mask is None:
+        return (adv - adv.mean(dims, keepdim=True)) / (adv.std(dims, keepdim=True) + 1e-8)
+    m = mask.to(adv.dtype)
+    n = m.sum(dims, keepdim=True)
+    mean = (adv * m).sum(dims, keepdim=True) / n.clamp(min=1)
+    var = (((adv - mean) ** 2) * m).sum(dims, keepdim=True) / (n - 1).clamp(min=1)
+    return (adv - mean) / (var.sqrt() + 1e-8)
+
+
+class _Learner(Protocol):
+    K: int
+
+    def forward(self, part: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]: ...
+    def zero_grad(self) -> None: ...
+    def clip_and_step(self, active: torch.Tensor, max_norm: float) -> None: ...
+
+
+@dataclass
+class MemberUpdate:
+    """What the epochs did for one member: its mean loss terms, and why it stopped being
+    finite (``(loss, policy, value)``) if it did."""
+
+    stats: dict[str, float | None]
+    nonfinite: tuple[float, float, float] | None = None
+
+
+def update_members(
+    batch: dict[str, torch.Tensor],
+    learner: _Learner,
+    *,
+    objective: Objective,
+    coef: torch.Tensor,
+    settings: LossSettings,
+    permutations: Sequence[Callable[[int], torch.Tensor]],
+    active: torch.Tensor | None = None,
+) -> list[MemberUpdate]:
+    """PPO's epochs x minibatches over one rollout of each of K members, as one batched update.
+
+    ``batch`` holds tensors ``[K, n, ...]`` (member axis first, then samples): ``logp``, ``adv``,
+    ``ret``, ``value`` (the rollout's values, for value clipping), optional ``mask`` (which
+    samples count; a member's minibatch without any is skipped for that member), optional
+    ``value_mask`` (which samples the value loss counts, when it differs from ``mask``) and
+    whatever ``learner.forward`` reads. ``coef [K, ...]`` is each member's clip threshold (or
+    KL-PPO beta; trailing axes broadcast against one sample, e.g. one threshold per agent). Each epoch, member k draws ``permutations[k](n)`` and walks it in contiguous
+    minibatches. Everything is per member: advantage normalisation, the loss, the grad-norm
+    clip, the ``target_kl`` stop (a member that stops skips its remaining minibatches) and the
+    finiteness check (a member whose loss stops being finite is reported and not stepped
+    again). ``active [K]`` says which members train at all.
+    """
+    K = learner.K
+    n = batch["logp"].shape[1]
+    mb = settings.minibatch_size
+    live = torch.ones(K, dtype=torch.bool) if active is None else active.clone()
+    results: list[MemberUpdate | None] = [None] * K
+    coef = coef.to(batch["logp"].dtype).unsqueeze(1)  # [K, 1, ...] broadcasts over samples
+    has_mask = "mask" in batch
+    rows = torch.arange(K).unsqueeze(1)
+    sums: list[torch.Tensor] = []
+    steps: list[torch.Tensor] = []
+    for _epoch in range(settings.update_epochs):
+        if not bool(live.any()):
+            break
+        perm = torch.stack([permutations[k](n) for k in range(K)])
+        # shuffle once per epoch, then every minibatch is a cheap contiguous slice
+        shuffled = {k: t[rows, perm] for k, t in batch.items()}
+        epoch_kl: list[torch.Tensor] = []
+        epoch_steps: list[torch.Tensor] = []
+        for start in range(0, n - mb + 1, mb):
+            part = {k: t[:, start:start + mb] for k, t in shuffled.items()}
+            mask = part["mask"] if has_mask else None
+            step = live if mask is None else live & mask.flatten(1).any(1)
+            if not bool(step.any()):
+                continue  # nobody alive in these samples: nothing to learn from
+            new_logp, entropy, new_value = learner.forward(part)
+            adv = part["adv"]
+            if settings.norm_adv:
+                adv = _normalize_members(adv, mask)
+            pg, clip_frac, approx_kl = objective.member_loss(new_logp, part["logp"], adv, coef, mask)
+            v_mask = part.get("value_mask", mask)
+            err = (new_value - part["ret"]) ** 2
+            if settings.value_clip is not None:
+                old = part["value"]
+                clipped = old + (new_value - old).clamp(-settings.value_clip, settings.value_clip)
+                err = torch.maximum(err, (clipped - part["ret"]) ** 2)
+            v_loss = 0.5 * _member_mean(err, v_mask)
+            ent = _member_mean(entropy, mask)
+            loss = pg - settings.ent_coef * ent + settings.vf_coef * v_loss
+            finite = torch.isfinite(loss)
+            if not bool(finite[step].all()):
+                for k in torch.nonzero(step & ~finite).flatten().tolist():
+                    results[k] = MemberUpdate({}, (float(loss[k].detach()), float(pg[k].detach()), float(v_loss[k].detach())))
+                live &= finite
+                step = step & finite
+                if not bool(step.any()):
+                    continue
+            learner.zero_grad()
+            torch.where(step, loss, 0.0).sum().backward()
+            learner.clip_and_step(step, settings.max_grad_norm)
+            w = step.to(loss.dtype)
+            sums.append(torch.stack([pg.detach(), v_loss.detach(), ent.detach(), approx_kl, clip_frac]) * w)
+            steps.append(w)
+            epoch_kl.append(approx_kl * w)
+            epoch_steps.append(w)
+        if settings.target_kl is not None and epoch_kl:
+            mean_kl = torch.stack(epoch_kl).sum(0) / torch.stack(epoch_steps).sum(0).clamp(min=1)
+            live &= ~(mean_kl > settings.target_kl)
+    total = torch.stack(sums).sum(0) if sums else torch.zeros(len(_STATS), K)
+    count = torch.stack(steps).sum(0) if steps else torch.zeros(K)
+    means = (total / count.clamp(min=1)).tolist()
+    counts = count.tolist()
+    out = []
+    for k in range(K):
+        if results[k] is not None:
+            out.append(results[k])
+        else:
+            out.append(MemberUpdate({name: means[i][k] if counts[k] else None for i, name in enumerate(_STATS)}))
+    return out
+
+
 def update_epochs(
     batch: dict[str, torch.Tensor],
     forward: Forward,
@@ -201,54 +366,21 @@ def update_epochs(
     permutation: Callable[[int], torch.Tensor],
     on_nonfinite: Callable[[float, float, float], TrainingDivergedError],
 ) -> dict[str, float]:
-    """PPO's epochs x minibatches over one rollout.
+    """:func:`update_members` for one ordinary network and its ``torch.optim`` optimizer.
 
-    ``batch`` holds tensors with the sample axis first: ``logp``, ``adv``, ``ret``, ``value``
-    (the rollout's values, for value clipping), optional ``mask`` (which samples count; a
-    minibatch without any is skipped), optional ``value_mask`` (which samples the value loss
-    counts, when it differs from ``mask``) and whatever ``forward`` reads. Each epoch draws
-    ``permutation(n)`` and walks it in contiguous minibatches. ``on_nonfinite(loss, policy,
-    value)`` builds the error raised when the loss stops being finite.
+    ``batch`` holds tensors with the sample axis first (no member axis); ``forward`` maps a
+    minibatch to (new log-probs, entropies, new values). ``on_nonfinite(loss, policy, value)``
+    builds the error raised when the loss stops being finite.
     """
-    n = next(iter(batch.values())).shape[0]
-    mb = settings.minibatch_size
-    params = [p for g in optimizer.param_groups for p in g["params"] if p.requires_grad]
-    stats: dict[str, list[torch.Tensor]] = {k: [] for k in _STATS}
-    has_mask = "mask" in batch
-    for _epoch in range(settings.update_epochs):
-        perm = permutation(n)
-        # shuffle once per epoch, then every minibatch is a cheap contiguous slice
-        shuffled = {k: t[perm] for k, t in batch.items()}
-        epoch_kl = []
-        for start in range(0, n - mb + 1, mb):
-            part = {k: t[start:start + mb] for k, t in shuffled.items()}
-            mask = part["mask"] if has_mask else None
-            if mask is not None and not mask.any():
-                continue  # nobody alive in these samples: nothing to learn from
-            new_logp, entropy, new_value = forward(part)
-            adv = part["adv"]
-            if settings.norm_adv:
-                adv = normalize_advantages(adv, mask)
-            pg = objective.loss(new_logp, part["logp"], adv, epsilon, mask)
-            v_loss = value_loss(new_value, part["ret"], part["value"], clip=settings.value_clip,
-                                mask=part.get("value_mask", mask))
-            ent = entropy.mean() if mask is None else masked_mean(entropy, mask)
-            loss = pg.loss - settings.ent_coef * ent + settings.vf_coef * v_loss
-            if not torch.isfinite(loss):
-                raise on_nonfinite(float(loss.detach()), float(pg.loss.detach()), float(v_loss.detach()))
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            clip_grad_norm(params, settings.max_grad_norm)
-            optimizer.step()
-            stats["policy_loss"].append(pg.loss.detach())
-            stats["value_loss"].append(v_loss.detach())
-            stats["entropy_loss"].append(ent.detach())
-            stats["approx_kl"].append(pg.approx_kl)
-            stats["clip_fraction"].append(pg.clip_fraction)
-            epoch_kl.append(pg.approx_kl)
-        if settings.target_kl is not None and epoch_kl and float(torch.stack(epoch_kl).mean()) > settings.target_kl:
-            break
-    return {k: float(torch.stack(v).mean()) if v else None for k, v in stats.items()}
+    from ppobr.stacked import EagerLearner
+
+    learner = EagerLearner(forward, optimizer)
+    coef = torch.as_tensor(objective.coefficient(epsilon), dtype=torch.float32).unsqueeze(0)
+    (res,) = update_members({k: t.unsqueeze(0) for k, t in batch.items()}, learner, objective=objective,
+                            coef=coef, settings=settings, permutations=[permutation])
+    if res.nonfinite is not None:
+        raise on_nonfinite(*res.nonfinite)
+    return res.stats
 
 
 def batch_kl(new_logp: torch.Tensor, old_logp: torch.Tensor, mask: torch.Tensor | None = None) -> float:
@@ -349,34 +481,51 @@ class BaseTrainer:
         env steps are done or ``max_iterations`` more iterations have run. A checkpoint is
         written every ``checkpoint_every`` iterations and where training stops, so a later
         ``--resume`` continues exactly. Returns the metrics rows."""
-        cfg = self.cfg
-        stop = cfg.num_iterations
-        if max_iterations is not None:
-            stop = min(stop, self.iteration + max_iterations)
-        logger = None
-        if self.run is not None:
-            logger = MetricsLogger(self.run, total_steps=cfg.num_iterations * cfg.batch_size,
-                                   resume_iteration=self.iteration if (cfg.resume or self.iteration) else None,
-                                   resume_step=self.global_step, tensorboard=cfg.tensorboard,
-                                   progress=cfg.progress)
+        stop = self.stop_iteration(max_iterations)
+        logger = self.open_logger()
         rows = []
         try:
-            while self.iteration < stop:
-                if until_step is not None and self.global_step >= until_step:
-                    break
+            while not self.done(stop, until_step):
                 row = self.iteration_step()
                 rows.append(row)
-                if logger is not None:
-                    logger.log(row)
-                    early = until_step is not None and self.global_step >= until_step
-                    if (self.iteration % cfg.checkpoint_every == 0 or early or self.iteration == stop
-                            or self.iteration == cfg.num_iterations):
-                        logger.sync()
-                        self.save()
+                self.record(logger, row, stop, until_step)
         finally:
             if logger is not None:
                 logger.close()
         return rows
+
+    def stop_iteration(self, max_iterations: int | None = None) -> int:
+        """The iteration this call of :meth:`train` stops at."""
+        stop = self.cfg.num_iterations
+        if max_iterations is not None:
+            stop = min(stop, self.iteration + max_iterations)
+        return stop
+
+    def done(self, stop: int, until_step: int | None = None) -> bool:
+        return self.iteration >= stop or (until_step is not None and self.global_step >= until_step)
+
+    def open_logger(self) -> MetricsLogger | None:
+        """The run's metrics.jsonl / TensorBoard writer (None for a run without a directory)."""
+        cfg = self.cfg
+        if self.run is None:
+            return None
+        return MetricsLogger(self.run, total_steps=cfg.num_iterations * cfg.batch_size,
+                             resume_iteration=self.iteration if (cfg.resume or self.iteration) else None,
+                             resume_step=self.global_step, tensorboard=cfg.tensorboard,
+                             progress=cfg.progress)
+
+    def record(self, logger: MetricsLogger | None, row: dict[str, Any], stop: int,
+               until_step: int | None = None) -> None:
+        """Log one iteration's row; checkpoint on the ``checkpoint_every`` cadence and where
+        training stops."""
+        if logger is None:
+            return
+        logger.log(row)
+        early = until_step is not None and self.global_step >= until_step
+        if (self.iteration % self.cfg.checkpoint_every == 0 or early or self.iteration == stop
+                or self.iteration == self.cfg.num_iterations):
+            logger.sync()
+            self.save()
 
     # ---- checkpoints: one schema --------------------------------------------------------
     def config_record(self) -> dict[str, Any]:

@@ -2,7 +2,8 @@
 
 from ppobr.ppo.config import PPOConfig, PRESETS
 from ppobr.ppo.evaluate import Policy, load_policy
+from ppobr.ppo.population import PPOPopulation
 from ppobr.ppo.trainer import PPOTrainer, RunExistsError, TrainingDivergedError
 
-__all__ = ["PPOConfig", "PRESETS", "PPOTrainer", "Policy", "load_policy", "RunExistsError",
+__all__ = ["PPOConfig", "PRESETS", "PPOTrainer", "PPOPopulation", "Policy", "load_policy", "RunExistsError",
            "TrainingDivergedError"]

@@ -11,6 +11,8 @@ from ppobr.ppo.config import PPOConfig
 def train_main(argv: Sequence[str]) -> int:
     config = cli_config(PPOConfig, argv, prog="ppobr train",
                         description="Train PPO / PPO-BR on a Gymnasium environment.")
+    if config.seeds:
+        return _train_population(config)
     from ppobr.ppo.trainer import PPOTrainer
 
     trainer = PPOTrainer(config)
@@ -23,3 +25,38 @@ def train_main(argv: Sequence[str]) -> int:
     print(f"done: {trainer.global_step} steps, mean return of the last 100 episodes {ret}; "
           f"run directory {trainer.run.path}")
     return 0
+
+
+def _train_population(config: PPOConfig) -> int:
+    import json
+    from pathlib import Path
+
+    from ppobr.ppo.population import POPULATION_FILE, PPOPopulation, member_configs
+
+    configs = member_configs(config)
+    root = Path(configs[0].run_dir).parent
+    record = {"kind": "ppo-population", "seeds": list(config.seeds),
+              "members": [Path(c.run_dir).name for c in configs]}
+    pop_file = root / POPULATION_FILE
+    if config.resume:
+        if not pop_file.is_file():
+            raise FileNotFoundError(f"cannot resume: {root} is not a population directory (no {POPULATION_FILE})")
+        old = json.loads(pop_file.read_text())
+        if old.get("seeds") != list(config.seeds):
+            raise ValueError(f"{root} holds seeds {old.get('seeds')}; resume it with --seeds "
+                             f"{' '.join(map(str, old.get('seeds') or []))}")
+    pop = PPOPopulation(configs)
+    try:
+        if not config.resume:
+            root.mkdir(parents=True, exist_ok=True)
+            pop_file.write_text(json.dumps(record, indent=2) + "\n")
+        rows = pop.train()
+    finally:
+        pop.close()
+    for k, (m, r) in enumerate(zip(pop.members, rows)):
+        last = [x["episode_return_last100"] for x in r if x.get("episode_return_last100") is not None]
+        state = f"stopped: {pop.failed[k]}" if k in pop.failed else \
+            f"mean return of the last 100 episodes {last[-1]:.1f}" if last else "no episode finished"
+        print(f"seed {m.cfg.seed}: {m.global_step} steps, {state}")
+    print(f"done: {len(pop.members)} runs in {root}")
+    return 1 if pop.failed else 0

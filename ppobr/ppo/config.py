@@ -69,6 +69,9 @@ class PPOConfig(TrainConfig):
     sticky_actions: bool = False
     """Atari only: ALE v5's sticky actions (repeat_action_probability 0.25); off matches the
     CleanRL setting behind its Pong figure."""
+    seeds: tuple[int, ...] = ()
+    """Train one run per seed in one process (a population, stacked parameters and batched
+    updates): RUN_DIR/seed-<N>/ is each seed's own run. Empty: one run with --seed."""
     schedule_defaults: Annotated[dict[str, Any] | None, tyro.conf.Suppress] = None
     """(resolved from the env's preset rules) schedule parameters applied unless --schedule sets
     them, e.g. lambda1=0.7 for LunarLander; recorded in config.json."""

@@ -26,12 +26,13 @@ from ppobr.config import RESUME_IGNORED as _SHARED_IGNORED
 from ppobr.core import (
     BaseTrainer,
     LossSettings,
+    MemberUpdate,
     batch_kl,
     clip_grad_norm,
     explained_variance,
     extend_if_asked,
     make_objective,
-    update_epochs,
+    update_members,
 )
 from ppobr.errors import TrainingDivergedError
 from ppobr.gae import compute_gae
@@ -42,6 +43,7 @@ from ppobr.ppo.networks import MLPActorCritic, build_actor_critic
 from ppobr.ppo.vecenv import EnvPool
 from ppobr.runlog import RunDir
 from ppobr.schedules import EpsilonSchedule, TrainingSignals, as_schedule
+from ppobr.stacked import EagerLearner, StackedLearner
 
 __all__ = ["PPOTrainer", "TrainingDivergedError", "RunExistsError"]
 
@@ -69,6 +71,21 @@ class Rollout:
     entropy_sum: float = 0.0
 
 
+@dataclass
+class IterationWork:
+    """One iteration between its rollout and its update (a population updates many at once)."""
+
+    t0: float
+    prepare_s: float
+    buf: Rollout
+    episodes: list[tuple[float, int]]
+    mean_entropy: float
+    method_s: float
+    epsilon: float
+    batch: dict[str, torch.Tensor]
+    ret: np.ndarray
+
+
 def resolve_config(config: PPOConfig) -> PPOConfig:
     """Fill presets from the env's family (probing the env's spaces once) and validate."""
     check_env_id(config.env)
@@ -91,7 +108,11 @@ class PPOTrainer(BaseTrainer):
 
     kind = "ppo"
 
-    def __init__(self, config: PPOConfig, schedule: float | EpsilonSchedule | None = None) -> None:
+    def __init__(self, config: PPOConfig, schedule: float | EpsilonSchedule | None = None, *,
+                 _learner: str = "own") -> None:
+        if config.seeds:
+            raise ValueError("seeds is for a population: train it with ppobr.ppo.PPOPopulation "
+                             "(or ppobr train --seeds ...); one PPOTrainer trains one seed")
         self.cfg = cfg = resolve_config(config)
         torch.set_num_threads(cfg.torch_threads)
         self.run = RunDir(cfg.run_dir)
@@ -103,6 +124,7 @@ class PPOTrainer(BaseTrainer):
         np.random.seed(cfg.seed % 2**32)
         torch.manual_seed(cfg.seed)
         self.np_rng = np.random.default_rng(cfg.seed)  # the rollout policy's action sampling
+        self.torch_rng = torch.Generator().manual_seed(cfg.seed)  # the minibatch permutations
 
         self.atari = is_atari(cfg.env)
         self.pool = EnvPool(env_factory(cfg.env, cfg.env_kwargs_dict(), sticky_actions=cfg.sticky_actions),
@@ -112,13 +134,36 @@ class PPOTrainer(BaseTrainer):
         self.discrete = isinstance(self.act_space, spaces.Discrete)
         self.model = self.net = build_actor_critic(self.obs_space, self.act_space, atari=self.atari,
                                                    hidden=tuple(cfg.hidden_sizes))
-        self.optimizer = torch.optim.Adam(self.net.parameters(), lr=cfg.learning_rate, eps=1e-5)
         self.obs_norm = ObsNormalizer(self.obs_space.shape, cfg.obs_clip) if cfg.normalize_obs else None
         self.reward_scaler = RewardScaler(cfg.num_envs, cfg.gamma, cfg.reward_clip) if cfg.normalize_reward else None
         self._init_counters()
         self.next_obs = self._prep_obs(self.pool.reset(), update=True)
-        if cfg.resume:
-            self.load_for_resume(self.run.latest_checkpoint)
+        self.learner: StackedLearner | EagerLearner | None = None
+        self.member = 0
+        if _learner == "own":  # a population attaches its members to one shared learner instead
+            self.attach()
+            if cfg.resume:
+                self.load_for_resume(self.run.latest_checkpoint)
+
+    def attach(self, learner: StackedLearner | None = None, member: int = 0) -> None:
+        """Give this run its learner: an MLP run is member ``member`` of a stacked ``learner``
+        (a population of one when None); the Atari CNN trains eagerly with ``torch.optim.Adam``."""
+        if isinstance(self.net, MLPActorCritic):
+            self.learner = StackedLearner([self.net], self.cfg.learning_rate) if learner is None else learner
+            self.member = member
+            self.optimizer = self.learner.optimizers[member]
+            self.optimizer.param_groups[0]["lr"] = self.cfg.learning_rate
+        else:
+            if learner is not None:
+                raise ValueError("populations need MLP policies; the Atari CNN trains one run per process")
+            self.optimizer = torch.optim.Adam(self.net.parameters(), lr=self.cfg.learning_rate, eps=1e-5)
+            net = self.net
+            self.learner = EagerLearner(lambda mb: net.evaluate(mb["obs"], mb["act"]), self.optimizer)
+
+    def permutation(self, n: int) -> torch.Tensor:
+        """This run's minibatch order for one epoch (its own generator, so a run draws the same
+        order alone and in a population)."""
+        return torch.randperm(n, generator=self.torch_rng)
 
     @property
     def schedule(self) -> EpsilonSchedule:
@@ -234,16 +279,24 @@ class PPOTrainer(BaseTrainer):
 
     # ---- one PPO iteration -----------------------------------------------------------
     def iteration_step(self) -> dict[str, Any]:
+        work = self.prepare()
+        t = time.perf_counter()
+        (res,) = update_members({k: v.unsqueeze(0) for k, v in work.batch.items()}, self.learner,
+                                objective=self.objective, settings=self.loss_settings(),
+                                coef=torch.tensor([self.objective.coefficient(work.epsilon)]),
+                                permutations=[self.permutation])
+        return self.finish(work, res, time.perf_counter() - t)
+
+    def loss_settings(self) -> LossSettings:
+        return LossSettings.from_config(self.cfg, self.cfg.minibatch_size)
+
+    def prepare(self) -> IterationWork:
+        """Everything of one iteration before the epochs: the rollout, the threshold step from
+        its signals (Algorithm 1) and the advantages, as the update's batch."""
         cfg = self.cfg
         t0 = time.perf_counter()
         self.anneal_learning_rate()
         buf, episodes = self.collect()
-        self.global_step += cfg.batch_size
-        returns = [r for r, _ in episodes]
-        self.recent_returns.extend(returns)
-        self.total_episodes += len(episodes)
-
-        # Algorithm 1: the threshold for this iteration's epochs, from this rollout's signals
         mean_entropy = buf.entropy_sum / cfg.batch_size
         method_s = self.step_schedules([TrainingSignals(
             iteration=self.iteration,
@@ -251,31 +304,60 @@ class PPOTrainer(BaseTrainer):
             entropy=mean_entropy,
             max_entropy=math.log(self.act_space.n) if self.discrete else None,
             action_dims=1 if self.discrete else int(np.prod(self.act_space.shape)),
-            episode_returns=tuple(returns),
+            episode_returns=tuple(r for r, _ in episodes),
             approx_kl=self.last_diag.get("approx_kl"),
             clip_fraction=self.last_diag.get("clip_fraction"),
         )])
-        epsilon = self.schedule.value
-
         adv, ret = compute_gae(buf.rewards, buf.values, buf.next_values, buf.terminated,
                                buf.truncated, cfg.gamma, cfg.gae_lambda)
-        diag = self.update(buf, adv.astype(np.float32), ret.astype(np.float32), epsilon)
-        method_s += diag.pop("_method_s", 0.0)
+        B = cfg.batch_size
+        batch = {
+            "obs": torch.from_numpy(buf.obs.reshape(B, *self.obs_space.shape)),
+            "act": torch.from_numpy(buf.actions.reshape(B, *buf.actions.shape[2:])),
+            "logp": torch.from_numpy(buf.logprobs.reshape(B)),
+            "value": torch.from_numpy(buf.values.reshape(B)),
+            "adv": torch.from_numpy(adv.reshape(B).astype(np.float32)),
+            "ret": torch.from_numpy(ret.reshape(B).astype(np.float32)),
+        }
+        return IterationWork(t0=t0, prepare_s=time.perf_counter() - t0, buf=buf, episodes=episodes,
+                             mean_entropy=mean_entropy, method_s=method_s, epsilon=self.schedule.value,
+                             batch=batch, ret=ret)
 
-        dt = time.perf_counter() - t0
+    def finish(self, work: IterationWork, res: MemberUpdate, update_s: float) -> dict[str, Any]:
+        """The iteration after its epochs: KL-PPO's beta step, the counters and the metrics row.
+        ``update_s`` is this run's share of the update's wall time."""
+        if res.nonfinite is not None:
+            raise self.loss_diverged(*res.nonfinite)
+        t_finish = time.perf_counter()
+        cfg = self.cfg
+        diag = dict(res.stats)
+        method_s = work.method_s
+        if self.objective.needs_kl_after_update:
+            t_kl = time.perf_counter()
+            with torch.no_grad():
+                newlogp, _, _ = self.net.evaluate(work.batch["obs"], work.batch["act"])
+            diag.update(self.objective.after_update(batch_kl(newlogp, work.batch["logp"])))
+            method_s += time.perf_counter() - t_kl  # KL-PPO's extra forward pass and beta update
+        episodes = work.episodes
+        returns = [r for r, _ in episodes]
+        self.global_step += cfg.batch_size
+        self.recent_returns.extend(returns)
+        self.total_episodes += len(episodes)
+        # this run's own seconds: its rollout, its share of the update, its own bookkeeping
+        dt = work.prepare_s + update_s + (time.perf_counter() - t_finish)
         self.elapsed += dt
         self.iteration += 1
         row = {
             "iteration": self.iteration,
             "global_step": self.global_step,
             "time_s": round(self.elapsed, 3),
-            "epsilon": float(epsilon) if self.objective.uses_epsilon else None,
-            "entropy": mean_entropy,
+            "epsilon": float(work.epsilon) if self.objective.uses_epsilon else None,
+            "entropy": work.mean_entropy,
             "episode_return_mean": float(np.mean(returns)) if returns else None,
             "episode_length_mean": float(np.mean([l for _, l in episodes])) if episodes else None,
             "episode_return_last100": float(np.mean(self.recent_returns)) if self.recent_returns else None,
             "episodes": len(episodes),
-            "explained_variance": explained_variance(ret, buf.values),
+            "explained_variance": explained_variance(work.ret, work.buf.values),
             "steps_per_second": cfg.batch_size / dt,
             "schedule_time_s": method_s,
             "learning_rate": self.optimizer.param_groups[0]["lr"],
@@ -287,34 +369,11 @@ class PPOTrainer(BaseTrainer):
         self.last_diag = diag
         return row
 
-    def update(self, buf: Rollout, adv: np.ndarray, ret: np.ndarray, epsilon: float) -> dict[str, float]:
-        cfg = self.cfg
-        B = cfg.batch_size
-        batch = {
-            "obs": torch.from_numpy(buf.obs.reshape(B, *self.obs_space.shape)),
-            "act": torch.from_numpy(buf.actions.reshape(B, *buf.actions.shape[2:])),
-            "logp": torch.from_numpy(buf.logprobs.reshape(B)),
-            "value": torch.from_numpy(buf.values.reshape(B)),
-            "adv": torch.from_numpy(adv.reshape(B)),
-            "ret": torch.from_numpy(ret.reshape(B)),
-        }
-        out = update_epochs(
-            batch, lambda mb: self.net.evaluate(mb["obs"], mb["act"]),
-            objective=self.objective, epsilon=epsilon, optimizer=self.optimizer,
-            settings=LossSettings.from_config(cfg, cfg.minibatch_size),
-            permutation=torch.randperm, on_nonfinite=self.loss_diverged)
-        if self.objective.needs_kl_after_update:
-            t_kl = time.perf_counter()
-            with torch.no_grad():
-                newlogp, _, _ = self.net.evaluate(batch["obs"], batch["act"])
-            out.update(self.objective.after_update(batch_kl(newlogp, batch["logp"])))
-            out["_method_s"] = time.perf_counter() - t_kl  # KL-PPO's extra forward pass and beta update
-        return out
-
     # ---- checkpoints: what only this trainer has ------------------------------------
     def _extra_state(self) -> dict[str, Any]:
         envs = self.pool.state_dict()
         return {
+            "torch_rng": self.torch_rng.get_state(),
             "obs_norm": None if self.obs_norm is None else self.obs_norm.state_dict(),
             "reward_scaler": None if self.reward_scaler is None else self.reward_scaler.state_dict(),
             "envs": {
@@ -326,6 +385,10 @@ class PPOTrainer(BaseTrainer):
         }
 
     def _load_extra_state(self, extra: dict[str, Any]) -> None:
+        if extra.get("torch_rng") is not None:
+            self.torch_rng.set_state(extra["torch_rng"])
+        else:  # written before runs had their own permutation generator
+            self.torch_rng.manual_seed(self.cfg.seed + self.iteration)
         if self.obs_norm is not None:
             self.obs_norm.load_state_dict(extra["obs_norm"])
         if self.reward_scaler is not None:

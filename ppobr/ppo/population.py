@@ -1,0 +1,180 @@
+"""Many single-agent runs of one shape trained together in one process.
+
+    pop = PPOPopulation([PPOConfig(env="Hopper-v5", seed=s, run_dir=f"runs/h/seed-{s}") for s in (1, 2, 3)])
+    pop.train()
+
+or ``ppobr train --env Hopper-v5 --seeds 1 2 3 --run-dir runs/h``. Each member is a full run of
+its own (``RUN_DIR/seed-<N>/``: config.json, metrics.jsonl, TensorBoard, checkpoints) with its own
+envs, RNG streams, normalisation statistics, schedule and counters; what the members share is
+one stacked network and one batched Adam (:mod:`ppobr.stacked`), so an update of K members
+costs little more than an update of one. Members may differ in seed, schedule, learning rate
+and budget; everything that sets a tensor shape or the update's settings is shared.
+
+A member whose rollout or loss stops being finite stops with its last good checkpoint while
+the others go on; :attr:`PPOPopulation.failed` says which and why.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Sequence
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from ppobr.core import update_members
+from ppobr.errors import TrainingDivergedError
+from ppobr.ppo.config import PPOConfig
+from ppobr.ppo.networks import MLPActorCritic
+from ppobr.ppo.trainer import PPOTrainer
+from ppobr.schedules import EpsilonSchedule
+from ppobr.stacked import StackedLearner
+
+__all__ = ["PPOPopulation", "member_configs", "POPULATION_FILE", "population_members"]
+
+POPULATION_FILE = "population.json"
+"""Written in a population's root directory: which member directories it holds."""
+
+# what members may differ in; everything else must be equal
+MEMBER_FIELDS = ("seed", "seeds", "schedule", "run_dir", "learning_rate", "total_timesteps",
+                 "resume", "progress", "tensorboard", "extensions", "checkpoint_every", "schedule_defaults")
+
+
+def member_configs(cfg: PPOConfig) -> list[PPOConfig]:
+    """``--seeds 1 2 3 --run-dir R``: one config per seed, each with run dir ``R/seed-<N>``."""
+    if len(set(cfg.seeds)) != len(cfg.seeds):
+        raise ValueError(f"--seeds {' '.join(map(str, cfg.seeds))} repeats a seed")
+    root = cfg.run_dir
+    if root is None:
+        if cfg.resume:
+            raise ValueError("--resume needs --run-dir (the population directory to continue)")
+        sched = "kl" if cfg.objective == "kl" else cfg.schedule.split(":")[0].replace("/", "_")
+        root = (f"runs/{cfg.env.replace('/', '_')}__{sched}__seeds-{'-'.join(map(str, cfg.seeds))}"
+                f"__{time.strftime('%Y%m%d-%H%M%S')}")
+    return [replace(cfg, seed=s, seeds=(), run_dir=str(Path(root) / f"seed-{s}"), progress=False)
+            for s in cfg.seeds]
+
+
+def population_members(path: str | Path) -> list[Path] | None:
+    """The member run directories of a population directory (None if ``path`` is not one)."""
+    f = Path(path) / POPULATION_FILE
+    if not f.is_file():
+        return None
+    try:
+        names = json.loads(f.read_text())["members"]
+    except (json.JSONDecodeError, KeyError, TypeError) as exc:
+        raise ValueError(f"{f} is not a ppobr population file ({exc})") from None
+    return [Path(path) / n for n in names]
+
+
+class PPOPopulation:
+    """K :class:`PPOTrainer` runs stepped in lockstep, their updates batched into one."""
+
+    def __init__(self, configs: Sequence[PPOConfig],
+                 schedules: Sequence[float | EpsilonSchedule | None] | None = None) -> None:
+        if not configs:
+            raise ValueError("a population needs at least one member config")
+        schedules = list(schedules) if schedules is not None else [None] * len(configs)
+        if len(schedules) != len(configs):
+            raise ValueError(f"{len(schedules)} schedules for {len(configs)} members: give one per member")
+        dirs = [c.run_dir for c in configs]
+        if None in dirs or len(set(map(str, dirs))) != len(dirs):
+            raise ValueError("every member needs its own run_dir")
+        self.members: list[PPOTrainer] = []
+        try:
+            for cfg, sched in zip(configs, schedules):
+                self.members.append(PPOTrainer(cfg, sched, _learner="deferred"))
+            self._check_shared()
+            self.learner = StackedLearner([m.net for m in self.members], self.members[0].cfg.learning_rate)
+            for k, m in enumerate(self.members):
+                m.attach(self.learner, k)
+            for m in self.members:
+                if m.cfg.resume:
+                    m.load_for_resume(m.run.latest_checkpoint)
+        except BaseException:
+            self.close()
+            raise
+        self.failed: dict[int, str] = {}
+        """Member index -> why it stopped early (its last good checkpoint is kept)."""
+
+    def _check_shared(self) -> None:
+        first = self.members[0]
+        if not isinstance(first.net, MLPActorCritic):
+            raise ValueError(f"{first.cfg.env}: populations need MLP policies; the Atari CNN trains "
+                             "one run per process (drop --seeds, or run the seeds one after another)")
+        base = {k: v for k, v in first.cfg.to_dict().items() if k not in MEMBER_FIELDS}
+        for k, m in enumerate(self.members[1:], 1):
+            other = {k2: v for k2, v in m.cfg.to_dict().items() if k2 not in MEMBER_FIELDS}
+            diff = sorted(f for f in set(base) | set(other) if base.get(f) != other.get(f))
+            if diff:
+                raise ValueError(f"member {k} ({m.cfg.run_dir}) differs from member 0 in {', '.join(diff)}: "
+                                 "the members of a population share every setting but the seed, the "
+                                 "schedule, the learning rate and the budget")
+            if type(m.objective) is not type(first.objective):
+                raise ValueError("the members of a population share one objective")
+
+    # ---- the loop ----------------------------------------------------------------------
+    def step(self, stops: Sequence[int], until_step: int | None = None) -> list[dict[str, Any] | None]:
+        """One iteration of every member still training: each collects its rollout and steps
+        its schedule, then one batched update, then each logs. Returns each member's row."""
+        works: dict[int, Any] = {}
+        for k, m in enumerate(self.members):
+            if k in self.failed or m.done(stops[k], until_step):
+                continue
+            try:
+                works[k] = m.prepare()
+            except TrainingDivergedError as exc:
+                self._fail(k, exc)
+        rows: list[dict[str, Any] | None] = [None] * len(self.members)
+        if not works:
+            return rows
+        first = next(iter(works.values())).batch
+        # members not training this iteration get a stand-in batch and are masked out
+        batch = {key: torch.stack([works[k].batch[key] if k in works else first[key]
+                                   for k in range(len(self.members))]) for key in first}
+        coef = torch.tensor([m.objective.coefficient(works[k].epsilon) if k in works else 0.0
+                             for k, m in enumerate(self.members)])
+        active = torch.tensor([k in works for k in range(len(self.members))])
+        perms = [m.permutation if k in works else torch.arange for k, m in enumerate(self.members)]
+        t = time.perf_counter()
+        results = update_members(batch, self.learner, objective=self.members[0].objective, coef=coef,
+                                 settings=self.members[0].loss_settings(), permutations=perms, active=active)
+        share = (time.perf_counter() - t) / len(works)
+        for k, work in works.items():
+            try:
+                rows[k] = self.members[k].finish(work, results[k], share)
+            except TrainingDivergedError as exc:
+                self._fail(k, exc)
+        return rows
+
+    def _fail(self, k: int, exc: TrainingDivergedError) -> None:
+        self.failed[k] = str(exc)
+        print(f"member {self.members[k].cfg.run_dir}: {exc}; the other members go on", flush=True)
+
+    def train(self, until_step: int | None = None, max_iterations: int | None = None) -> list[list[dict[str, Any]]]:
+        """Train every member to its budget (or ``until_step`` / ``max_iterations`` more
+        iterations, as :meth:`PPOTrainer.train`); return each member's rows."""
+        stops = [m.stop_iteration(max_iterations) for m in self.members]
+        loggers = [m.open_logger() for m in self.members]
+        rows: list[list[dict[str, Any]]] = [[] for _ in self.members]
+        try:
+            while True:
+                got = self.step(stops, until_step)
+                if all(r is None for r in got):
+                    break
+                for k, row in enumerate(got):
+                    if row is not None:
+                        rows[k].append(row)
+                        self.members[k].record(loggers[k], row, stops[k], until_step)
+        finally:
+            for lg in loggers:
+                if lg is not None:
+                    lg.close()
+        return rows
+
+    def close(self) -> None:
+        for m in self.members:
+            m.close()
