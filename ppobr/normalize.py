@@ -23,7 +23,15 @@ class RunningMeanStd:
 
     def update(self, batch: np.ndarray) -> None:
         batch = np.asarray(batch, np.float64)
-        b_mean, b_var, b_count = batch.mean(0), batch.var(0), batch.shape[0]
+        b_count = batch.shape[0]
+        # the same arithmetic as batch.mean(0) / batch.var(0), without numpy's Python-level
+        # wrappers (this runs once per env step, where they cost more than the env)
+        if b_count == 1:
+            b_mean, b_var = batch[0], 0.0
+        else:
+            b_mean = np.add.reduce(batch, 0) / b_count
+            dev = batch - b_mean
+            b_var = np.add.reduce(dev * dev, 0) / b_count
         delta = b_mean - self.mean
         total = self.count + b_count
         self.mean = self.mean + delta * b_count / total
@@ -40,6 +48,11 @@ class RunningMeanStd:
         self.count = float(state["count"])
 
 
+def _clip(x: np.ndarray, c: float) -> np.ndarray:
+    """``np.clip(x, -c, c)`` (NaN stays NaN) without its Python-level wrapper."""
+    return np.minimum(np.maximum(x, -c), c)
+
+
 class ObsNormalizer:
     """``clip((obs - mean) / sqrt(var + eps), -clip, clip)``, statistics updated on demand."""
 
@@ -52,7 +65,7 @@ class ObsNormalizer:
         if update:
             self.rms.update(obs)
         out = (obs - self.rms.mean) / np.sqrt(self.rms.var + self.eps)
-        return np.clip(out, -self.clip, self.clip).astype(np.float32)
+        return _clip(out, self.clip).astype(np.float32)
 
     def state_dict(self) -> dict[str, Any]:
         return self.rms.state_dict()
@@ -76,8 +89,9 @@ class RewardScaler:
         self.ret = self.ret * self.gamma + reward
         self.rms.update(self.ret)
         scaled = reward / np.sqrt(self.rms.var + self.eps)
-        self.ret = np.where(done, 0.0, self.ret)
-        return np.clip(scaled, -self.clip, self.clip).astype(np.float32)
+        if done.any():
+            self.ret = np.where(done, 0.0, self.ret)
+        return _clip(scaled, self.clip).astype(np.float32)
 
     def state_dict(self) -> dict[str, Any]:
         return {"rms": self.rms.state_dict(), "ret": self.ret.tolist()}

@@ -1,5 +1,5 @@
-"""The single-agent trainer's metrics for fixed seeds, against a fingerprint taken before the
-trainers moved onto the shared core (``ppobr.core``, commit bbe5cba).
+"""The single-agent trainer's metrics for fixed seeds, against a fingerprint (taken when single
+runs became populations of one with their own permutation generator, issue 13).
 
 If a change is *meant* to move these numbers, re-verify learning, regenerate the file with
 ``python tests/test_fingerprint.py`` and say so in the commit; otherwise this test failing means

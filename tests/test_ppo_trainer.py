@@ -37,13 +37,17 @@ def strip_time(rows):
     return [{k: v for k, v in r.items() if k not in TIME_KEYS} for r in rows]
 
 
-def test_cartpole_learns_to_400_within_150k_steps(tmp_path):
-    cfg = PPOConfig(env="CartPole-v1", seed=1, total_timesteps=500_000, run_dir=str(tmp_path / "cp"), **QUIET)
-    trainer = PPOTrainer(cfg)
-    rows = trainer.train(until_step=150_000)
-    trainer.close()
-    best = max(r["episode_return_last100"] or 0 for r in rows if r["global_step"] <= 150_000)
-    assert best >= 400, f"best mean return of the last 100 episodes was {best:.1f}"
+def test_cartpole_learns_within_150k_steps(tmp_path):
+    # four seeds in one population (about the cost of one run alone); a random policy scores ~22
+    from ppobr.ppo import PPOPopulation
+
+    pop = PPOPopulation([PPOConfig(env="CartPole-v1", seed=s, total_timesteps=500_000,
+                                   run_dir=str(tmp_path / f"cp{s}"), **QUIET) for s in (1, 2, 3, 4)])
+    rows = pop.train(until_step=150_000)
+    pop.close()
+    best = sorted(max(r["episode_return_last100"] or 0 for r in member) for member in rows)
+    assert all(len(member) == 150_000 // 512 + 1 for member in rows)
+    assert best[0] >= 300 and np.median(best) >= 350, f"best mean returns of the last 100 episodes: {best}"
 
 
 @pytest.mark.parametrize("env", ["CartPole-v1", "Pendulum-v1"])

@@ -200,7 +200,7 @@ class PPOTrainer(BaseTrainer):
     def _prep_obs(self, obs: np.ndarray, update: bool = False) -> np.ndarray:
         if self.atari:
             return obs  # uint8 frames; the CNN scales them
-        if not np.all(np.isfinite(obs)):
+        if not np.isfinite(obs).all():
             raise self.diverged(f"{self.cfg.env} returned a non-finite observation")
         if self.obs_norm is not None:
             return self.obs_norm(obs, update=update)
@@ -210,7 +210,7 @@ class PPOTrainer(BaseTrainer):
         if self.discrete:
             return actions
         # the env gets the clipped action; the buffer keeps the sampled one (its log-prob)
-        return np.clip(actions, self.act_space.low, self.act_space.high)
+        return np.minimum(np.maximum(actions, self.act_space.low), self.act_space.high)
 
     # ---- rollout ---------------------------------------------------------------------
     def collect(self) -> tuple[Rollout, list[tuple[float, int]]]:
@@ -250,7 +250,7 @@ class PPOTrainer(BaseTrainer):
             done = res.terminated | res.truncated
             obs = self._prep_obs(res.obs, update=True)
             rewards = res.rewards
-            if not np.all(np.isfinite(rewards)):
+            if not np.isfinite(rewards).all():
                 raise self.diverged(f"{cfg.env} returned a non-finite reward {rewards}")
             if self.reward_scaler is not None:
                 rewards = self.reward_scaler(rewards, done)

@@ -1,0 +1,197 @@
+"""Populations: many single-agent runs in one process (stacked parameters, batched updates)."""
+
+from __future__ import annotations
+
+import copy
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from gymnasium import spaces
+
+from ppobr.ppo import PPOConfig, PPOPopulation, PPOTrainer
+from ppobr.ppo.networks import MLPActorCritic
+from ppobr.runlog import read_metrics
+from ppobr.stacked import StackedLearner
+
+QUIET = dict(progress=False, tensorboard=False)
+TIME_KEYS = ("time_s", "steps_per_second", "schedule_time_s")
+
+
+def cfg(tmp_path, name, **kw) -> PPOConfig:
+    base = dict(env="CartPole-v1", num_envs=2, num_steps=64, num_minibatches=2, update_epochs=2,
+                total_timesteps=64 * 2 * 8, checkpoint_every=2, run_dir=str(tmp_path / name), **QUIET)
+    base.update(kw)
+    return PPOConfig(**base)
+
+
+def strip(rows):
+    return [{k: v for k, v in r.items() if k not in TIME_KEYS} for r in rows]
+
+
+def close_rows(a, b, rel=1e-4):
+    """Rows equal up to float rounding (batched matmuls over K members round differently)."""
+    assert len(a) == len(b)
+    for i, (x, y) in enumerate(zip(strip(a), strip(b))):
+        assert x.keys() == y.keys()
+        for k in x:
+            if isinstance(x[k], float) and isinstance(y[k], float):
+                assert math.isclose(x[k], y[k], rel_tol=rel, abs_tol=1e-6), (i, k, x[k], y[k])
+            else:
+                assert x[k] == y[k], (i, k, x[k], y[k])
+
+
+def test_stacked_network_and_adam_match_the_eager_ones():
+    for space in (spaces.Discrete(3), spaces.Box(-1, 1, (2,))):
+        torch.manual_seed(0)
+        nets = [MLPActorCritic(4, space, (8, 8)) for _ in range(3)]
+        refs = [copy.deepcopy(n) for n in nets]
+        learner = StackedLearner(nets, 1e-2)
+        opts = [torch.optim.Adam(r.parameters(), lr=1e-2, eps=1e-5) for r in refs]
+        obs = torch.randn(3, 16, 4)
+        act = torch.randint(0, 3, (3, 16)) if isinstance(space, spaces.Discrete) else torch.randn(3, 16, 2)
+        active = torch.tensor([True, False, True])
+        for _ in range(4):
+            logp, ent, val = learner.net.evaluate(obs, act)
+            learner.zero_grad()
+            (logp.mean(1) + ent.mean(1) + val.pow(2).mean(1)).sum().backward()
+            learner.clip_and_step(active, 0.5)
+            for k, (r, o) in enumerate(zip(refs, opts)):
+                lp, e, v = r.evaluate(obs[k], act[k])
+                assert torch.allclose(lp, logp[k]) and torch.allclose(v, val[k]) and torch.allclose(e, ent[k])
+                if active[k]:
+                    o.zero_grad()
+                    (lp.mean() + e.mean() + v.pow(2).mean()).backward()
+                    torch.nn.utils.clip_grad_norm_(r.parameters(), 0.5)
+                    o.step()
+        for k, (net, ref) in enumerate(zip(nets, refs)):
+            for p, q in zip(net.parameters(), ref.parameters()):
+                assert torch.allclose(p, q, atol=1e-6), k
+        # an inactive member was never stepped: its Adam state is empty, its weights untouched
+        assert learner.optimizers[1].state_dict()["state"] == {}
+        sd = learner.optimizers[0].state_dict()
+        assert float(sd["state"][0]["step"]) == 4
+        assert opts[0].state_dict()["state"][0]["exp_avg"].shape == sd["state"][0]["exp_avg"].shape
+
+
+@pytest.mark.parametrize("case", [
+    dict(schedule="ppobr"),
+    dict(schedule="constant", target_kl=0.002),
+    dict(schedule="kl"),
+    dict(env="Pendulum-v1", schedule="ppobr", num_steps=200, num_minibatches=4, total_timesteps=2000),
+])
+def test_a_member_matches_the_same_seed_trained_alone(tmp_path, case):
+    alone = {}
+    for s in (1, 2, 3):
+        tr = PPOTrainer(cfg(tmp_path, f"alone{s}", seed=s, **case))
+        alone[s] = tr.train()
+        tr.close()
+    pop = PPOPopulation([cfg(tmp_path, f"pop{s}", seed=s, **case) for s in (1, 2, 3)])
+    rows = pop.train()
+    pop.close()
+    for k, s in enumerate((1, 2, 3)):
+        close_rows(rows[k], alone[s])
+    if "target_kl" in case:  # the target_kl stop is per member: they stopped after different epochs
+        assert len({r[1]["approx_kl"] for r in rows}) == 3
+
+
+def test_members_may_differ_in_schedule_and_budget(tmp_path):
+    pop = PPOPopulation([cfg(tmp_path, "a", seed=1, schedule="constant"),
+                         cfg(tmp_path, "b", seed=1, schedule="ppobr", total_timesteps=64 * 2 * 4)],
+                        schedules=[0.1, None])
+    rows = pop.train()
+    pop.close()
+    assert [len(r) for r in rows] == [8, 4]
+    assert {r["epsilon"] for r in rows[0]} == {0.1}
+    assert len({r["epsilon"] for r in rows[1]}) > 1
+
+
+def test_population_resumes_exactly(tmp_path):
+    whole = PPOPopulation([cfg(tmp_path, f"w{s}", seed=s) for s in (1, 2)])
+    want = whole.train()
+    whole.close()
+    part = PPOPopulation([cfg(tmp_path, f"r{s}", seed=s) for s in (1, 2)])
+    part.train(max_iterations=5)  # stops after iteration 5; the checkpoint is written there
+    part.close()
+    again = PPOPopulation([cfg(tmp_path, f"r{s}", seed=s, resume=True) for s in (1, 2)])
+    again.train()
+    again.close()
+    for s, rows in zip((1, 2), want):
+        assert strip(read_metrics(tmp_path / f"r{s}" / "metrics.jsonl")) == strip(rows)
+
+
+def test_a_member_that_diverges_stops_and_the_others_go_on(tmp_path):
+    pop = PPOPopulation([cfg(tmp_path, f"m{s}", seed=s) for s in (1, 2, 3)])
+    bad = pop.members[1]
+    real_step = bad.pool.step
+
+    def poisoned(actions):
+        res = real_step(actions)
+        if bad.iteration >= 3:
+            res.rewards[:] = np.nan
+        return res
+
+    bad.pool.step = poisoned
+    rows = pop.train()
+    pop.close()
+    assert [len(r) for r in rows] == [8, 3, 8]
+    assert list(pop.failed) == [1] and "non-finite reward" in pop.failed[1]
+    assert "checkpoint" in pop.failed[1]
+    ck = torch.load(tmp_path / "m2" / "checkpoints" / "latest.pt", weights_only=False)
+    assert ck["counters"]["iteration"] == 2  # its last good checkpoint (every 2 iterations)
+
+
+def test_members_must_share_their_shapes(tmp_path):
+    with pytest.raises(ValueError, match="hidden_sizes"):
+        PPOPopulation([cfg(tmp_path, "a", seed=1), cfg(tmp_path, "b", seed=2, hidden_sizes=(32,))])
+    with pytest.raises(ValueError, match="own run_dir"):
+        PPOPopulation([cfg(tmp_path, "a", seed=1), cfg(tmp_path, "a", seed=2)])
+    with pytest.raises(ValueError, match="population"):
+        PPOTrainer(cfg(tmp_path, "c", seeds=(1, 2)))
+
+
+def _cli(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "ppobr.cli", *args], capture_output=True, text=True, timeout=300)
+
+
+def test_cli_seeds_trains_a_population_that_evaluate_plot_and_resume_accept(tmp_path):
+    root = tmp_path / "pop"
+    common = ["--env", "CartPole-v1", "--num-envs", "1", "--num-steps", "128", "--num-minibatches", "2",
+              "--update-epochs", "1", "--total-timesteps", "512", "--run-dir", str(root), "--no-tensorboard"]
+    r = _cli("train", *common, "--seeds", "3", "4")
+    assert r.returncode == 0, r.stderr
+    assert json.loads((root / "population.json").read_text())["members"] == ["seed-3", "seed-4"]
+    for s in (3, 4):
+        c = json.loads((root / f"seed-{s}" / "config.json").read_text())
+        assert c["seed"] == s and c["seeds"] == [] and len(read_metrics(root / f"seed-{s}" / "metrics.jsonl")) == 4
+    ev = _cli("evaluate", str(root / "seed-3"), "--episodes", "2")
+    assert ev.returncode == 0 and "mean" in ev.stdout
+    bad = _cli("evaluate", str(root))
+    assert bad.returncode == 2 and "population of 2 runs" in bad.stderr
+    for extra in ([], ["--band"]):
+        out = tmp_path / f"plot{len(extra)}.png"
+        p = _cli("plot", str(root), "-o", str(out), *extra)
+        assert p.returncode == 0 and out.stat().st_size > 0, p.stderr
+    more = _cli("train", *[a if a != "512" else "1024" for a in common], "--seeds", "3", "4", "--resume")
+    assert more.returncode == 0, more.stderr
+    assert len(read_metrics(root / "seed-4" / "metrics.jsonl")) == 8
+    wrong = _cli("train", *common, "--seeds", "3", "5", "--resume")
+    assert wrong.returncode == 2 and "--seeds 3 4" in wrong.stderr
+
+
+def test_runner_groups_runs_that_share_their_shapes():
+    from benchmarks.runner import group_specs
+    from benchmarks.suites import expand
+
+    specs = expand("paper", "smoke", tasks=["CartPole-v1"], seeds=3)
+    groups = group_specs(specs, population=10)
+    sizes = sorted(len(g) for g in groups)
+    kl = [g for g in groups if g[0].method.name == "kl-ppo"]
+    assert len(kl) == 1 and {s.method.name for s in kl[0]} == {"kl-ppo"}  # one objective per process
+    assert sum(sizes) == len(specs) and max(sizes) <= 10
+    assert all(len(g) == 1 for g in group_specs(specs, population=1))
