@@ -112,6 +112,9 @@ def summarize_run(run_dir: Path) -> dict[str, Any]:
     sched = [r["schedule_time_s"] for r in rows if r.get("schedule_time_s") is not None]
     total = rows[-1].get("time_s")
     eps_keys = sorted({k for r in rows for k in r if k == "epsilon" or k.startswith("epsilon/")})
+    eps = [r["epsilon"] for r in rows if r.get("epsilon") is not None]
+    span = max(eps) - min(eps) if eps else 0.0
+    jumps = [abs(b - a) > 0.5 * span for a, b in zip(eps, eps[1:])] if span > 0 else []
     env = None  # the env the run actually used (a multi-agent name resolves to its newest _vN)
     if (Path(run_dir) / "config.json").is_file():
         env = json.loads((Path(run_dir) / "config.json").read_text()).get("env")
@@ -128,6 +131,10 @@ def summarize_run(run_dir: Path) -> dict[str, Any]:
         "final_return": curve[-1][1] if curve else None,
         "final_return_key": smooth_key,
         "final_phase_std": statistics.pstdev(tail) if len(tail) > 1 else 0.0,
+        # how often the threshold moves by more than half the range it covers in the run, from
+        # one iteration to the next (bang-bang switching scores high, a gradual trace near 0)
+        "epsilon_range": [min(eps), max(eps)] if eps else None,
+        "epsilon_jump_rate": statistics.fmean(jumps) if jumps else (0.0 if eps else None),
         "curve": _downsample(curve),
         "epsilon": {k: _downsample([[r["global_step"], r[k]] for r in rows if r.get(k) is not None])
                     for k in eps_keys},

@@ -81,6 +81,8 @@ class Task:
 
 # ---- methods -------------------------------------------------------------------------
 # one entry per method, all of its meaning in the entry: declaration order is table order
+SWEEP_TAUS = (0.05, 0.2, 0.5, 1.0)
+SWEEP_WINDOWS = (5, 10, 20)
 GYM_METHODS = {
     m.name: m for m in [
         Method("ppo", "gym", ("--schedule", "constant"), "PPO, constant epsilon = eps0",
@@ -107,6 +109,11 @@ GYM_METHODS = {
                role="alternative", versus=("ppo",)),
         Method("kl-ppo", "gym", ("--schedule", "kl"), "adaptive KL penalty, no clipping",
                role="alternative", versus=("ppo",)),
+        # the open-point sweep: PPO-BR's reward-term temperature tau and smoothing window k
+        # (ppobr-plateau is tau 0.05, window 10)
+        *[Method(f"ppobr-tau{tau:g}-w{w}", "gym", ("--schedule", f"ppobr:temperature={tau:g},window={w}"),
+                 f"sweep: PPO-BR with tau = {tau:g}, window = {w}", role="ablation", versus=("ppo",))
+          for tau in SWEEP_TAUS for w in SWEEP_WINDOWS if (tau, w) != (0.05, 10)],
     ]
 }
 MARL_METHODS = {
@@ -255,13 +262,16 @@ class Suite:
     description: str = ""
 
 
-_ALL_GYM = tuple(GYM_METHODS)
+SWEEP_METHODS = ("ppo", "ppobr-plateau", *(m for m in GYM_METHODS if m.startswith("ppobr-tau")))
+_ALL_GYM = tuple(m for m in GYM_METHODS if m not in SWEEP_METHODS[2:])
 SUITES: dict[str, Suite] = {s.name: s for s in [
     Suite("paper", ("CartPole-v1", "LunarLander-v3", "Hopper-v5", "HalfCheetah-v5", "Walker2d-v5",
                     "Humanoid-v5", "Pong"),
           {"gym": _ALL_GYM}, "the paper's six control tasks and Pong, every single-agent method"),
     Suite("control", ("CartPole-v1", "LunarLander-v3", "Hopper-v5"), {"gym": _ALL_GYM},
           "the control tasks that fit a 2-core machine at the small scale"),
+    Suite("sweep", ("CartPole-v1", "Hopper-v5", "Walker2d-v5"), {"gym": SWEEP_METHODS},
+          "PPO-BR's open points: tau in (0.05, 0.2, 0.5, 1) x window in (5, 10, 20), and PPO"),
     Suite("learning", ("CartPole-v1", "Hopper-v5"), {"gym": ("ppo", "ppobr-plateau")},
           "ppobr vs CleanRL's reference returns (use with --scale paper: 500k / 1M steps)"),
     Suite("marl", ("simple_spread", "multiwalker"), {"marl": tuple(MARL_METHODS)},
