@@ -33,7 +33,7 @@ def test_paper_suite_smoke_runs_and_reports(tmp_path):
     res = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=1500)
     assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-2000:]
     summaries = [json.loads(p.read_text()) for p in (results / "summaries").glob("*.json")]
-    expected = len(suites.SUITES["paper"].tasks) * len(suites.GYM_METHODS)
+    expected = len(suites.SUITES["paper"].tasks) * len(suites.SUITES["paper"].methods["gym"])
     assert len(summaries) == expected and all(s["status"] == "ok" for s in summaries)
     report = (results / "report.md").read_text()
     for task in suites.SUITES["paper"].tasks:
@@ -52,7 +52,7 @@ def test_paper_suite_smoke_runs_and_reports(tmp_path):
     assert table.returncode == 0, table.stderr[-2000:]
     rows = [ln for ln in table.stdout.splitlines() if ln.startswith("| paper / smoke |")]
     # Pong's smoke runs (64 steps) end no episode: one row says so instead of dropping the task
-    n_methods = len(suites.GYM_METHODS)
+    n_methods = len(suites.SUITES["paper"].methods["gym"])
     assert [ln for ln in rows if "| Pong |" in ln] == [
         f"| paper / smoke | Pong | 64 | {n_methods} of {n_methods} runs | without a result: 0 crashed, "
         f"{n_methods} finished no episode | – | – | – | – | – | – |"]
@@ -68,7 +68,7 @@ def test_paper_suite_smoke_runs_and_reports(tmp_path):
     assert "Pooled over the 6 gym tasks" in table.stdout and "| anneal | 6 | 6 |" in table.stdout
     # finished runs are skipped the second time
     again = subprocess.run(cmd + ["--no-report"], capture_output=True, text=True, cwd=ROOT, timeout=300)
-    assert f"{expected} runs already finished, 0 to run" in again.stdout
+    assert f"{expected} runs already finished, 0 to run in 0 processes" in again.stdout
 
 
 def test_crashed_runs_are_reported_not_dropped(tmp_path):
