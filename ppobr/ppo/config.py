@@ -18,7 +18,10 @@ import tyro
 from ppobr.config import TrainConfig
 from ppobr.presets import FAMILIES, PRESETS, env_rules
 
-__all__ = ["PPOConfig", "PRESETS", "FAMILIES"]
+__all__ = ["PPOConfig", "PRESETS", "FAMILIES", "VECTOR_ENVS"]
+
+VECTOR_ENVS = ("sync", "async", "envpool")
+"""The ``--vector-env`` backends (``ppobr.ppo.vecenv.make_vector_env`` builds them)."""
 
 
 @dataclass
@@ -35,7 +38,12 @@ class PPOConfig(TrainConfig):
     """Where config.json, metrics.jsonl, TensorBoard events and checkpoints go
     (default runs/<env>__<schedule>__<seed>__<time>)."""
     num_envs: int | None = None
-    """Parallel env copies (stepped in one process)."""
+    """Parallel env copies."""
+    vector_env: Literal["sync", "async", "envpool"] = "sync"
+    """How the env copies are stepped: sync (in this process), async (subprocess workers, one
+    per core; same results as sync, seed for seed) or envpool (the envpool library's C++ thread
+    pool, pip install envpool; its own env implementations). A resume may switch it: sync and
+    async resume exactly, envpool starts fresh episodes (docs/vector-env.md)."""
     num_steps: int | None = None
     """Steps per env copy per PPO iteration (rollout length)."""
     learning_rate: float | None = None
@@ -109,6 +117,8 @@ class PPOConfig(TrainConfig):
             raise ValueError(
                 f"total_timesteps={self.total_timesteps} is smaller than one rollout "
                 f"(num_envs * num_steps = {self.num_envs * self.num_steps}); raise it or shorten the rollout")
+        if self.vector_env not in VECTOR_ENVS:
+            raise self._bad("vector_env", f"choose one of {', '.join(VECTOR_ENVS)}")
         for name in ("obs_clip", "reward_clip"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and v > 0 and v == v and v != float("inf")):

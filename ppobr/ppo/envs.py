@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import difflib
+import functools
 from collections.abc import Callable
 from typing import Any
 
@@ -156,4 +157,5 @@ def make_env(env_id: str, env_kwargs: dict[str, Any] | None = None,
 
 def env_factory(env_id: str, env_kwargs: dict[str, Any] | None = None,
                 render_mode: str | None = None, sticky_actions: bool = False) -> Callable[[], gym.Env]:
-    return lambda: make_env(env_id, env_kwargs, render_mode, sticky_actions)
+    # a partial, not a lambda: it pickles, so async workers can start with spawn too
+    return functools.partial(make_env, env_id, env_kwargs, render_mode, sticky_actions)

@@ -37,16 +37,17 @@ from ppobr.errors import TrainingDivergedError
 from ppobr.gae import compute_gae
 from ppobr.normalize import ObsNormalizer, RewardScaler
 from ppobr.ppo.config import PPOConfig
-from ppobr.ppo.envs import check_env_id, check_spaces, env_factory, env_family, is_atari, make_env
+from ppobr.ppo.envs import check_env_id, check_spaces, env_family, is_atari, make_env
 from ppobr.ppo.networks import MLPActorCritic, build_actor_critic
-from ppobr.ppo.vecenv import EnvPool
+from ppobr.ppo.vecenv import make_vector_env
 from ppobr.runlog import RunDir
 from ppobr.schedules import EpsilonSchedule, TrainingSignals, as_schedule
 
 __all__ = ["PPOTrainer", "TrainingDivergedError", "RunExistsError"]
 
-# config fields that may differ between a run and its resumption
-RESUME_IGNORED = _SHARED_IGNORED
+# config fields that may differ between a run and its resumption: vector_env too (sync and async
+# step the same envs and resume exactly on each other; envpool starts fresh episodes, with a warning)
+RESUME_IGNORED = _SHARED_IGNORED + ("vector_env",)
 __all__ += ["clip_grad_norm"]  # re-exported: it lives in ppobr.core now
 
 
@@ -105,8 +106,15 @@ class PPOTrainer(BaseTrainer):
         self.np_rng = np.random.default_rng(cfg.seed)  # the rollout policy's action sampling
 
         self.atari = is_atari(cfg.env)
-        self.pool = EnvPool(env_factory(cfg.env, cfg.env_kwargs_dict(), sticky_actions=cfg.sticky_actions),
-                            cfg.num_envs, cfg.seed)
+        self.pool = make_vector_env(cfg.vector_env, cfg.env, cfg.num_envs, cfg.seed,
+                                    cfg.env_kwargs_dict(), sticky_actions=cfg.sticky_actions)
+        try:
+            self._init_after_pool(cfg)
+        except BaseException:
+            self.pool.close()  # async workers must not outlive a trainer that failed to start
+            raise
+
+    def _init_after_pool(self, cfg: PPOConfig) -> None:
         self.obs_space: spaces.Box = self.pool.single_observation_space
         self.act_space = self.pool.single_action_space
         self.discrete = isinstance(self.act_space, spaces.Discrete)
@@ -318,6 +326,8 @@ class PPOTrainer(BaseTrainer):
             "obs_norm": None if self.obs_norm is None else self.obs_norm.state_dict(),
             "reward_scaler": None if self.reward_scaler is None else self.reward_scaler.state_dict(),
             "envs": {
+                "backend": envs["backend"],
+                "steps": int(envs.get("steps", 0)),
                 "seed": envs["seed"],
                 "obs": torch.from_numpy(np.ascontiguousarray(envs["obs"])),
                 "slots": [{**s, "actions": torch.from_numpy(np.ascontiguousarray(s["actions"]))}
@@ -332,6 +342,8 @@ class PPOTrainer(BaseTrainer):
             self.reward_scaler.load_state_dict(extra["reward_scaler"])
         envs = extra["envs"]
         raw = self.pool.load_state_dict({
+            "backend": envs.get("backend", "sync"),
+            "steps": int(envs.get("steps", 0)),
             "seed": envs["seed"],
             "obs": envs["obs"].numpy(),
             "slots": [{**s, "actions": s["actions"].numpy()} for s in envs["slots"]],

@@ -12,6 +12,11 @@ and a warning says so.
 
 Autoreset is same-step: when an episode ends, ``step`` returns the reset observation and
 reports the final one in ``final_obs``.
+
+The per-env work (one step with its autoreset, one env's save and replay) lives in the
+module-level ``step_slot`` / ``slot_state`` / ``restore_slot``, which the subprocess workers of
+:mod:`ppobr.ppo.vecenv_async` run too: that is what makes a sync and an async run of one seed
+step identical envs.
 """
 
 from __future__ import annotations
@@ -25,7 +30,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-__all__ = ["EnvPool", "StepResult"]
+__all__ = ["EnvPool", "StepResult", "VectorEnv", "make_vector_env", "warn_fresh_episodes"]
 
 
 @dataclass
@@ -39,6 +44,38 @@ class StepResult:
     """Env index -> the last observation of the episode that ended at this step."""
     episodes: list[tuple[float, int]]
     """(return, length) of the episodes that ended at this step (raw rewards)."""
+
+
+class VectorEnv:
+    """What the trainer asks of a vector env: :class:`EnvPool` (sync), ``AsyncEnvPool`` and
+    ``EnvpoolVecEnv`` all give it. ``state_dict`` holds plain arrays and numbers (checkpoints
+    load with ``weights_only``), in one layout for every backend, so a run may resume on
+    another backend (see ``docs/vector-env.md``)."""
+
+    num_envs: int
+    single_observation_space: gym.Space
+    single_action_space: gym.Space
+
+    def reset(self) -> np.ndarray:
+        raise NotImplementedError
+
+    def step(self, actions: np.ndarray) -> StepResult:
+        raise NotImplementedError
+
+    def state_dict(self) -> dict[str, Any]:
+        raise NotImplementedError
+
+    def load_state_dict(self, state: dict[str, Any]) -> np.ndarray:
+        raise NotImplementedError
+
+    def close(self) -> None:
+        raise NotImplementedError
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
 
 
 class _Slot:
@@ -61,8 +98,83 @@ class _Slot:
         return obs
 
 
-class EnvPool:
-    """``num_envs`` copies of one env, stepped in turn in this process."""
+def step_slot(slot: _Slot, action: Any) -> tuple[np.ndarray, float, bool, bool, np.ndarray | None,
+                                                  tuple[float, int] | None]:
+    """One env step with same-step autoreset: (obs, reward, terminated, truncated, final obs or
+    None, (return, length) or None)."""
+    obs, r, term, trunc, info = slot.env.step(action)
+    slot.actions.append(action)
+    final, episode = None, None
+    if term or trunc:
+        final = obs
+        ep = info.get("episode")
+        if ep is not None:
+            episode = (float(ep["r"]), int(ep["l"]))
+        obs = slot.reset()
+    return obs, float(r), bool(term), bool(trunc), final, episode
+
+
+def slot_state(slot: _Slot) -> dict[str, Any]:
+    return {
+        "episode_seed": slot.episode_seed,
+        "episode_rng": slot.episode_rng,
+        "actions": np.asarray(slot.actions) if slot.actions else np.zeros((0,)),
+        "num_actions": len(slot.actions),
+    }
+
+
+def fresh_seed(seed: int, index: int, num_actions: int) -> int:
+    """The seed of the fresh episode an env starts when its saved one cannot be rebuilt."""
+    return seed + 7919 * (index + 1) + num_actions
+
+
+def restore_slot(slot: _Slot, saved: dict[str, Any], saved_obs: np.ndarray,
+                 fallback_seed: int) -> tuple[np.ndarray, bool]:
+    """Rebuild ``slot``'s saved episode by replay; (observation, exact). Not exact: the replay
+    did not reach ``saved_obs`` (or the checkpoint has nothing to replay, as after envpool), and
+    the env starts a fresh episode seeded ``fallback_seed``."""
+    if saved["episode_seed"] is None and saved["episode_rng"] is None:
+        return slot.reset(seed=fallback_seed), False
+    if saved["episode_seed"] is not None:
+        obs = slot.reset(seed=saved["episode_seed"])
+    else:
+        gen_state = json.loads(saved["episode_rng"])
+        bitgen = getattr(np.random, gen_state["bit_generator"])()
+        bitgen.state = gen_state
+        slot.env.unwrapped.np_random = np.random.Generator(bitgen)
+        obs = slot.reset()
+    actions = np.asarray(saved["actions"])[: int(saved["num_actions"])]
+    done = False
+    for a in actions:
+        a = a.item() if a.ndim == 0 else a
+        obs, _, term, trunc, _ = slot.env.step(a)
+        slot.actions.append(a)
+        done = term or trunc
+    if done or not np.array_equal(np.asarray(obs), np.asarray(saved_obs)):
+        return slot.reset(seed=fallback_seed), False
+    return obs, True
+
+
+def warn_fresh_episodes(mismatched: list[int], state: dict[str, Any], why: str | None = None) -> None:
+    """The one warning of a resume that could not rebuild every env's episode."""
+    if not mismatched:
+        return
+    if why is None and state.get("backend") == "envpool":
+        why = "the checkpoint was written by --vector-env envpool, which keeps no replayable env state"
+    elif why is None:
+        why = "the env has randomness outside env.np_random"
+    warnings.warn(
+        f"envs {mismatched} could not be restored exactly by replay ({why}); they start fresh "
+        "episodes",
+        RuntimeWarning,
+        stacklevel=3,
+    )
+
+
+class EnvPool(VectorEnv):
+    """``num_envs`` copies of one env, stepped in turn in this process (``--vector-env sync``)."""
+
+    backend = "sync"
 
     def __init__(self, make_env: Callable[[], gym.Env], num_envs: int, seed: int) -> None:
         self.make_env = make_env
@@ -87,18 +199,11 @@ class EnvPool:
         final_obs: dict[int, np.ndarray] = {}
         episodes: list[tuple[float, int]] = []
         for i, slot in enumerate(self.slots):
-            a = actions[i]
-            obs, r, term, trunc, info = slot.env.step(a)
-            slot.actions.append(a)
-            rewards[i] = r
-            terminated[i] = term
-            truncated[i] = trunc
-            if term or trunc:
-                final_obs[i] = obs
-                ep = info.get("episode")
-                if ep is not None:
-                    episodes.append((float(ep["r"]), int(ep["l"])))
-                obs = slot.reset()
+            obs, rewards[i], terminated[i], truncated[i], final, ep = step_slot(slot, actions[i])
+            if final is not None:
+                final_obs[i] = final
+            if ep is not None:
+                episodes.append(ep)
             obs_list.append(obs)
         self._obs = np.stack(obs_list)
         return StepResult(self._obs, rewards, terminated, truncated, final_obs, episodes)
@@ -112,16 +217,9 @@ class EnvPool:
         if self._obs is None:
             raise RuntimeError("EnvPool.state_dict() before reset()")
         return {
+            "backend": self.backend,
             "seed": self.seed,
-            "slots": [
-                {
-                    "episode_seed": s.episode_seed,
-                    "episode_rng": s.episode_rng,
-                    "actions": np.asarray(s.actions) if s.actions else np.zeros((0,)),
-                    "num_actions": len(s.actions),
-                }
-                for s in self.slots
-            ],
+            "slots": [slot_state(s) for s in self.slots],
             "obs": self._obs.copy(),
         }
 
@@ -133,31 +231,49 @@ class EnvPool:
         obs_out = []
         mismatched = []
         for i, (slot, saved) in enumerate(zip(self.slots, saved_slots)):
-            if saved["episode_seed"] is not None:
-                obs = slot.reset(seed=saved["episode_seed"])
-            else:
-                gen_state = json.loads(saved["episode_rng"])
-                bitgen = getattr(np.random, gen_state["bit_generator"])()
-                bitgen.state = gen_state
-                slot.env.unwrapped.np_random = np.random.Generator(bitgen)
-                obs = slot.reset()
-            actions = np.asarray(saved["actions"])[: int(saved["num_actions"])]
-            done = False
-            for a in actions:
-                a = a.item() if a.ndim == 0 else a
-                obs, _, term, trunc, _ = slot.env.step(a)
-                slot.actions.append(a)
-                done = term or trunc
-            if done or not np.array_equal(np.asarray(obs), np.asarray(state["obs"][i])):
+            seed = fresh_seed(self.seed, i, int(saved["num_actions"]) + int(state.get("steps", 0)))
+            obs, exact = restore_slot(slot, saved, state["obs"][i], seed)
+            if not exact:
                 mismatched.append(i)
-                obs = slot.reset(seed=self.seed + 7919 * (i + 1) + len(actions))
             obs_out.append(obs)
-        if mismatched:
-            warnings.warn(
-                f"envs {mismatched} could not be restored exactly by replay (the env has "
-                "randomness outside env.np_random); they start fresh episodes",
-                RuntimeWarning,
-                stacklevel=2,
-            )
+        warn_fresh_episodes(mismatched, state)
         self._obs = np.stack(obs_out)
         return self._obs
+
+
+# ---- the --vector-env registry ---------------------------------------------------------------
+def _build_sync(env_id: str, env_kwargs: dict[str, Any], sticky_actions: bool, num_envs: int,
+                seed: int) -> VectorEnv:
+    from ppobr.ppo.envs import env_factory
+
+    return EnvPool(env_factory(env_id, env_kwargs, sticky_actions=sticky_actions), num_envs, seed)
+
+
+def _build_async(env_id: str, env_kwargs: dict[str, Any], sticky_actions: bool, num_envs: int,
+                 seed: int) -> VectorEnv:
+    from ppobr.ppo.envs import env_factory
+    from ppobr.ppo.vecenv_async import AsyncEnvPool
+
+    return AsyncEnvPool(env_factory(env_id, env_kwargs, sticky_actions=sticky_actions), num_envs, seed)
+
+
+def _build_envpool(env_id: str, env_kwargs: dict[str, Any], sticky_actions: bool, num_envs: int,
+                   seed: int) -> VectorEnv:
+    from ppobr.ppo.vecenv_envpool import EnvpoolVecEnv
+
+    return EnvpoolVecEnv(env_id, num_envs, seed, env_kwargs=env_kwargs, sticky_actions=sticky_actions)
+
+
+VECTOR_ENV_BUILDERS: dict[str, Callable[..., VectorEnv]] = {
+    "sync": _build_sync, "async": _build_async, "envpool": _build_envpool}
+
+
+def make_vector_env(kind: str, env_id: str, num_envs: int, seed: int,
+                    env_kwargs: dict[str, Any] | None = None, sticky_actions: bool = False) -> VectorEnv:
+    """The ``--vector-env`` backend ``kind`` over ``num_envs`` copies of ``env_id``."""
+    try:
+        build = VECTOR_ENV_BUILDERS[kind]
+    except KeyError:
+        raise ValueError(f"vector_env={kind!r} is invalid: choose one of "
+                         f"{', '.join(VECTOR_ENV_BUILDERS)}") from None
+    return build(env_id, dict(env_kwargs or {}), sticky_actions, num_envs, seed)
