@@ -28,6 +28,7 @@ starts fresh episodes, with one warning.
 from __future__ import annotations
 
 import difflib
+import warnings
 from typing import Any
 
 import gymnasium as gym
@@ -140,7 +141,10 @@ class EnvpoolVecEnv(VectorEnv):
                 frame_skip=_FRAME_SKIP, stack_num=4, img_height=84, img_width=84, gray_scale=True,
                 max_episode_steps=_ATARI_MAX_STEPS,
                 repeat_action_probability=0.25 if self.sticky_actions else 0.0)
-        return self.envpool.make(self.task, env_type="gymnasium", **kwargs)
+        with warnings.catch_warnings():
+            # envpool declares float64 bounds for float32 boxes; Gymnasium warns on every make
+            warnings.filterwarnings("ignore", message=".*precision lowered by casting")
+            return self.envpool.make(self.task, env_type="gymnasium", **kwargs)
 
     # ---- stepping ------------------------------------------------------------------------
     def _partial_step(self, ids: np.ndarray, action: int, obs: np.ndarray) -> np.ndarray:
