@@ -184,10 +184,12 @@ class AsyncEnvPool(VectorEnv):
             self.single_observation_space = probe.observation_space
             self.single_action_space = probe.action_space
             self.env_name = _env_name(probe)
+            # the buffer takes what the env returns, which can differ from its space's dtype:
+            # sync stacks the returned arrays, and async must hand the trainer the same
+            first_obs = np.asarray(probe.reset(seed=self.seed)[0])
         finally:
             probe.close()
-        shape = tuple(self.single_observation_space.shape)
-        dtype = np.dtype(self.single_observation_space.dtype)
+        shape, dtype = first_obs.shape, first_obs.dtype
         workers = min(num_envs, num_workers or os.cpu_count() or 1)
         ctx = mp.get_context(context or default_context())
         nbytes = int(np.prod((num_envs, *shape))) * dtype.itemsize
