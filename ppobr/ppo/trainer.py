@@ -131,12 +131,12 @@ class PPOTrainer(BaseTrainer):
         self.pool = make_vector_env(cfg.vector_env, cfg.env, cfg.num_envs, cfg.seed,
                                     cfg.env_kwargs_dict(), sticky_actions=cfg.sticky_actions)
         try:
-            self._init_after_pool(cfg)
+            self._init_after_pool(cfg, _learner)
         except BaseException:
             self.pool.close()  # async workers must not outlive a trainer that failed to start
             raise
 
-    def _init_after_pool(self, cfg: PPOConfig) -> None:
+    def _init_after_pool(self, cfg: PPOConfig, learner: str) -> None:
         self.obs_space: spaces.Box = self.pool.single_observation_space
         self.act_space = self.pool.single_action_space
         self.discrete = isinstance(self.act_space, spaces.Discrete)
@@ -148,7 +148,7 @@ class PPOTrainer(BaseTrainer):
         self.next_obs = self._prep_obs(self.pool.reset(), update=True)
         self.learner: StackedLearner | EagerLearner | None = None
         self.member = 0
-        if _learner == "own":  # a population attaches its members to one shared learner instead
+        if learner == "own":  # a population attaches its members to one shared learner instead
             self.attach()
             if cfg.resume:
                 self.load_for_resume(self.run.latest_checkpoint)
