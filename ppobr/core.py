@@ -293,16 +293,18 @@ def update_members(
     coef = coef.to(batch["logp"].dtype).unsqueeze(1)  # [K, 1, ...] broadcasts over samples
     has_mask = "mask" in batch
     rows = torch.arange(K).unsqueeze(1)
-    sums: list[torch.Tensor] = []
-    steps: list[torch.Tensor] = []
+    # running sums (elementwise adds round the same for every K; a reduction over a stacked
+    # axis would not)
+    total = torch.zeros(len(_STATS), K)
+    count = torch.zeros(K)
     for _epoch in range(settings.update_epochs):
         if not bool(live.any()):
             break
         perm = torch.stack([permutations[k](n) for k in range(K)])
         # shuffle once per epoch, then every minibatch is a cheap contiguous slice
         shuffled = {k: t[rows, perm] for k, t in batch.items()}
-        epoch_kl: list[torch.Tensor] = []
-        epoch_steps: list[torch.Tensor] = []
+        epoch_kl = torch.zeros(K)
+        epoch_steps = torch.zeros(K)
         for start in range(0, n - mb + 1, mb):
             part = {k: t[:, start:start + mb] for k, t in shuffled.items()}
             mask = part["mask"] if has_mask else None
@@ -335,15 +337,13 @@ def update_members(
             torch.where(step, loss, 0.0).sum().backward()
             learner.clip_and_step(step, settings.max_grad_norm)
             w = step.to(loss.dtype)
-            sums.append(torch.stack([pg.detach(), v_loss.detach(), ent.detach(), approx_kl, clip_frac]) * w)
-            steps.append(w)
-            epoch_kl.append(approx_kl * w)
-            epoch_steps.append(w)
-        if settings.target_kl is not None and epoch_kl:
-            mean_kl = torch.stack(epoch_kl).sum(0) / torch.stack(epoch_steps).sum(0).clamp(min=1)
-            live &= ~(mean_kl > settings.target_kl)
-    total = torch.stack(sums).sum(0) if sums else torch.zeros(len(_STATS), K)
-    count = torch.stack(steps).sum(0) if steps else torch.zeros(K)
+            total += torch.stack([pg.detach(), v_loss.detach(), ent.detach(), approx_kl, clip_frac]) * w
+            count += w
+            epoch_kl += approx_kl * w
+            epoch_steps += w
+        if settings.target_kl is not None:
+            mean_kl = epoch_kl / epoch_steps.clamp(min=1)
+            live &= ~((epoch_steps > 0) & (mean_kl > settings.target_kl))
     means = (total / count.clamp(min=1)).tolist()
     counts = count.tolist()
     out = []

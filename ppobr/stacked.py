@@ -81,6 +81,12 @@ class StackedActorCritic:
     @staticmethod
     def _mlp(pieces: list[torch.Tensor], layers: list[tuple[int, int]], x: torch.Tensor) -> torch.Tensor:
         for j, (w, b) in enumerate(layers):
+            if pieces[w].shape[1] == 1:
+                # a width-1 layer (the value head): a batched matmul with one output column
+                # takes another kernel for K = 1 than for K > 1 and rounds differently; the
+                # elementwise form gives every member the same bits whatever K is
+                x = (x * pieces[w]).sum(-1, keepdim=True) + pieces[b].unsqueeze(1)
+                continue
             x = torch.baddbmm(pieces[b].unsqueeze(1), x, pieces[w].transpose(1, 2))
             if j < len(layers) - 1:
                 x = torch.tanh(x)

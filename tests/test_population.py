@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import copy
 import json
-import math
 import subprocess
 import sys
 from pathlib import Path
@@ -34,16 +33,11 @@ def strip(rows):
     return [{k: v for k, v in r.items() if k not in TIME_KEYS} for r in rows]
 
 
-def close_rows(a, b, rel=1e-4):
-    """Rows equal up to float rounding (batched matmuls over K members round differently)."""
+def same_rows(a, b):
+    """Every metric but the timings equal, bit for bit."""
     assert len(a) == len(b)
     for i, (x, y) in enumerate(zip(strip(a), strip(b))):
-        assert x.keys() == y.keys()
-        for k in x:
-            if isinstance(x[k], float) and isinstance(y[k], float):
-                assert math.isclose(x[k], y[k], rel_tol=rel, abs_tol=1e-6), (i, k, x[k], y[k])
-            else:
-                assert x[k] == y[k], (i, k, x[k], y[k])
+        assert x == y, (i, {k: (x.get(k), y.get(k)) for k in set(x) | set(y) if x.get(k) != y.get(k)})
 
 
 def test_stacked_network_and_adam_match_the_eager_ones():
@@ -91,11 +85,13 @@ def test_a_member_matches_the_same_seed_trained_alone(tmp_path, case):
         tr = PPOTrainer(cfg(tmp_path, f"alone{s}", seed=s, **case))
         alone[s] = tr.train()
         tr.close()
-    pop = PPOPopulation([cfg(tmp_path, f"pop{s}", seed=s, **case) for s in (1, 2, 3)])
+    # the members in another order, and a larger population: neither changes a member's bits
+    seeds = (3, 1, 2, 3, 2, 1) if "env" not in case else (2, 3, 1)
+    pop = PPOPopulation([cfg(tmp_path, f"pop{k}", seed=s, **case) for k, s in enumerate(seeds)])
     rows = pop.train()
     pop.close()
-    for k, s in enumerate((1, 2, 3)):
-        close_rows(rows[k], alone[s])
+    for k, s in enumerate(seeds):
+        same_rows(rows[k], alone[s])
     if "target_kl" in case:  # the target_kl stop is per member: they stopped after different epochs
         assert len({r[1]["approx_kl"] for r in rows}) == 3
 
