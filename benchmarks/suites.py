@@ -272,6 +272,11 @@ SUITES: dict[str, Suite] = {s.name: s for s in [
           "the control tasks that fit a 2-core machine at the small scale"),
     Suite("sweep", ("CartPole-v1", "Hopper-v5", "Walker2d-v5"), {"gym": SWEEP_METHODS},
           "PPO-BR's open points: tau in (0.05, 0.2, 0.5, 1) x window in (5, 10, 20), and PPO"),
+    Suite("paper-mujoco", ("Hopper-v5", "Walker2d-v5", "HalfCheetah-v5", "Humanoid-v5"),
+          {"gym": ("ppo", "ppobr-plateau", "ppo-wide", "ppobr-progress", "entropy-only", "reward-only",
+                   "anneal", "kl-ppo")},
+          "the paper's MuJoCo tasks at 1M steps (--scale paper): the headline methods with --seeds 10, "
+          "the rest with --seeds 3, into one results directory"),
     Suite("learning", ("CartPole-v1", "Hopper-v5"), {"gym": ("ppo", "ppobr-plateau")},
           "ppobr vs CleanRL's reference returns (use with --scale paper: 500k / 1M steps)"),
     Suite("marl", ("simple_spread", "multiwalker"), {"marl": tuple(MARL_METHODS)},
