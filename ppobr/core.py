@@ -260,6 +260,9 @@ class MemberUpdate:
 
     stats: dict[str, float | None]
     nonfinite: tuple[float, float, float] | None = None
+    clip_fraction_per: list[float] | None = None
+    """With samples that have a trailing axis (one entry per agent): the clip fraction of each
+    entry over the epochs (the clipped objective only)."""
 
 
 def update_members(
@@ -297,6 +300,9 @@ def update_members(
     # axis would not)
     total = torch.zeros(len(_STATS), K)
     count = torch.zeros(K)
+    per_entry = batch["logp"].dim() > 2 and objective.uses_epsilon
+    total_per = torch.zeros(K, *batch["logp"].shape[2:]) if per_entry else None
+    count_per = torch.zeros_like(total_per) if per_entry else None
     for _epoch in range(settings.update_epochs):
         if not bool(live.any()):
             break
@@ -339,6 +345,14 @@ def update_members(
             w = step.to(loss.dtype)
             total += torch.stack([pg.detach(), v_loss.detach(), ent.detach(), approx_kl, clip_frac]) * w
             count += w
+            if per_entry:
+                with torch.no_grad():
+                    ratio = (new_logp.detach() - part["logp"]).exp()
+                    outside = ((ratio < 1.0 - coef) | (ratio > 1.0 + coef)).to(ratio.dtype)
+                    m = (torch.ones_like(outside) if mask is None else mask.to(outside.dtype))
+                    m = m * w.view(K, *([1] * (m.dim() - 1)))
+                    total_per += (outside * m).sum(1)
+                    count_per += m.sum(1)
             epoch_kl += approx_kl * w
             epoch_steps += w
         if settings.target_kl is not None:
@@ -346,12 +360,14 @@ def update_members(
             live &= ~((epoch_steps > 0) & (mean_kl > settings.target_kl))
     means = (total / count.clamp(min=1)).tolist()
     counts = count.tolist()
+    per = (total_per / count_per.clamp(min=1)).reshape(K, -1).tolist() if per_entry else None
     out = []
     for k in range(K):
         if results[k] is not None:
             out.append(results[k])
         else:
-            out.append(MemberUpdate({name: means[i][k] if counts[k] else None for i, name in enumerate(_STATS)}))
+            out.append(MemberUpdate({name: means[i][k] if counts[k] else None for i, name in enumerate(_STATS)},
+                                    clip_fraction_per=per[k] if per is not None and counts[k] else None))
     return out
 
 
@@ -380,6 +396,8 @@ def update_epochs(
                             coef=coef, settings=settings, permutations=[permutation])
     if res.nonfinite is not None:
         raise on_nonfinite(*res.nonfinite)
+    if res.clip_fraction_per is not None:
+        return {**res.stats, "clip_fraction_per": res.clip_fraction_per}
     return res.stats
 
 

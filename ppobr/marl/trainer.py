@@ -301,6 +301,7 @@ class MARLTrainer(BaseTrainer):
         self.iteration += 1
         self.total_episodes += len(episodes)
         self.last_diag = {"approx_kl": stats["approx_kl"], "clip_fraction": stats["clip_fraction"]}
+        clip_per_agent = stats.pop("clip_fraction_per", None)  # how often each agent's clip binds
 
         # ---- 5. the metrics row
         self.recent_returns.extend(ep.team_mean for ep in episodes)
@@ -331,6 +332,7 @@ class MARLTrainer(BaseTrainer):
             row[f"epsilon/{a}"] = float(eps[i]) if self.objective.uses_epsilon else None
             row[f"entropy/{a}"] = float(ent_agent[i]) if agent_steps[i] > 0 else None
             row[f"episode_return_mean/{a}"] = _mean(returns_by_agent[a])
+            row[f"clip_fraction/{a}"] = clip_per_agent[i] if clip_per_agent is not None else None
         return row
 
     @property
