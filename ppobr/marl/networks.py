@@ -6,6 +6,10 @@ outputs are padded the same way (invalid action logits are masked out, unused ac
 dimensions are left out of log-probabilities and entropies), so agents with different spaces
 can share parameters. Separate networks see exactly their own agent's sizes.
 
+The rollout steps the envs with :class:`NumpyActorCritic`, a frozen numpy copy of the networks
+(as the single-agent trainer's ``NumpyMLPPolicy``): one step's forward on a handful of rows costs
+torch's eager dispatch more than the maths, and numpy does it in a fraction of the time.
+
 The action distributions are written out by hand instead of through ``torch.distributions``:
 on the small batches of a rollout step its argument validation costs more than the maths.
 """
@@ -15,13 +19,14 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 
+import numpy as np
 import torch
 from torch import nn
 
 from ppobr.marl.envs import EnvSpec
 from ppobr.normalize import RunningMeanStd
 
-__all__ = ["MultiAgentMLP", "ActorCritic", "ValueNorm"]
+__all__ = ["MultiAgentMLP", "ActorCritic", "NumpyActorCritic", "ValueNorm"]
 
 _LOG_2PI = math.log(2.0 * math.pi)
 _MASKED_LOGIT = -1e8
@@ -151,6 +156,101 @@ class ActorCritic(nn.Module):
     def evaluate_actions(self, obs: torch.Tensor, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         out = self._logits(obs) if self.discrete else self.actor(obs)
         return self._log_prob_entropy(out, actions)
+
+
+Layers = list[tuple[np.ndarray, np.ndarray]]
+"""``(weight [A or 1, in, out], bias [A or 1, 1, out])`` per layer, float32, for agent-major input."""
+
+
+def _numpy_layers(mlp: MultiAgentMLP) -> Layers:
+    """``mlp`` as batched per-agent matrices: a shared network's one-hot agent id becomes a
+    per-agent first-layer bias (the id's weight column); separate networks are stacked, with
+    zero rows for the input padding and zero columns for the output padding."""
+    def lin(m: nn.Linear) -> tuple[np.ndarray, np.ndarray]:
+        return m.weight.detach().numpy().T.copy(), m.bias.detach().numpy().copy()
+
+    if mlp.share:
+        (w1, b1), (w2, b2), (w3, b3) = (lin(m) for m in mlp.net if isinstance(m, nn.Linear))
+        d = max(mlp.in_dims)
+        bias1 = b1 + w1[d:] if w1.shape[0] > d else b1[None]  # [A, H]: the id rows, one per agent
+        return [(w1[None, :d], bias1[:, None]), (w2[None], b2[None, None]), (w3[None], b3[None, None])]
+    per = [[lin(m) for m in net if isinstance(m, nn.Linear)] for net in mlp.nets]
+    layers: Layers = []
+    for k in range(3):
+        rows = max(p[k][0].shape[0] for p in per)
+        cols = max(p[k][0].shape[1] for p in per)
+        w = np.zeros((len(per), rows, cols), np.float32)
+        b = np.zeros((len(per), 1, cols), np.float32)
+        for i, p in enumerate(per):
+            wi, bi = p[k]
+            w[i, : wi.shape[0], : wi.shape[1]] = wi
+            b[i, 0, : bi.shape[0]] = bi
+        layers.append((w, b))
+    return layers
+
+
+class NumpyActorCritic:
+    """A frozen numpy copy of an :class:`ActorCritic` for stepping the envs (rebuilt after
+    every update). It samples from the same distributions with the caller's numpy generator:
+    discrete actions by Gumbel-max, Gaussian ones as ``mean + std * noise``. Float32, as the
+    torch networks compute."""
+
+    def __init__(self, net: ActorCritic) -> None:
+        self.spec = net.spec
+        self.discrete = net.discrete
+        self.centralized = net.centralized
+        self.actor = _numpy_layers(net.actor)
+        self.critic = _numpy_layers(net.critic)
+        self.valid = net.action_valid.numpy().copy()  # [A, max_action_dim]
+        self.all_valid = bool(self.valid.all())
+        self.log_std = None if self.discrete else net.log_std.detach().numpy().copy()
+        self._index: tuple[np.ndarray, np.ndarray] | None = None
+
+    @staticmethod
+    def _forward(layers: Layers, x: np.ndarray) -> np.ndarray:
+        """``x``: [A or 1, E, in] (agent-major) -> [E, A, out]."""
+        for k, (w, b) in enumerate(layers):
+            if w.shape[0] == 1:  # one matrix for every agent: a single 2-D product
+                y = (x.reshape(-1, x.shape[-1]) @ w[0]).reshape(*x.shape[:-1], w.shape[-1]) + b
+            else:
+                y = x @ w + b
+            x = np.tanh(y) if k < len(layers) - 1 else y
+        return x.transpose(1, 0, 2)
+
+    def value(self, obs: np.ndarray, state: np.ndarray | None = None) -> np.ndarray:
+        """[E, A] values (normalised units) of ``obs`` [E, A, obs] or, centralised, ``state`` [E, S]."""
+        if self.centralized:
+            assert state is not None, "a centralised critic needs the global state"
+            x = state[None]
+        else:
+            x = obs.transpose(1, 0, 2)
+        v = self._forward(self.critic, x)[..., 0]
+        if v.shape[1] != self.spec.num_agents:  # a shared critic on one state: the same for all
+            v = np.broadcast_to(v, (v.shape[0], self.spec.num_agents))
+        return v
+
+    def act(self, obs: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Sample every agent's action for ``obs`` [E, A, obs]: ``(action, log_prob, entropy)``."""
+        out = self._forward(self.actor, obs.transpose(1, 0, 2))
+        if self.discrete:
+            logits = out if self.all_valid else np.where(self.valid, out, np.float32(_MASKED_LOGIT))
+            z = logits - logits.max(-1, keepdims=True)
+            logp_all = z - np.log(np.exp(z).sum(-1, keepdims=True))
+            gumbel = -np.log(-np.log(rng.random(logits.shape)))
+            action = np.argmax(logp_all + gumbel, axis=-1)
+            if self._index is None or self._index[0].shape != action.shape:
+                self._index = np.indices(action.shape, sparse=True)
+            logp = logp_all[(*self._index, action)]
+            ent = -(np.exp(logp_all) * logp_all).sum(-1)
+            return action, logp, ent
+        assert self.log_std is not None
+        mask = self.valid.astype(np.float32)
+        noise = rng.standard_normal(out.shape, np.float32)
+        action = (out + np.exp(self.log_std) * noise) * mask
+        z = (action - out) * np.exp(-self.log_std)
+        logp = ((-0.5 * z * z - self.log_std - 0.5 * _LOG_2PI) * mask).sum(-1)
+        ent = np.broadcast_to(((0.5 + 0.5 * _LOG_2PI + self.log_std) * mask).sum(-1), logp.shape)
+        return action, logp, ent
 
 
 class ValueNorm:

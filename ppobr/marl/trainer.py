@@ -41,7 +41,7 @@ from ppobr.gae import compute_gae
 from ppobr.marl.config import RESUME_IGNORED, MARLConfig
 from ppobr.marl.envs import (EnvSpec, check_parallel_api, describe_env, load_env_factory,
                              resolve_env_path, same_env_family)
-from ppobr.marl.networks import ActorCritic, ValueNorm
+from ppobr.marl.networks import ActorCritic, NumpyActorCritic, ValueNorm
 from ppobr.marl.vecenv import MultiAgentVecEnv, VecStep
 from ppobr.runlog import RunDir
 from ppobr.schedules import EpsilonSchedule, TrainingSignals, as_schedule
@@ -164,10 +164,6 @@ class MARLTrainer(BaseTrainer):
     def _critic_in(self, obs: torch.Tensor, state: torch.Tensor | None) -> torch.Tensor:
         return self.agent.critic_input(obs, state)
 
-    @staticmethod
-    def _tensor(x: np.ndarray | None) -> torch.Tensor | None:
-        return None if x is None else torch.from_numpy(x)
-
     # ------------------------------------------------------------------ one iteration
     def iteration_step(self) -> dict[str, Any]:
         cfg, spec, agent = self.cfg, self.spec, self.agent
@@ -175,51 +171,50 @@ class MARLTrainer(BaseTrainer):
         t_start = time.perf_counter()
         self.anneal_learning_rate()
 
-        # ---- 1. collect
-        obs_buf = torch.zeros(T, E, A, spec.max_obs_dim)
-        state_buf = torch.zeros(T, E, spec.critic_state_dim) if self.centralized else None
+        # ---- 1. collect (numpy throughout: the per-step work is small, torch's dispatch is not)
+        policy = NumpyActorCritic(agent)
+        rng = self.np_rng
+        obs_buf = np.zeros((T, E, A, spec.max_obs_dim), np.float32)
+        state_buf = np.zeros((T, E, spec.critic_state_dim), np.float32) if self.centralized else None
         act_shape = (T, E, A) if spec.discrete else (T, E, A, spec.max_action_dim)
-        act_buf = torch.zeros(act_shape, dtype=torch.long if spec.discrete else torch.float32)
-        logp_buf, ent_buf, vnorm_buf = (torch.zeros(T, E, A) for _ in range(3))
-        alive_buf = torch.zeros(T, E, A, dtype=torch.bool)
-        rew_buf = torch.zeros(T, E, A)
-        term_buf = torch.zeros(T, E, A, dtype=torch.bool)
-        trunc_buf = torch.zeros(T, E, A, dtype=torch.bool)
-        boot_buf = torch.zeros(T, E, A)  # V(final obs) of truncated agents
-        boot_all = torch.zeros(T, E, A)  # V(final obs) of every agent where a copy truncated
-        reset_buf = torch.zeros(T, E, dtype=torch.bool)  # the copy's episode ended at this step
+        act_buf = np.zeros(act_shape, np.int64 if spec.discrete else np.float32)
+        logp_buf, ent_buf, vnorm_buf, rew_buf = (np.zeros((T, E, A), np.float32) for _ in range(4))
+        alive_buf, term_buf, trunc_buf = (np.zeros((T, E, A), bool) for _ in range(3))
+        boot_norm = np.zeros((T, E, A), np.float32)  # V(final obs), normalised, where a copy truncated
+        any_trunc = np.zeros(T, bool)
+        reset_buf = np.zeros((T, E), bool)  # the copy's episode ended at this step
         episodes = []
         cur: VecStep = self.current
         for t in range(T):
-            obs = torch.from_numpy(cur.obs)
-            state = self._tensor(cur.state)
-            with torch.no_grad():
-                action, logp, ent = agent.act(obs)
-                vnorm = agent.value(self._critic_in(obs, state))
-            obs_buf[t], act_buf[t], logp_buf[t], ent_buf[t], vnorm_buf[t] = obs, action, logp, ent, vnorm
+            action, logp_buf[t], ent_buf[t] = policy.act(cur.obs, rng)
+            vnorm_buf[t] = policy.value(cur.obs, cur.state)
+            obs_buf[t], act_buf[t], alive_buf[t] = cur.obs, action, cur.alive
             if state_buf is not None:
-                state_buf[t] = state
-            alive_buf[t] = torch.from_numpy(cur.alive)
-            cur = self.vec.step(action.numpy())
-            rew_buf[t] = torch.from_numpy(cur.reward)
-            term_buf[t] = torch.from_numpy(cur.terminated)
-            trunc_buf[t] = torch.from_numpy(cur.truncated)
+                state_buf[t] = cur.state
+            cur = self.vec.step(act_buf[t])
+            rew_buf[t], term_buf[t], trunc_buf[t] = cur.reward, cur.terminated, cur.truncated
             if cur.truncated.any():
                 # bootstrap from what the truncated step reached, not the reset observation
                 fstate = None
                 if self.centralized:
-                    fstate = torch.from_numpy(np.where(cur.reset_mask[:, None], cur.final_state, cur.state))
-                with torch.no_grad():
-                    fv = agent.value(self._critic_in(torch.from_numpy(cur.final_obs), fstate))
-                boot_all[t] = self.value_norm.denormalize(fv)
-                boot_buf[t] = boot_all[t] * trunc_buf[t]
+                    fstate = np.where(cur.reset_mask[:, None], cur.final_state, cur.state)
+                boot_norm[t] = policy.value(cur.final_obs, fstate)
+                any_trunc[t] = True
             if cur.reset_mask is not None:
-                reset_buf[t] = torch.from_numpy(cur.reset_mask)
+                reset_buf[t] = cur.reset_mask
             episodes.extend(cur.episodes)
         self.current = cur
         self.global_step += T * E
-        with torch.no_grad():
-            last_v = agent.value(self._critic_in(torch.from_numpy(cur.obs), self._tensor(cur.state)))
+        last_v = torch.from_numpy(policy.value(cur.obs, cur.state).astype(np.float32))
+        obs_buf, act_buf, logp_buf, ent_buf, vnorm_buf, rew_buf = (
+            torch.from_numpy(x) for x in (obs_buf, act_buf, logp_buf, ent_buf, vnorm_buf, rew_buf))
+        alive_buf, term_buf, trunc_buf, reset_buf = (
+            torch.from_numpy(x) for x in (alive_buf, term_buf, trunc_buf, reset_buf))
+        state_buf = None if state_buf is None else torch.from_numpy(state_buf)
+        # V(final obs) of every agent where a copy truncated, and of the truncated agents alone
+        boot_all = torch.where(torch.from_numpy(any_trunc)[:, None, None],
+                               self.value_norm.denormalize(torch.from_numpy(boot_norm)), 0.0)
+        boot_buf = boot_all * trunc_buf
 
         # ---- 2. schedules: each agent's own entropy and returns
         alive_f = alive_buf.float()

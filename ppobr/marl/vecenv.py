@@ -28,6 +28,7 @@ from typing import Any
 
 import numpy as np
 from pettingzoo.utils.conversions import aec_to_parallel_wrapper
+from pettingzoo.utils.wrappers import AssertOutOfBoundsWrapper, ClipOutOfBoundsWrapper, OrderEnforcingWrapper
 
 from ppobr.checkpoint import CheckpointError, numpy_rng_from_json, numpy_rng_to_json
 from ppobr.marl.envs import EnvSpec
@@ -35,16 +36,27 @@ from ppobr.marl.envs import EnvSpec
 __all__ = ["MultiAgentVecEnv", "VecStep", "EpisodeRecord", "AgentNameError"]
 
 
+# PettingZoo wrappers that only check (or, for in-bounds actions, leave unchanged) what passes
+# through them. The vectoriser makes their checks itself, once per step for all copies: every
+# copy has been reset, every action is in its space (discrete ones in range; continuous ones
+# finite and clipped to the bounds), and no copy steps once its agents are gone.
+CHECK_ONLY_WRAPPERS = (OrderEnforcingWrapper, AssertOutOfBoundsWrapper, ClipOutOfBoundsWrapper)
+
+
 def _lean_aec_step(par: Any, actions: dict[str, Any]) -> tuple[dict, dict, dict, dict, dict]:
     """What PettingZoo's ``aec_to_parallel_wrapper.step`` returns, without its per-agent
-    ``last()``, which computes every agent's observation a second time and is discarded.
+    ``last()``, which computes every agent's observation a second time and is discarded, and
+    past the checking wrappers of :data:`CHECK_ONLY_WRAPPERS` (each attribute read through them
+    costs two Python-level ``__getattr__`` calls; a step reads dozens).
 
     Most PettingZoo envs (MPE, SISL, Butterfly) are AEC envs behind that wrapper; this skips
-    ~30% of their step cost. Same cycle, same reward accumulation, same handling of agents
+    ~40% of their step cost. Same cycle, same reward accumulation, same handling of agents
     that are done; it assumes ``observe()`` has no side effects (tests check the three envs
     used here step for step against the wrapper). ``--no-lean-aec-step`` turns it off.
     """
     aec = par.aec_env
+    while type(aec) in CHECK_ONLY_WRAPPERS:
+        aec = aec.env
     rewards: defaultdict[str, float] = defaultdict(int)
     for agent in aec.agents:
         if agent != aec.agent_selection:
@@ -130,12 +142,17 @@ class MultiAgentVecEnv:
         self._ep_return = np.zeros((E, A), np.float64)
         self._ep_present = np.zeros((E, A), bool)
         self._ep_len = np.zeros(E, np.int64)
+        self._names = frozenset(spec.agents)
+        self._alive_rows: dict[tuple[str, ...], np.ndarray] = {}  # alive agents -> their [A] row
         if spec.discrete:
-            self._act_dtype = np.int64
+            self._n_actions = np.asarray(spec.action_dims, np.int64)
         else:
-            self._low = [np.asarray(lo, np.float32) for lo in spec.action_low]
-            self._high = [np.asarray(hi, np.float32) for hi in spec.action_high]
-            self._act_dtype = np.float32
+            # bounds padded to max_action_dim with [0, 0]: padding dimensions are sent as 0
+            self._low_pad = np.zeros((A, spec.max_action_dim), np.float32)
+            self._high_pad = np.zeros((A, spec.max_action_dim), np.float32)
+            for i, d in enumerate(spec.action_dims):
+                self._low_pad[i, :d] = spec.action_low[i]
+                self._high_pad[i, :d] = spec.action_high[i]
 
     # ---------------------------------------------------------------- reading env output
     def _index_of(self, agent: str, where: str) -> int:
@@ -151,11 +168,24 @@ class MultiAgentVecEnv:
     def _write_obs(self, e: int, obs: dict[str, Any], alive_names: list[str],
                    out: np.ndarray) -> None:
         out[e] = 0.0
+        row, dims = out[e], self.spec.obs_dims
         for a in alive_names:
-            i = self._index_of(a, "agents")
-            if a not in obs:
+            i = self.index.get(a)
+            if i is None:
+                self._index_of(a, "agents")
+            o = obs.get(a)
+            if o is None:
                 raise ValueError(f"agent {a!r} is in env.agents but got no observation")
-            out[e, i, : self.spec.obs_dims[i]] = np.asarray(obs[a], np.float32).reshape(-1)
+            row[i, : dims[i]] = np.ravel(o)
+
+    def _set_alive(self, e: int, agents: list[str]) -> None:
+        key = tuple(agents)
+        alive = self._alive_rows.get(key)
+        if alive is None:
+            alive = np.isin(self.spec.agents, agents)
+            if len(self._alive_rows) < 1024:
+                self._alive_rows[key] = alive
+        self._alive[e] = alive
 
     def _global_state(self, e: int, obs_row: np.ndarray) -> np.ndarray:
         if self.spec.state_dim is not None:
@@ -184,8 +214,7 @@ class MultiAgentVecEnv:
         if not agents:
             raise ValueError("the env has no agents right after reset()")
         self._write_obs(e, obs, agents, self._obs)
-        self._alive[e] = False
-        self._alive[e, [self.index[a] for a in agents]] = True
+        self._set_alive(e, agents)
         if self._state is not None:
             self._state[e] = self._global_state(e, self._obs[e])
         self._ep_return[e] = 0.0
@@ -203,26 +232,45 @@ class MultiAgentVecEnv:
                        None if self._state is None else np.zeros_like(self._state))
 
     # ---------------------------------------------------------------- stepping
-    def _action_dict(self, e: int, actions: np.ndarray) -> tuple[dict[str, Any], np.ndarray]:
-        """The env's action dict for copy ``e``, and the exact actions sent (for replay)."""
-        sent = np.zeros_like(actions[e], dtype=self._act_dtype)
-        out: dict[str, Any] = {}
-        for a in self.envs[e].agents:
-            i = self.index[a]
-            if self.spec.discrete:
-                act = int(actions[e, i])
-                sent[i] = act
-            else:
-                d = self.spec.action_dims[i]
-                act = np.clip(actions[e, i, :d].astype(np.float32), self._low[i], self._high[i])
-                sent[i, :d] = act
-            out[a] = act
-        return out, sent
+    def _sent_actions(self, actions: np.ndarray) -> np.ndarray:
+        """[E, A(, max_action_dim)]: the actions the envs get (for replay too): zero for agents
+        that are not alive and for padding dimensions, continuous ones clipped to the bounds.
+        Raises ValueError for an action outside its agent's space, which PettingZoo's own
+        checking wrappers would have refused (the lean step goes past them)."""
+        actions = np.asarray(actions)
+        if self.spec.discrete:
+            sent = np.where(self._alive, actions, 0).astype(np.int64)
+            if ((sent < 0) | (sent >= self._n_actions)).any():
+                bad = np.argwhere((sent < 0) | (sent >= self._n_actions))[0]
+                raise ValueError(f"action {sent[tuple(bad)]} of agent {self.spec.agents[bad[1]]!r} "
+                                 f"(env copy {bad[0]}) is outside Discrete({self._n_actions[bad[1]]})")
+            return sent
+        sent = np.clip(actions.astype(np.float32), self._low_pad, self._high_pad) * self._alive[..., None]
+        if not np.isfinite(sent).all():
+            bad = np.argwhere(~np.isfinite(sent).all(-1))[0]
+            raise ValueError(f"agent {self.spec.agents[bad[1]]!r} (env copy {bad[0]}) got a non-finite "
+                             "action; the policy has diverged")
+        return sent
+
+    def _action_dict(self, e: int, sent: np.ndarray, agents: list[str]) -> dict[str, Any]:
+        """The env's action dict for copy ``e`` from its row of :meth:`_sent_actions`."""
+        index = self.index
+        if self.spec.discrete:
+            row = sent[e].tolist()
+            return {a: row[index[a]] for a in agents}
+        # a copy per agent: the env may keep the array it is given
+        return {a: sent[e, index[a], : self.spec.action_dims[index[a]]].copy() for a in agents}
+
+    def _check_names(self, names: Any, where: str) -> None:
+        if not self._names.issuperset(names):
+            for a in names:
+                self._index_of(a, where)
 
     def step(self, actions: np.ndarray) -> VecStep:
         """``actions``: [E, A] ints (discrete) or [E, A, max_action_dim] floats; entries of
         agents that are not alive are ignored."""
         E, A = self._alive.shape
+        index = self.index
         reward = np.zeros((E, A), np.float32)
         term = np.zeros((E, A), bool)
         trunc = np.zeros((E, A), bool)
@@ -230,41 +278,37 @@ class MultiAgentVecEnv:
         final_state = None if self._state is None else np.zeros_like(self._state)
         episodes: list[EpisodeRecord] = []
         was_reset = np.zeros(E, bool)
+        sent_all = self._sent_actions(actions)
         for e in range(E):
             env = self.envs[e]
             acted = list(env.agents)
-            act_dict, sent = self._action_dict(e, actions)
-            self._history[e].append(sent)
-            obs, rew, te, tr, _ = self._step_env(env, act_dict)
+            self._history[e].append(sent_all[e])
+            obs, rew, te, tr, _ = self._step_env(env, self._action_dict(e, sent_all, acted))
             self._ep_len[e] += 1
+            self._check_names(rew, "step() output")
+            self._check_names(te, "step() output")
+            self._check_names(tr, "step() output")
+            now = env.agents
+            self._check_names(now, "agents after step()")
+            still = set(now)
             for a in acted:
-                i = self.index[a]
+                i = index[a]
                 r = float(rew.get(a, 0.0))
                 reward[e, i] = r
                 self._ep_return[e, i] += r
-                term[e, i] = bool(te.get(a, False))
-                trunc[e, i] = bool(tr.get(a, False)) and not term[e, i]
-            for name in list(rew) + list(te) + list(tr):
-                self._index_of(name, "step() output")
-            now = list(env.agents)
-            for a in now:
-                self._index_of(a, "agents after step()")
-            still = set(now)
-            for a in acted:
-                i = self.index[a]
-                if not (term[e, i] or trunc[e, i]) and a not in still:
+                done = bool(te.get(a, False))
+                truncated = bool(tr.get(a, False)) and not done
+                if not (done or truncated) and a not in still:
                     # left without a done flag: nothing follows it in this episode, so its
                     # value is not bootstrapped (treated as terminal)
-                    term[e, i] = True
-            # what a truncated agent reached: its observation from this step
-            for a in acted:
-                i = self.index[a]
-                if trunc[e, i] and a in obs:
+                    done = True
+                term[e, i], trunc[e, i] = done, truncated
+                if truncated and a in obs:
+                    # what a truncated agent reached: its observation from this step
                     final_obs[e, i, : self.spec.obs_dims[i]] = np.asarray(obs[a], np.float32).reshape(-1)
             if now:
                 self._write_obs(e, obs, now, self._obs)
-                self._alive[e] = False
-                self._alive[e, [self.index[a] for a in now]] = True
+                self._set_alive(e, now)
                 self._ep_present[e] |= self._alive[e]
                 if self._state is not None:
                     self._state[e] = self._global_state(e, self._obs[e])
@@ -334,8 +378,7 @@ class MultiAgentVecEnv:
                 raise CheckpointError(f"replaying env copy {e} ended its episode early; the env "
                                       "is not deterministic given its seed and actions")
             self._write_obs(e, obs, list(env.agents), self._obs)
-            self._alive[e] = False
-            self._alive[e, [self.index[a] for a in env.agents]] = True
+            self._set_alive(e, list(env.agents))
             if not np.array_equal(self._obs[e], c["obs"].numpy()):
                 raise CheckpointError(
                     f"replaying env copy {e} from its seed and actions gave a different "
