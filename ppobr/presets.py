@@ -63,11 +63,15 @@ def env_rules(env: str) -> list[EnvRule]:
 
 # multi-agent families, by the package an env comes from. The shared settings are MAPPO-style
 # (8 envs x 128 steps, lr 7e-4, 4 epochs x 4 minibatches, entropy 0.01); MPE's 25-step episodes
-# use gamma 0.95, the setting of every committed simple_spread run.
+# use gamma 0.95, the setting of every committed simple_spread run. An MPE env's reset(seed)
+# rebuilds its whole world from the seed, so an episode replays exactly without a new env
+# instance per episode (which costs MPE ~1 ms, 13% of a simple_spread training step); other
+# families keep the safe default (KAZ keeps its zombie spawn timer across resets).
 _MARL_BASE = dict(num_envs=8, num_steps=128, learning_rate=7e-4, update_epochs=4,
-                  num_minibatches=4, ent_coef=0.01, gamma=0.99, gae_lambda=0.95, clip_coef=0.2)
+                  num_minibatches=4, ent_coef=0.01, gamma=0.99, gae_lambda=0.95, clip_coef=0.2,
+                  fresh_env_per_episode=True)
 MARL_PRESETS: dict[str, dict[str, Any]] = {
-    "mpe": {**_MARL_BASE, "gamma": 0.95},
+    "mpe": {**_MARL_BASE, "gamma": 0.95, "fresh_env_per_episode": False},
     "sisl": dict(_MARL_BASE),
     "butterfly": dict(_MARL_BASE),
     "default": dict(_MARL_BASE),

@@ -19,13 +19,23 @@ __all__ = ["train_main", "parse_config"]
 ALIASES = {"--checkpoint-interval": "--checkpoint-every"}
 """Old flag names that still work (the multi-agent CLI's names before both CLIs shared them)."""
 
+SWITCHES = {"--fresh-env-per-episode": ["--fresh-env-per-episode", "True"],
+            "--no-fresh-env-per-episode": ["--fresh-env-per-episode", "False"]}
+"""On/off flags of fields a preset may also fill (``bool | None``, which tyro spells
+``--flag {None,True,False}``): the ``--flag`` / ``--no-flag`` forms keep working."""
+
 
 def parse_config(argv: Sequence[str]):
     from ppobr.config import cli_config
     from ppobr.marl.config import MARLConfig
 
-    args = []
-    for a in argv:
+    args: list[str] = []
+    argv = list(argv)
+    for k, a in enumerate(argv):
+        given = k + 1 < len(argv) and argv[k + 1] in ("None", "True", "False")  # tyro's own form
+        if a in SWITCHES and not given:
+            args.extend(SWITCHES[a])
+            continue
         flag, eq, val = a.partition("=")
         args.append(ALIASES.get(flag, flag) + eq + val)
     return cli_config(MARLConfig, args, prog="ppobr train-marl")

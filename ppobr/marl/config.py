@@ -66,9 +66,10 @@ class MARLConfig(TrainConfig):
     (the mean over the agents that acted) until the team's episode ends."""
     value_norm: bool = True
     """Train the critic on running-normalised returns (MAPPO's value normalisation)."""
-    fresh_env_per_episode: bool = True
+    fresh_env_per_episode: bool | None = None
     """Build a new env instance for every episode, so that envs which keep state across
-    reset() (KAZ's spawn timer) still replay exactly on resume; off saves ~0.6 ms per episode."""
+    reset() (KAZ's spawn timer) still replay exactly on resume (preset: off for mpe, whose
+    reset rebuilds everything from the seed; on elsewhere). Off saves ~1 ms per MPE episode."""
     lean_aec_step: bool = True
     """Step AEC envs behind PettingZoo's aec_to_parallel wrapper without its redundant second
     observe() per agent (same transitions, ~30% cheaper steps); off: call env.step as is."""
@@ -97,6 +98,8 @@ class MARLConfig(TrainConfig):
         super().validate(partial)
         if self.dead_agents not in ("mask", "zero-state"):
             raise self._bad("dead_agents", "choose mask or zero-state")
+        if self.fresh_env_per_episode is not None and not isinstance(self.fresh_env_per_episode, bool):
+            raise self._bad("fresh_env_per_episode", "use true or false (or leave it to the preset)")
         if not isinstance(self.hidden_size, int) or isinstance(self.hidden_size, bool) or self.hidden_size < 1:
             raise self._bad("hidden_size", "use an integer >= 1")
 

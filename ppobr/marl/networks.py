@@ -92,6 +92,7 @@ class ActorCritic(nn.Module):
         for i, n in enumerate(spec.action_dims):
             valid[i, :n] = True
         self.register_buffer("action_valid", valid)
+        self._all_valid = bool(valid.all())  # then no logit needs masking
         if not self.discrete:
             # state-independent log-std, one row per agent (also when the mean network is
             # shared): each agent's exploration, and so its entropy signal, can evolve apart
@@ -116,7 +117,8 @@ class ActorCritic(nn.Module):
         return self.critic(critic_in).squeeze(-1)
 
     def _logits(self, obs: torch.Tensor) -> torch.Tensor:
-        return self.actor(obs).masked_fill(~self.action_valid, _MASKED_LOGIT)
+        out = self.actor(obs)
+        return out if self._all_valid else out.masked_fill(~self.action_valid, _MASKED_LOGIT)
 
     def _log_prob_entropy(self, out: torch.Tensor, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         if self.discrete:
@@ -159,13 +161,14 @@ class ActorCritic(nn.Module):
 
 
 Layers = list[tuple[np.ndarray, np.ndarray]]
-"""``(weight [A or 1, in, out], bias [A or 1, 1, out])`` per layer, float32, for agent-major input."""
+"""``(weight, bias [A or 1, out])`` per layer, float32: ``weight`` is ``[in, out]`` for a network
+shared by every agent and ``[A, in, out]`` for one network per agent."""
 
 
 def _numpy_layers(mlp: MultiAgentMLP) -> Layers:
-    """``mlp`` as batched per-agent matrices: a shared network's one-hot agent id becomes a
-    per-agent first-layer bias (the id's weight column); separate networks are stacked, with
-    zero rows for the input padding and zero columns for the output padding."""
+    """``mlp`` as numpy matrices: a shared network's one-hot agent id becomes a per-agent
+    first-layer bias (the id's weight rows); separate networks are stacked, with zero rows for
+    the input padding and zero columns for the output padding."""
     def lin(m: nn.Linear) -> tuple[np.ndarray, np.ndarray]:
         return m.weight.detach().numpy().T.copy(), m.bias.detach().numpy().copy()
 
@@ -173,18 +176,18 @@ def _numpy_layers(mlp: MultiAgentMLP) -> Layers:
         (w1, b1), (w2, b2), (w3, b3) = (lin(m) for m in mlp.net if isinstance(m, nn.Linear))
         d = max(mlp.in_dims)
         bias1 = b1 + w1[d:] if w1.shape[0] > d else b1[None]  # [A, H]: the id rows, one per agent
-        return [(w1[None, :d], bias1[:, None]), (w2[None], b2[None, None]), (w3[None], b3[None, None])]
+        return [(np.ascontiguousarray(w1[:d]), bias1), (w2, b2[None]), (w3, b3[None])]
     per = [[lin(m) for m in net if isinstance(m, nn.Linear)] for net in mlp.nets]
     layers: Layers = []
     for k in range(3):
         rows = max(p[k][0].shape[0] for p in per)
         cols = max(p[k][0].shape[1] for p in per)
         w = np.zeros((len(per), rows, cols), np.float32)
-        b = np.zeros((len(per), 1, cols), np.float32)
+        b = np.zeros((len(per), cols), np.float32)
         for i, p in enumerate(per):
             wi, bi = p[k]
             w[i, : wi.shape[0], : wi.shape[1]] = wi
-            b[i, 0, : bi.shape[0]] = bi
+            b[i, : bi.shape[0]] = bi
         layers.append((w, b))
     return layers
 
@@ -208,40 +211,42 @@ class NumpyActorCritic:
 
     @staticmethod
     def _forward(layers: Layers, x: np.ndarray) -> np.ndarray:
-        """``x``: [A or 1, E, in] (agent-major) -> [E, A, out]."""
+        """``x``: [E, A or 1, in] -> [E, A, out]."""
         for k, (w, b) in enumerate(layers):
-            if w.shape[0] == 1:  # one matrix for every agent: a single 2-D product
-                y = (x.reshape(-1, x.shape[-1]) @ w[0]).reshape(*x.shape[:-1], w.shape[-1]) + b
+            if w.ndim == 2:  # one matrix for every agent: a single 2-D product, no transposes
+                y = (x.reshape(-1, x.shape[-1]) @ w).reshape(*x.shape[:-1], w.shape[-1]) + b
             else:
-                y = x @ w + b
+                y = np.matmul(x.transpose(1, 0, 2), w).transpose(1, 0, 2) + b
             x = np.tanh(y) if k < len(layers) - 1 else y
-        return x.transpose(1, 0, 2)
+        return x
 
     def value(self, obs: np.ndarray, state: np.ndarray | None = None) -> np.ndarray:
         """[E, A] values (normalised units) of ``obs`` [E, A, obs] or, centralised, ``state`` [E, S]."""
         if self.centralized:
             assert state is not None, "a centralised critic needs the global state"
-            x = state[None]
+            v = self._forward(self.critic, state[:, None])[..., 0]
         else:
-            x = obs.transpose(1, 0, 2)
-        v = self._forward(self.critic, x)[..., 0]
-        if v.shape[1] != self.spec.num_agents:  # a shared critic on one state: the same for all
+            v = self._forward(self.critic, obs)[..., 0]
+        if v.shape[1] != self.spec.num_agents:  # one critic on one state: the same for every agent
             v = np.broadcast_to(v, (v.shape[0], self.spec.num_agents))
         return v
 
     def act(self, obs: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Sample every agent's action for ``obs`` [E, A, obs]: ``(action, log_prob, entropy)``."""
-        out = self._forward(self.actor, obs.transpose(1, 0, 2))
+        out = self._forward(self.actor, obs)
         if self.discrete:
             logits = out if self.all_valid else np.where(self.valid, out, np.float32(_MASKED_LOGIT))
             z = logits - logits.max(-1, keepdims=True)
-            logp_all = z - np.log(np.exp(z).sum(-1, keepdims=True))
+            ez = np.exp(z)
+            total = ez.sum(-1, keepdims=True)
+            logp_all = z - np.log(total)
+            # Gumbel-max: one uniform draw per logit, no loop over envs or agents
             gumbel = -np.log(-np.log(rng.random(logits.shape)))
             action = np.argmax(logp_all + gumbel, axis=-1)
             if self._index is None or self._index[0].shape != action.shape:
                 self._index = np.indices(action.shape, sparse=True)
             logp = logp_all[(*self._index, action)]
-            ent = -(np.exp(logp_all) * logp_all).sum(-1)
+            ent = -((ez / total) * logp_all).sum(-1)
             return action, logp, ent
         assert self.log_std is not None
         mask = self.valid.astype(np.float32)

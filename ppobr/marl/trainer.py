@@ -51,6 +51,10 @@ SchedulesArg = Union[float, EpsilonSchedule, Sequence[EpsilonSchedule], Mapping[
 
 __all__ = ["MARLTrainer", "train"]
 
+# preset fields whose value a resumed run keeps from its start when the command line leaves them
+# unset (fresh_env_per_episode was always on before the mpe preset turned it off)
+KEPT_ON_RESUME = ("fresh_env_per_episode",)
+
 # metrics that depend on the wall clock, so they differ between otherwise identical runs
 TIMING_KEYS = ("time_s", "steps_per_second", "schedule_time_s")
 
@@ -68,7 +72,7 @@ class MARLTrainer(BaseTrainer):
 
     def __init__(self, config: MARLConfig, make_env: Callable[[], Any] | None = None,
                  schedule: SchedulesArg = None) -> None:
-        self.cfg = cfg = replace(config, env=self._resolved_env(config)).resolved()
+        self.cfg = cfg = self._resumed_defaults(replace(config, env=self._resolved_env(config))).resolved()
         torch.set_num_threads(cfg.torch_threads)
         self.make_env = make_env or load_env_factory(cfg.env, cfg.env_kwargs_dict())
         probe = self.make_env()
@@ -88,7 +92,7 @@ class MARLTrainer(BaseTrainer):
                                     lean_aec_step=cfg.lean_aec_step)
         self.model = self.agent = ActorCritic(self.spec, centralized=self.centralized,
                                               share=cfg.share_parameters, hidden=cfg.hidden_size)
-        self.optimizer = torch.optim.Adam(self.agent.parameters(), lr=cfg.learning_rate, eps=1e-5)
+        self.optimizer = _adam(self.agent.parameters(), lr=cfg.learning_rate)
         self.value_norm = ValueNorm(A, shared=cfg.share_parameters, enabled=cfg.value_norm)
         self.objective = make_objective(cfg.objective, kl_target=cfg.kl_target, kl_beta=cfg.kl_beta)
         self.schedules: list[EpsilonSchedule] = self._build_schedules(schedule)
@@ -148,6 +152,16 @@ class MARLTrainer(BaseTrainer):
             if isinstance(saved, str) and (saved == cfg.env or same_env_family(cfg.env, saved)):
                 return saved
         return resolve_env_path(cfg.env)
+
+    @staticmethod
+    def _resumed_defaults(cfg: MARLConfig) -> MARLConfig:
+        """On resume, the preset fields of :data:`KEPT_ON_RESUME` left unset take the values the
+        run was started with (a run begun before a preset changed continues as it began)."""
+        if not (cfg.resume and cfg.run_dir and RunDir(cfg.run_dir).config_path.is_file()):
+            return cfg
+        saved = RunDir(cfg.run_dir).read_config()
+        kept = {k: saved[k] for k in KEPT_ON_RESUME if getattr(cfg, k) is None and k in saved}
+        return replace(cfg, **kept)
 
     def config_record(self) -> dict[str, Any]:
         rec = self.cfg.to_dict()
@@ -271,10 +285,14 @@ class MARLTrainer(BaseTrainer):
             "obs": obs_buf.reshape(B, A, -1),
             "act": act_buf.reshape(B, A, *act_buf.shape[3:]),
             "logp": logp_buf.reshape(B, A), "adv": adv.reshape(B, A), "ret": ret_norm.reshape(B, A),
-            "value": vnorm_buf.reshape(B, A), "mask": alive_buf.reshape(B, A),
+            "value": vnorm_buf.reshape(B, A),
         }
-        if cfg.dead_agents == "zero-state":  # the critic also learns from the dead rows
-            batch["value_mask"] = value_rows.reshape(B, A)
+        # every agent alive at every step (simple_spread, multiwalker before a fall): the masks
+        # would select everything, so they are left out and every mean is a plain mean
+        if not bool(alive_buf.all()):
+            batch["mask"] = alive_buf.reshape(B, A)
+            if cfg.dead_agents == "zero-state":  # the critic also learns from the dead rows
+                batch["value_mask"] = value_rows.reshape(B, A)
         if state_buf is not None:
             batch["state"] = state_buf.reshape(B, -1)
 
@@ -291,7 +309,7 @@ class MARLTrainer(BaseTrainer):
             t_kl = time.perf_counter()
             with torch.no_grad():
                 new_logp, _ = agent.evaluate_actions(batch["obs"], batch["act"])
-            stats.update(self.objective.after_update(batch_kl(new_logp, batch["logp"], batch["mask"])))
+            stats.update(self.objective.after_update(batch_kl(new_logp, batch["logp"], batch.get("mask"))))
             sched_s += time.perf_counter() - t_kl  # KL-PPO's extra forward pass and beta update
         self.iteration += 1
         self.total_episodes += len(episodes)
@@ -343,6 +361,17 @@ class MARLTrainer(BaseTrainer):
     def _load_extra_state(self, extra: dict[str, Any]) -> None:
         self.value_norm.load_state_dict(extra["value_norm"])
         self.current = self.vec.restore(extra["envs"])
+
+
+def _adam(params, lr: float) -> torch.optim.Adam:
+    """Adam with eps 1e-5, fused where this torch has CPU-fused Adam (2.4+): one kernel over
+    all parameters instead of a dozen small ops per tensor, which is ~30% of an update step on
+    these small networks. The choice is saved with the optimizer state, so a resumed run
+    steps as it began."""
+    try:
+        return torch.optim.Adam(params, lr=lr, eps=1e-5, fused=True)
+    except (RuntimeError, TypeError):  # torch < 2.4: no fused Adam on CPU
+        return torch.optim.Adam(params, lr=lr, eps=1e-5, foreach=True)
 
 
 def _mean(xs: list[float]) -> float | None:
