@@ -32,10 +32,12 @@ import statistics
 import subprocess
 import sys
 import time
+from pathlib import Path
 from typing import Any
 
 from benchmarks.marl_spread import COMMON, ENV
 
+ROOT = Path(__file__).resolve().parent.parent
 NUM_MINIBATCHES = 4
 HIDDEN = 64
 KINDS = ("env", "ppobr-ippo", "ppobr-mappo", "sb3")
@@ -145,7 +147,8 @@ def _one(kind: str, steps: int) -> dict[str, float]:
 def measure(kind: str, iterations: int = 20) -> dict[str, float]:
     """One measurement in a fresh process: env steps, wall seconds and CPU seconds of the loop."""
     out = subprocess.run([sys.executable, "-W", "ignore", "-m", "benchmarks.marl_speed", "--one", kind,
-                          "--iterations", str(iterations)], capture_output=True, text=True, check=True)
+                          "--iterations", str(iterations)], capture_output=True, text=True, check=True,
+                         cwd=ROOT)
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 

@@ -206,3 +206,42 @@ def test_learns_simple_spread_to_sb3_level(algo):
     rows = MARLTrainer(cfg).train()
     last = float(np.mean([r["episode_return_mean"] for r in rows[-10:]]))
     assert last > -22.0, last
+
+
+def test_same_seed_same_metrics():
+    kw = dict(env="mpe2.simple_spread", total_timesteps=2 * 64)
+    strip = lambda rows: [{k: v for k, v in r.items() if k not in TIMING_KEYS} for r in rows]  # noqa: E731
+    a = strip(MARLTrainer(small(**kw)).train())
+    assert a == strip(MARLTrainer(small(**kw)).train())
+    assert a != strip(MARLTrainer(small(seed=4, **kw)).train())
+
+
+def test_mpe_preset_reuses_env_instances_with_identical_metrics():
+    """The mpe preset turns fresh_env_per_episode off: an MPE reset rebuilds the world from the
+    seed, so reusing an instance across episodes gives exactly the run new instances give."""
+    kw = dict(env="mpe2.simple_spread", num_steps=40, total_timesteps=3 * 80)  # 4+ episode ends
+    assert small(**kw).resolved().fresh_env_per_episode is False
+    assert small(env="pettingzoo.butterfly.knights_archers_zombies").resolved().fresh_env_per_episode is True
+    strip = lambda rows: [{k: v for k, v in r.items() if k not in TIMING_KEYS} for r in rows]  # noqa: E731
+    reused = strip(MARLTrainer(small(**kw)).train())
+    fresh = strip(MARLTrainer(small(fresh_env_per_episode=True, **kw)).train())
+    assert sum(r["episodes"] for r in reused) >= 4
+    assert reused == fresh
+
+
+def test_fresh_env_flags_and_resume_keep_the_runs_setting(tmp_path):
+    from ppobr.marl.cli import parse_config
+
+    assert parse_config([]).fresh_env_per_episode is None
+    assert parse_config(["--fresh-env-per-episode"]).fresh_env_per_episode is True
+    assert parse_config(["--no-fresh-env-per-episode"]).fresh_env_per_episode is False
+    assert parse_config(["--fresh-env-per-episode", "False"]).fresh_env_per_episode is False
+    # a run started with fresh instances (as every run before the mpe preset) resumes with them
+    kw = dict(env="mpe2.simple_spread", total_timesteps=2 * 64, run_dir=str(tmp_path / "run"))
+    tr = MARLTrainer(small(fresh_env_per_episode=True, **kw))
+    tr.train(max_iterations=1)
+    tr.close()
+    resumed = MARLTrainer(small(resume=True, **kw))
+    assert resumed.cfg.fresh_env_per_episode is True and resumed.vec.fresh_env_per_episode is True
+    resumed.train()
+    resumed.close()

@@ -144,3 +144,45 @@ def test_lean_aec_step_gives_the_wrappers_transitions(path, kwargs):
         ends += len(x.episodes)
         assert [e.returns for e in x.episodes] == [e.returns for e in y.episodes]
     assert ends >= 1  # the comparison went through at least one episode end
+
+
+def test_lean_step_goes_past_the_checking_wrappers_and_makes_their_checks(monkeypatch):
+    """The lean step skips PettingZoo's OrderEnforcing / AssertOutOfBounds / ClipOutOfBounds
+    wrappers; the vectoriser then refuses what they would have refused."""
+    from pettingzoo.utils.wrappers import AssertOutOfBoundsWrapper, OrderEnforcingWrapper
+
+    def never(self, action):
+        raise AssertionError("the lean step went through a checking wrapper")
+
+    monkeypatch.setattr(AssertOutOfBoundsWrapper, "step", never)
+    monkeypatch.setattr(OrderEnforcingWrapper, "step", never)
+    make = load_env_factory("mpe2.simple_spread", {})
+    spec = describe_env(make())
+    vec = MultiAgentVecEnv(make, 2, spec, seed=0)
+    vec.reset()
+    vec.step(np.full((2, 3), 4))
+    with pytest.raises(ValueError, match=r"action 5 of agent 'agent_1' \(env copy 1\) is outside Discrete\(5\)"):
+        vec.step(np.array([[0, 1, 2], [0, 5, 0]]))
+    with pytest.raises(ValueError, match="outside Discrete"):
+        vec.step(np.array([[0, -1, 2], [0, 0, 0]]))
+
+
+def test_non_finite_continuous_actions_are_refused():
+    make = load_env_factory("pettingzoo.sisl.multiwalker", {})
+    spec = describe_env(make())
+    vec = MultiAgentVecEnv(make, 2, spec, seed=0)
+    vec.reset()
+    actions = np.zeros((2, spec.num_agents, spec.max_action_dim), np.float32)
+    vec.step(actions + 5.0)  # out of bounds: clipped, as PettingZoo's ClipOutOfBoundsWrapper does
+    actions[1, 2, 0] = np.nan
+    with pytest.raises(ValueError, match=r"agent 'walker_2' \(env copy 1\) got a non-finite action"):
+        vec.step(actions)
+
+
+def test_dead_agents_actions_are_sent_as_zero_and_replayed():
+    make, spec = toy(n_actions=[2, 3], max_cycles=6, die_at={"agent_1": 1})
+    vec = MultiAgentVecEnv(make, 1, spec, seed=0)
+    vec.reset()
+    vec.step(np.array([[1, 2]]))  # agent_1 acts once, then is dead
+    vec.step(np.array([[1, 2]]))  # its action now is ignored
+    assert [h.tolist() for h in vec._history[0]] == [[1, 2], [1, 0]]

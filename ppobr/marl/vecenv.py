@@ -270,10 +270,11 @@ class MultiAgentVecEnv:
         """``actions``: [E, A] ints (discrete) or [E, A, max_action_dim] floats; entries of
         agents that are not alive are ignored."""
         E, A = self._alive.shape
-        index = self.index
-        reward = np.zeros((E, A), np.float32)
-        term = np.zeros((E, A), bool)
-        trunc = np.zeros((E, A), bool)
+        index, dims = self.index, self.spec.obs_dims
+        # per copy, plain lists first (a list write is a fraction of a numpy scalar write)
+        rewards: list[list[float]] = []
+        terms: list[list[bool]] = []
+        truncs: list[list[bool]] = []
         final_obs = np.zeros_like(self._obs)
         final_state = None if self._state is None else np.zeros_like(self._state)
         episodes: list[EpisodeRecord] = []
@@ -291,21 +292,24 @@ class MultiAgentVecEnv:
             now = env.agents
             self._check_names(now, "agents after step()")
             still = set(now)
+            r_row, te_row, tr_row = [0.0] * A, [False] * A, [False] * A
             for a in acted:
                 i = index[a]
-                r = float(rew.get(a, 0.0))
-                reward[e, i] = r
-                self._ep_return[e, i] += r
+                r_row[i] = float(rew.get(a, 0.0))
                 done = bool(te.get(a, False))
                 truncated = bool(tr.get(a, False)) and not done
                 if not (done or truncated) and a not in still:
                     # left without a done flag: nothing follows it in this episode, so its
                     # value is not bootstrapped (treated as terminal)
                     done = True
-                term[e, i], trunc[e, i] = done, truncated
+                te_row[i], tr_row[i] = done, truncated
                 if truncated and a in obs:
                     # what a truncated agent reached: its observation from this step
-                    final_obs[e, i, : self.spec.obs_dims[i]] = np.asarray(obs[a], np.float32).reshape(-1)
+                    final_obs[e, i, : dims[i]] = np.ravel(obs[a])
+            rewards.append(r_row)
+            terms.append(te_row)
+            truncs.append(tr_row)
+            self._ep_return[e] += r_row
             if now:
                 self._write_obs(e, obs, now, self._obs)
                 self._set_alive(e, now)
@@ -313,7 +317,7 @@ class MultiAgentVecEnv:
                 if self._state is not None:
                     self._state[e] = self._global_state(e, self._obs[e])
             else:
-                if final_state is not None and trunc[e].any():
+                if final_state is not None and any(tr_row):
                     # only a truncated agent is bootstrapped from the final state (some envs,
                     # e.g. multiwalker after a fall, cannot even compute it once terminated)
                     rows = np.zeros_like(self._obs[: e + 1])
@@ -327,7 +331,8 @@ class MultiAgentVecEnv:
                 self._reset_copy(e)
         return VecStep(self._obs.copy(), self._alive.copy(),
                        None if self._state is None else self._state.copy(),
-                       reward, term, trunc, final_obs, final_state, episodes, was_reset)
+                       np.array(rewards, np.float32), np.array(terms, bool), np.array(truncs, bool),
+                       final_obs, final_state, episodes, was_reset)
 
     def _step_env(self, env: Any, actions: dict[str, Any]):
         if self.lean_aec_step and type(env) is aec_to_parallel_wrapper:
