@@ -149,7 +149,10 @@ def test_lean_aec_step_gives_the_wrappers_transitions(path, kwargs):
 def test_lean_step_goes_past_the_checking_wrappers_and_makes_their_checks(monkeypatch):
     """The lean step skips PettingZoo's OrderEnforcing / AssertOutOfBounds / ClipOutOfBounds
     wrappers; the vectoriser then refuses what they would have refused."""
-    from pettingzoo.utils.wrappers import AssertOutOfBoundsWrapper, OrderEnforcingWrapper
+    from pettingzoo.utils.wrappers import (
+        AssertOutOfBoundsWrapper,
+        OrderEnforcingWrapper,
+    )
 
     def never(self, action):
         raise AssertionError("the lean step went through a checking wrapper")

@@ -28,7 +28,11 @@ from typing import Any
 
 import numpy as np
 from pettingzoo.utils.conversions import aec_to_parallel_wrapper
-from pettingzoo.utils.wrappers import AssertOutOfBoundsWrapper, ClipOutOfBoundsWrapper, OrderEnforcingWrapper
+from pettingzoo.utils.wrappers import (
+    AssertOutOfBoundsWrapper,
+    ClipOutOfBoundsWrapper,
+    OrderEnforcingWrapper,
+)
 
 from ppobr.checkpoint import CheckpointError, numpy_rng_from_json, numpy_rng_to_json
 from ppobr.marl.envs import EnvSpec
