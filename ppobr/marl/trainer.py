@@ -41,7 +41,7 @@ from ppobr.gae import compute_gae
 from ppobr.marl.config import RESUME_IGNORED, MARLConfig
 from ppobr.marl.envs import (EnvSpec, check_parallel_api, describe_env, load_env_factory,
                              resolve_env_path, same_env_family)
-from ppobr.marl.networks import ActorCritic, ValueNorm
+from ppobr.marl.networks import ActorCritic, NumpyActorCritic, ValueNorm
 from ppobr.marl.vecenv import MultiAgentVecEnv, VecStep
 from ppobr.runlog import RunDir
 from ppobr.schedules import EpsilonSchedule, TrainingSignals, as_schedule
@@ -50,6 +50,10 @@ SchedulesArg = Union[float, EpsilonSchedule, Sequence[EpsilonSchedule], Mapping[
                      Callable[[], EpsilonSchedule], None]
 
 __all__ = ["MARLTrainer", "train"]
+
+# preset fields whose value a resumed run keeps from its start when the command line leaves them
+# unset (fresh_env_per_episode was always on before the mpe preset turned it off)
+KEPT_ON_RESUME = ("fresh_env_per_episode",)
 
 # metrics that depend on the wall clock, so they differ between otherwise identical runs
 TIMING_KEYS = ("time_s", "steps_per_second", "schedule_time_s")
@@ -68,7 +72,7 @@ class MARLTrainer(BaseTrainer):
 
     def __init__(self, config: MARLConfig, make_env: Callable[[], Any] | None = None,
                  schedule: SchedulesArg = None) -> None:
-        self.cfg = cfg = replace(config, env=self._resolved_env(config)).resolved()
+        self.cfg = cfg = self._resumed_defaults(replace(config, env=self._resolved_env(config))).resolved()
         torch.set_num_threads(cfg.torch_threads)
         self.make_env = make_env or load_env_factory(cfg.env, cfg.env_kwargs_dict())
         probe = self.make_env()
@@ -88,7 +92,7 @@ class MARLTrainer(BaseTrainer):
                                     lean_aec_step=cfg.lean_aec_step)
         self.model = self.agent = ActorCritic(self.spec, centralized=self.centralized,
                                               share=cfg.share_parameters, hidden=cfg.hidden_size)
-        self.optimizer = torch.optim.Adam(self.agent.parameters(), lr=cfg.learning_rate, eps=1e-5)
+        self.optimizer = _adam(self.agent.parameters(), lr=cfg.learning_rate)
         self.value_norm = ValueNorm(A, shared=cfg.share_parameters, enabled=cfg.value_norm)
         self.objective = make_objective(cfg.objective, kl_target=cfg.kl_target, kl_beta=cfg.kl_beta)
         self.schedules: list[EpsilonSchedule] = self._build_schedules(schedule)
@@ -149,6 +153,16 @@ class MARLTrainer(BaseTrainer):
                 return saved
         return resolve_env_path(cfg.env)
 
+    @staticmethod
+    def _resumed_defaults(cfg: MARLConfig) -> MARLConfig:
+        """On resume, the preset fields of :data:`KEPT_ON_RESUME` left unset take the values the
+        run was started with (a run begun before a preset changed continues as it began)."""
+        if not (cfg.resume and cfg.run_dir and RunDir(cfg.run_dir).config_path.is_file()):
+            return cfg
+        saved = RunDir(cfg.run_dir).read_config()
+        kept = {k: saved[k] for k in KEPT_ON_RESUME if getattr(cfg, k) is None and k in saved}
+        return replace(cfg, **kept)
+
     def config_record(self) -> dict[str, Any]:
         rec = self.cfg.to_dict()
         rec["agents"] = list(self.spec.agents)
@@ -164,10 +178,6 @@ class MARLTrainer(BaseTrainer):
     def _critic_in(self, obs: torch.Tensor, state: torch.Tensor | None) -> torch.Tensor:
         return self.agent.critic_input(obs, state)
 
-    @staticmethod
-    def _tensor(x: np.ndarray | None) -> torch.Tensor | None:
-        return None if x is None else torch.from_numpy(x)
-
     # ------------------------------------------------------------------ one iteration
     def iteration_step(self) -> dict[str, Any]:
         cfg, spec, agent = self.cfg, self.spec, self.agent
@@ -175,51 +185,50 @@ class MARLTrainer(BaseTrainer):
         t_start = time.perf_counter()
         self.anneal_learning_rate()
 
-        # ---- 1. collect
-        obs_buf = torch.zeros(T, E, A, spec.max_obs_dim)
-        state_buf = torch.zeros(T, E, spec.critic_state_dim) if self.centralized else None
+        # ---- 1. collect (numpy throughout: the per-step work is small, torch's dispatch is not)
+        policy = NumpyActorCritic(agent)
+        rng = self.np_rng
+        obs_buf = np.zeros((T, E, A, spec.max_obs_dim), np.float32)
+        state_buf = np.zeros((T, E, spec.critic_state_dim), np.float32) if self.centralized else None
         act_shape = (T, E, A) if spec.discrete else (T, E, A, spec.max_action_dim)
-        act_buf = torch.zeros(act_shape, dtype=torch.long if spec.discrete else torch.float32)
-        logp_buf, ent_buf, vnorm_buf = (torch.zeros(T, E, A) for _ in range(3))
-        alive_buf = torch.zeros(T, E, A, dtype=torch.bool)
-        rew_buf = torch.zeros(T, E, A)
-        term_buf = torch.zeros(T, E, A, dtype=torch.bool)
-        trunc_buf = torch.zeros(T, E, A, dtype=torch.bool)
-        boot_buf = torch.zeros(T, E, A)  # V(final obs) of truncated agents
-        boot_all = torch.zeros(T, E, A)  # V(final obs) of every agent where a copy truncated
-        reset_buf = torch.zeros(T, E, dtype=torch.bool)  # the copy's episode ended at this step
+        act_buf = np.zeros(act_shape, np.int64 if spec.discrete else np.float32)
+        logp_buf, ent_buf, vnorm_buf, rew_buf = (np.zeros((T, E, A), np.float32) for _ in range(4))
+        alive_buf, term_buf, trunc_buf = (np.zeros((T, E, A), bool) for _ in range(3))
+        boot_norm = np.zeros((T, E, A), np.float32)  # V(final obs), normalised, where a copy truncated
+        any_trunc = np.zeros(T, bool)
+        reset_buf = np.zeros((T, E), bool)  # the copy's episode ended at this step
         episodes = []
         cur: VecStep = self.current
         for t in range(T):
-            obs = torch.from_numpy(cur.obs)
-            state = self._tensor(cur.state)
-            with torch.no_grad():
-                action, logp, ent = agent.act(obs)
-                vnorm = agent.value(self._critic_in(obs, state))
-            obs_buf[t], act_buf[t], logp_buf[t], ent_buf[t], vnorm_buf[t] = obs, action, logp, ent, vnorm
+            action, logp_buf[t], ent_buf[t] = policy.act(cur.obs, rng)
+            vnorm_buf[t] = policy.value(cur.obs, cur.state)
+            obs_buf[t], act_buf[t], alive_buf[t] = cur.obs, action, cur.alive
             if state_buf is not None:
-                state_buf[t] = state
-            alive_buf[t] = torch.from_numpy(cur.alive)
-            cur = self.vec.step(action.numpy())
-            rew_buf[t] = torch.from_numpy(cur.reward)
-            term_buf[t] = torch.from_numpy(cur.terminated)
-            trunc_buf[t] = torch.from_numpy(cur.truncated)
+                state_buf[t] = cur.state
+            cur = self.vec.step(act_buf[t])
+            rew_buf[t], term_buf[t], trunc_buf[t] = cur.reward, cur.terminated, cur.truncated
             if cur.truncated.any():
                 # bootstrap from what the truncated step reached, not the reset observation
                 fstate = None
                 if self.centralized:
-                    fstate = torch.from_numpy(np.where(cur.reset_mask[:, None], cur.final_state, cur.state))
-                with torch.no_grad():
-                    fv = agent.value(self._critic_in(torch.from_numpy(cur.final_obs), fstate))
-                boot_all[t] = self.value_norm.denormalize(fv)
-                boot_buf[t] = boot_all[t] * trunc_buf[t]
+                    fstate = np.where(cur.reset_mask[:, None], cur.final_state, cur.state)
+                boot_norm[t] = policy.value(cur.final_obs, fstate)
+                any_trunc[t] = True
             if cur.reset_mask is not None:
-                reset_buf[t] = torch.from_numpy(cur.reset_mask)
+                reset_buf[t] = cur.reset_mask
             episodes.extend(cur.episodes)
         self.current = cur
         self.global_step += T * E
-        with torch.no_grad():
-            last_v = agent.value(self._critic_in(torch.from_numpy(cur.obs), self._tensor(cur.state)))
+        last_v = torch.from_numpy(policy.value(cur.obs, cur.state).astype(np.float32))
+        obs_buf, act_buf, logp_buf, ent_buf, vnorm_buf, rew_buf = (
+            torch.from_numpy(x) for x in (obs_buf, act_buf, logp_buf, ent_buf, vnorm_buf, rew_buf))
+        alive_buf, term_buf, trunc_buf, reset_buf = (
+            torch.from_numpy(x) for x in (alive_buf, term_buf, trunc_buf, reset_buf))
+        state_buf = None if state_buf is None else torch.from_numpy(state_buf)
+        # V(final obs) of every agent where a copy truncated, and of the truncated agents alone
+        boot_all = torch.where(torch.from_numpy(any_trunc)[:, None, None],
+                               self.value_norm.denormalize(torch.from_numpy(boot_norm)), 0.0)
+        boot_buf = boot_all * trunc_buf
 
         # ---- 2. schedules: each agent's own entropy and returns
         alive_f = alive_buf.float()
@@ -276,10 +285,14 @@ class MARLTrainer(BaseTrainer):
             "obs": obs_buf.reshape(B, A, -1),
             "act": act_buf.reshape(B, A, *act_buf.shape[3:]),
             "logp": logp_buf.reshape(B, A), "adv": adv.reshape(B, A), "ret": ret_norm.reshape(B, A),
-            "value": vnorm_buf.reshape(B, A), "mask": alive_buf.reshape(B, A),
+            "value": vnorm_buf.reshape(B, A),
         }
-        if cfg.dead_agents == "zero-state":  # the critic also learns from the dead rows
-            batch["value_mask"] = value_rows.reshape(B, A)
+        # every agent alive at every step (simple_spread, multiwalker before a fall): the masks
+        # would select everything, so they are left out and every mean is a plain mean
+        if not bool(alive_buf.all()):
+            batch["mask"] = alive_buf.reshape(B, A)
+            if cfg.dead_agents == "zero-state":  # the critic also learns from the dead rows
+                batch["value_mask"] = value_rows.reshape(B, A)
         if state_buf is not None:
             batch["state"] = state_buf.reshape(B, -1)
 
@@ -296,7 +309,7 @@ class MARLTrainer(BaseTrainer):
             t_kl = time.perf_counter()
             with torch.no_grad():
                 new_logp, _ = agent.evaluate_actions(batch["obs"], batch["act"])
-            stats.update(self.objective.after_update(batch_kl(new_logp, batch["logp"], batch["mask"])))
+            stats.update(self.objective.after_update(batch_kl(new_logp, batch["logp"], batch.get("mask"))))
             sched_s += time.perf_counter() - t_kl  # KL-PPO's extra forward pass and beta update
         self.iteration += 1
         self.total_episodes += len(episodes)
@@ -350,6 +363,17 @@ class MARLTrainer(BaseTrainer):
     def _load_extra_state(self, extra: dict[str, Any]) -> None:
         self.value_norm.load_state_dict(extra["value_norm"])
         self.current = self.vec.restore(extra["envs"])
+
+
+def _adam(params, lr: float) -> torch.optim.Adam:
+    """Adam with eps 1e-5, fused where this torch has CPU-fused Adam (2.4+): one kernel over
+    all parameters instead of a dozen small ops per tensor, which is ~30% of an update step on
+    these small networks. The choice is saved with the optimizer state, so a resumed run
+    steps as it began."""
+    try:
+        return torch.optim.Adam(params, lr=lr, eps=1e-5, fused=True)
+    except (RuntimeError, TypeError):  # torch < 2.4: no fused Adam on CPU
+        return torch.optim.Adam(params, lr=lr, eps=1e-5, foreach=True)
 
 
 def _mean(xs: list[float]) -> float | None:
