@@ -254,7 +254,7 @@ def main(argv: list[str] | None = None) -> None:
     if args.marl:
         from benchmarks import marl_speed
 
-        out += "\n" + marl_speed.table(marl_speed.rows(args.repeats))
+        out += "\n" + marl_speed.markdown(marl_speed.rows(args.repeats))
     print(out, end="")
     if args.out:
         with open(args.out, "w") as fh:
