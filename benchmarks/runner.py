@@ -138,6 +138,11 @@ def summarize_run(run_dir: Path) -> dict[str, Any]:
         "curve": _downsample(curve),
         "epsilon": {k: _downsample([[r["global_step"], r[k]] for r in rows if r.get(k) is not None])
                     for k in eps_keys},
+        # how often the clip binds: the mean over the run and over its last 20% (per agent too)
+        "clip_fraction": {k: {"mean": statistics.fmean(v), "final": statistics.fmean(v[-max(1, len(v) // 5):])}
+                          for k in sorted({k for r in rows for k in r if k == "clip_fraction"
+                                           or k.startswith("clip_fraction/")})
+                          if (v := [r[k] for r in rows if r.get(k) is not None])},
         "approx_kl": _downsample([[r["global_step"], r["approx_kl"]] for r in rows if r.get("approx_kl") is not None]),
     }
 

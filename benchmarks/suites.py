@@ -213,6 +213,14 @@ TASKS: dict[str, Task] = {t.name: t for t in [
     Task("simple_spread", "marl", "mpe2.simple_spread",
          {"smoke": 512, "small": 60_000, "paper": 2_000_000}, {"smoke": 1, "small": 3, "paper": 5},
          ("--env-kwargs", '{"N": 3, "max_cycles": 25}', "--gamma", "0.95"), _SMOKE_MARL),
+    # heterogeneous agents: the speaker and the listener differ in observation and action spaces
+    Task("simple_speaker_listener", "marl", "mpe2.simple_speaker_listener",
+         {"smoke": 512, "small": 100_000, "paper": 1_000_000}, {"smoke": 1, "small": 3, "paper": 5},
+         ("--gamma", "0.95"), _SMOKE_MARL),
+    # agents die (a zombie reaching one, or the wall); archers and knights act differently
+    Task("knights_archers_zombies", "marl", "pettingzoo.butterfly.knights_archers_zombies",
+         {"smoke": 512, "small": 100_000, "paper": 500_000}, {"smoke": 1, "small": 3, "paper": 5},
+         (), _SMOKE_MARL),
     Task("multiwalker", "marl", "pettingzoo.sisl.multiwalker",
          {"smoke": 512, "small": 30_000, "paper": 2_000_000}, {"smoke": 1, "small": 3, "paper": 5},
          ("--no-share-parameters",), _SMOKE_MARL),
@@ -281,6 +289,10 @@ SUITES: dict[str, Suite] = {s.name: s for s in [
           "ppobr vs CleanRL's reference returns (use with --scale paper: 500k / 1M steps)"),
     Suite("marl", ("simple_spread", "multiwalker"), {"marl": tuple(MARL_METHODS)},
           "multi-agent: constant vs shared vs per-agent PPO-BR, IPPO and MAPPO"),
+    Suite("marl-paper", ("simple_speaker_listener", "knights_archers_zombies", "simple_spread"),
+          {"marl": tuple(MARL_METHODS)},
+          "multi-agent where agents differ (heterogeneous spaces; agents that die) and simple_spread "
+          "at 2M steps: IPPO and MAPPO, constant vs shared vs per-agent PPO-BR (--scale paper)"),
     Suite("lm", ("lm-arith", "lm-arith-cold"),
           {"lm": ("trl-ppo", "ppobr-ppo", "ppobr-ppo-token", "grpo", "grpo-ppobr", "grpo-ppobr-token")},
           "language models: TRL PPO vs PPO-BR PPO (scalar, token), GRPO vs GRPO + PPO-BR"),
