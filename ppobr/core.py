@@ -250,7 +250,7 @@ class _Learner(Protocol):
 
     def forward(self, part: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]: ...
     def zero_grad(self) -> None: ...
-    def clip_and_step(self, active: torch.Tensor, max_norm: float) -> None: ...
+    def clip_and_step(self, active: torch.Tensor, max_norm: float, all_active: bool = False) -> None: ...
 
 
 @dataclass
@@ -303,6 +303,7 @@ def update_members(
     per_entry = batch["logp"].dim() > 2 and objective.uses_epsilon
     total_per = torch.zeros(K, *batch["logp"].shape[2:]) if per_entry else None
     count_per = torch.zeros_like(total_per) if per_entry else None
+    live_all = bool(live.all())
     for _epoch in range(settings.update_epochs):
         if not bool(live.any()):
             break
@@ -314,50 +315,69 @@ def update_members(
         for start in range(0, n - mb + 1, mb):
             part = {k: t[:, start:start + mb] for k, t in shuffled.items()}
             mask = part["mask"] if has_mask else None
-            step = live if mask is None else live & mask.flatten(1).any(1)
-            if not bool(step.any()):
-                continue  # nobody alive in these samples: nothing to learn from
+            if mask is None:
+                step, all_step = live, live_all
+            else:
+                step = live & mask.flatten(1).any(1)
+                all_step = bool(step.all())
+                if not all_step and not bool(step.any()):
+                    continue  # nobody alive in these samples: nothing to learn from
             new_logp, entropy, new_value = learner.forward(part)
             adv = part["adv"]
             if settings.norm_adv:
                 adv = _normalize_members(adv, mask)
             pg, clip_frac, approx_kl = objective.member_loss(new_logp, part["logp"], adv, coef, mask)
             v_mask = part.get("value_mask", mask)
-            err = (new_value - part["ret"]) ** 2
+            d = new_value - part["ret"]
+            err = d * d  # not ** 2: its backward builds scalar tensors, a few ops more per step
             if settings.value_clip is not None:
                 old = part["value"]
-                clipped = old + (new_value - old).clamp(-settings.value_clip, settings.value_clip)
-                err = torch.maximum(err, (clipped - part["ret"]) ** 2)
+                dc = old + (new_value - old).clamp(-settings.value_clip, settings.value_clip) - part["ret"]
+                err = torch.maximum(err, dc * dc)
             v_loss = 0.5 * _member_mean(err, v_mask)
             ent = _member_mean(entropy, mask)
             loss = pg - settings.ent_coef * ent + settings.vf_coef * v_loss
-            finite = torch.isfinite(loss)
-            if not bool(finite[step].all()):
+            total_loss = (loss if all_step else torch.where(step, loss, 0.0)).sum()
+            if not bool(torch.isfinite(total_loss)):  # one check for all members; then who
+                finite = torch.isfinite(loss)
                 for k in torch.nonzero(step & ~finite).flatten().tolist():
-                    results[k] = MemberUpdate({}, (float(loss[k].detach()), float(pg[k].detach()), float(v_loss[k].detach())))
-                live &= finite
-                step = step & finite
+                    results[k] = MemberUpdate({}, (float(loss[k].detach()), float(pg[k].detach()),
+                                                   float(v_loss[k].detach())))
+                live = live & finite
+                live_all = bool(live.all())
+                step, all_step = step & finite, False
                 if not bool(step.any()):
                     continue
+                total_loss = torch.where(step, loss, 0.0).sum()
             learner.zero_grad()
-            torch.where(step, loss, 0.0).sum().backward()
-            learner.clip_and_step(step, settings.max_grad_norm)
-            w = step.to(loss.dtype)
-            total += torch.stack([pg.detach(), v_loss.detach(), ent.detach(), approx_kl, clip_frac]) * w
-            count += w
+            total_loss.backward()
+            learner.clip_and_step(step, settings.max_grad_norm, all_step)
+            terms = torch.stack([pg.detach(), v_loss.detach(), ent.detach(), approx_kl, clip_frac])
+            if all_step:
+                total += terms
+                count += 1.0
+                epoch_kl += approx_kl
+                epoch_steps += 1.0
+                w = None
+            else:
+                w = step.to(loss.dtype)
+                total += terms * w
+                count += w
+                epoch_kl += approx_kl * w
+                epoch_steps += w
             if per_entry:
                 with torch.no_grad():
                     ratio = (new_logp.detach() - part["logp"]).exp()
                     outside = ((ratio < 1.0 - coef) | (ratio > 1.0 + coef)).to(ratio.dtype)
                     m = (torch.ones_like(outside) if mask is None else mask.to(outside.dtype))
-                    m = m * w.view(K, *([1] * (m.dim() - 1)))
+                    if w is not None:
+                        m = m * w.view(K, *([1] * (m.dim() - 1)))
                     total_per += (outside * m).sum(1)
                     count_per += m.sum(1)
-            epoch_kl += approx_kl * w
-            epoch_steps += w
         if settings.target_kl is not None:
             mean_kl = epoch_kl / epoch_steps.clamp(min=1)
-            live &= ~((epoch_steps > 0) & (mean_kl > settings.target_kl))
+            live = live & ~((epoch_steps > 0) & (mean_kl > settings.target_kl))
+            live_all = bool(live.all())
     means = (total / count.clamp(min=1)).tolist()
     counts = count.tolist()
     per = (total_per / count_per.clamp(min=1)).reshape(K, -1).tolist() if per_entry else None

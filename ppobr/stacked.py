@@ -120,30 +120,42 @@ class StackedAdam:
         self.lr = [float(lr)] * K
         self.exp_avg = torch.zeros_like(param, requires_grad=False)
         self.exp_avg_sq = torch.zeros_like(param, requires_grad=False)
-        self.steps = torch.zeros(K, dtype=torch.float64)
+        self.steps = [0] * K
 
     def zero_grad(self) -> None:
         self.param.grad = None
 
     @torch.no_grad()
-    def clip_and_step(self, active: torch.Tensor, max_norm: float) -> None:
+    def clip_and_step(self, active: torch.Tensor, max_norm: float, all_active: bool = False) -> None:
         """Clip each active member's gradient to ``max_norm`` (its own global norm), then step
-        the active members only; inactive rows are left exactly as they were."""
+        the active members only; inactive rows are left exactly as they were. ``all_active``
+        (every member steps, the common case) takes a path with fewer ops."""
         b1, b2 = self.betas
         g = self.param.grad
-        a = active.to(g.dtype).unsqueeze(1)
         norm = torch.linalg.vector_norm(g, dim=1, keepdim=True)
-        g = torch.where(active.unsqueeze(1), g * (max_norm / (norm + 1e-6)).clamp(max=1.0), 0.0)
-        self.exp_avg.lerp_(g, a * (1 - b1))
-        self.exp_avg_sq.lerp_(g * g, a * (1 - b2))
-        self.steps += active.to(torch.float64)
-        t = self.steps.clamp(min=1)
-        bc1 = 1 - b1 ** t
-        bc2_sqrt = (1 - b2 ** t).sqrt()
-        lr = torch.tensor(self.lr, dtype=torch.float64)
-        step_size = (lr / bc1 * active.to(torch.float64)).to(g.dtype).unsqueeze(1)
-        denom = (self.exp_avg_sq.sqrt() / bc2_sqrt.to(g.dtype).unsqueeze(1)).add_(self.eps)
-        self.param.sub_(step_size * self.exp_avg / denom)
+        scale = (max_norm / (norm + 1e-6)).clamp_(max=1.0)
+        flags = [True] * len(self.lr) if all_active else active.tolist()
+        for k, on in enumerate(flags):
+            if on:
+                self.steps[k] += 1
+        # per-member bias corrections in Python floats, as torch.optim.Adam computes them
+        step_size, bc2_sqrt = [], []
+        for k, on in enumerate(flags):
+            t = max(self.steps[k], 1)
+            step_size.append(self.lr[k] / (1 - b1 ** t) if on else 0.0)
+            bc2_sqrt.append(math.sqrt(1 - b2 ** t))
+        if all_active:
+            g = g.mul_(scale)
+            self.exp_avg.lerp_(g, 1 - b1)
+            self.exp_avg_sq.mul_(b2).addcmul_(g, g, value=1 - b2)
+        else:
+            on = active.unsqueeze(1)
+            g = torch.where(on, g * scale, 0.0)
+            a = on.to(g.dtype)
+            self.exp_avg.lerp_(g, a * (1 - b1))
+            self.exp_avg_sq.lerp_(g * g, a * (1 - b2))
+        denom = (self.exp_avg_sq.sqrt() / torch.tensor(bc2_sqrt).unsqueeze(1)).add_(self.eps)
+        self.param.addcdiv_(self.exp_avg * torch.tensor(step_size).unsqueeze(1), denom, value=-1.0)
 
     # ---- one member's state in torch.optim.Adam's format ------------------------------
     def member_state_dict(self, k: int, sizes: Sequence[int], shapes: Sequence[torch.Size]) -> dict[str, Any]:
@@ -184,7 +196,7 @@ class StackedAdam:
             step = float(s["step"])
         self.exp_avg[k].copy_(torch.cat(m))
         self.exp_avg_sq[k].copy_(torch.cat(v))
-        self.steps[k] = step
+        self.steps[k] = int(step)
 
 
 class MemberOptimizer:
@@ -239,8 +251,8 @@ class StackedLearner:
     def zero_grad(self) -> None:
         self.adam.zero_grad()
 
-    def clip_and_step(self, active: torch.Tensor, max_norm: float) -> None:
-        self.adam.clip_and_step(active, max_norm)
+    def clip_and_step(self, active: torch.Tensor, max_norm: float, all_active: bool = False) -> None:
+        self.adam.clip_and_step(active, max_norm, all_active)
 
 
 class EagerLearner:
@@ -261,8 +273,8 @@ class EagerLearner:
     def zero_grad(self) -> None:
         self.optimizer.zero_grad(set_to_none=True)
 
-    def clip_and_step(self, active: torch.Tensor, max_norm: float) -> None:
-        if bool(active[0]):
+    def clip_and_step(self, active: torch.Tensor, max_norm: float, all_active: bool = False) -> None:
+        if all_active or bool(active[0]):
             from ppobr.core import clip_grad_norm
 
             clip_grad_norm(self.params, max_norm)
