@@ -407,6 +407,62 @@ def _version_lines(manifest: dict[str, Any], rows: list[dict[str, Any]]) -> list
     return lines
 
 
+def _threshold_dynamics(by_task: dict[str, list[dict]], order: list[str]) -> list[str]:
+    """How the threshold moved (summaries that record ``epsilon_jump_rate``; absent before)."""
+    ok = {t: [r for r in rs if r["status"] == "ok" and r.get("epsilon_jump_rate") is not None]
+          for t, rs in by_task.items()}
+    if not any(ok.values()):
+        return []
+    lines = ["## Threshold dynamics", "",
+             "Jump rate: the share of iterations whose epsilon moved by more than half the range the "
+             "run's epsilon covered (bang-bang switching scores high, a gradual trace near 0); mean "
+             "over seeds. Range: the median over seeds of the lowest and highest epsilon.", ""]
+    for task, rs in ok.items():
+        if not rs:
+            continue
+        lines += [f"### {task}", "", "| method | n | final return (mean ± std) | final-phase std | "
+                  "epsilon range | jump rate |", "|---|---|---|---|---|---|"]
+        for m in [m for m in order if any(r["method"] == m for r in rs)]:
+            mr = [r for r in rs if r["method"] == m]
+            finals = [r["final_return"] for r in mr if r.get("final_return") is not None]
+            dg = _digits(*finals) if finals else 1
+            lo = statistics.median(r["epsilon_range"][0] for r in mr)
+            hi = statistics.median(r["epsilon_range"][1] for r in mr)
+            std = statistics.stdev(finals) if len(finals) > 1 else 0.0
+            lines.append(f"| {m} | {len(mr)} | {_fmt(statistics.fmean(finals), dg) if finals else '–'} ± "
+                         f"{_fmt(std, dg)} | {_fmt(statistics.fmean(r['final_phase_std'] for r in mr), dg)} | "
+                         f"{lo:.3f}–{hi:.3f} | {statistics.fmean(r['epsilon_jump_rate'] for r in mr):.3f} |")
+        lines.append("")
+    return lines
+
+
+def _clip_binding(by_task: dict[str, list[dict]], order: list[str]) -> list[str]:
+    """How often the clip binds, per agent where runs log it (summaries with ``clip_fraction``)."""
+    ok = {t: [r for r in rs if r["status"] == "ok" and r.get("clip_fraction")] for t, rs in by_task.items()}
+    if not any(ok.values()):
+        return []
+    lines = ["## How often the clip binds", "",
+             "Clip fraction: the share of samples whose ratio left [1 - eps, 1 + eps], mean over the "
+             "run / over its last 20%, averaged over seeds; per agent where the trainer logs it.", ""]
+    for task, rs in ok.items():
+        if not rs:
+            continue
+        keys = sorted({k for r in rs for k in r["clip_fraction"]}, key=lambda k: (k != "clip_fraction", k))
+        names = ["all" if k == "clip_fraction" else k.split("/", 1)[1] for k in keys]
+        lines += [f"### {task}", "", "| method | n | " + " | ".join(names) + " |",
+                  "|---|---|" + "---|" * len(keys)]
+        for m in [m for m in order if any(r["method"] == m for r in rs)]:
+            mr = [r for r in rs if r["method"] == m]
+            cells = []
+            for k in keys:
+                vals = [r["clip_fraction"][k] for r in mr if k in r["clip_fraction"]]
+                cells.append(f"{statistics.fmean(v['mean'] for v in vals):.3f} / "
+                             f"{statistics.fmean(v['final'] for v in vals):.3f}" if vals else "–")
+            lines.append(f"| {m} | {len(mr)} | " + " | ".join(cells) + " |")
+        lines.append("")
+    return lines
+
+
 def build_report(results: str | Path, out: str | Path | None = None) -> Path:
     results = Path(results)
     manifest, rows = load_summaries(results)
@@ -476,6 +532,8 @@ def build_report(results: str | Path, out: str | Path | None = None) -> Path:
               "smaller effect; *tie* = no significant difference at this n; *loss* = the opposite; "
               "*inconclusive* = the measurement cannot tell.", ""]
 
+    lines += _threshold_dynamics(by_task, method_order)
+    lines += _clip_binding(by_task, method_order)
     lines += ["## Aggregates over tasks (normalised scores)", ""]
     lines += _aggregate_table(task_stats, norm_scores, method_order)
     prof = _profile_figure(norm_scores, fig_dir)

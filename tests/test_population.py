@@ -191,3 +191,20 @@ def test_runner_groups_runs_that_share_their_shapes():
     assert len(kl) == 1 and {s.method.name for s in kl[0]} == {"kl-ppo"}  # one objective per process
     assert sum(sizes) == len(specs) and max(sizes) <= 10
     assert all(len(g) == 1 for g in group_specs(specs, population=1))
+
+
+def test_runner_population_process_the_ray_backend_uses(tmp_path):
+    # the Ray backend runs each population as `python -m benchmarks.runner population FILE`
+    from benchmarks.runner import _check_manifest, _execute_group, group_specs
+    from benchmarks.suites import expand
+
+    specs = expand("control", "smoke", tasks=["CartPole-v1"], methods=["ppo", "ppobr-plateau"], seeds=2)
+    (group,) = group_specs(specs, population=10)
+    _check_manifest(tmp_path, "control", "smoke")
+    summaries = _execute_group(group, tmp_path, timeout=600)
+    assert [s["status"] for s in summaries] == ["ok"] * 4
+    assert all(s["population"] == 4 for s in summaries)
+    for spec, s in zip(group, summaries):
+        run = tmp_path / "runs" / spec.task.name / spec.method.name / f"seed{spec.seed}"
+        assert s["global_step"] == 1024 and (run / "output.log").is_file()
+        assert not (run / "status.json").exists()
