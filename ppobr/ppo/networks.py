@@ -24,7 +24,8 @@ import torch
 from gymnasium import spaces
 from torch import nn
 
-__all__ = ["MLPActorCritic", "NatureCNNActorCritic", "build_actor_critic", "NumpyMLPPolicy"]
+__all__ = ["MLPActorCritic", "NatureCNNActorCritic", "build_actor_critic", "NumpyMLPPolicy",
+           "NumpyStackedPolicy"]
 
 LOG_2PI = math.log(2 * math.pi)
 
@@ -148,6 +149,62 @@ class NumpyMLPPolicy:
             logp = (-0.5 * noise * noise - self.logstd - 0.5 * LOG_2PI).sum(-1)
             entropy = np.full(head.shape[0], (self.logstd + 0.5 * (1.0 + LOG_2PI)).sum())
         return actions, logp, self.value(obs), entropy
+
+
+class NumpyStackedPolicy:
+    """Frozen numpy copies of K :class:`MLPActorCritic` of one shape, stepped together: one
+    batched matmul per layer for every member (a population's rollout calls the policy once per
+    env step for all its members). Member k samples with its own generator, so its actions are
+    the same whatever K is; a single run is K = 1."""
+
+    def __init__(self, nets: list[MLPActorCritic]) -> None:
+        def stack(attr: str) -> list[tuple[np.ndarray, np.ndarray]]:
+            layers = [[m for m in getattr(net, attr) if isinstance(m, nn.Linear)] for net in nets]
+            return [(np.stack([ls[j].weight.detach().numpy().T for ls in layers]).astype(np.float64),
+                     np.stack([ls[j].bias.detach().numpy()[None] for ls in layers]).astype(np.float64))
+                    for j in range(len(layers[0]))]
+
+        self.actor = stack("actor")
+        self.critic = stack("critic")
+        self.discrete = nets[0].discrete
+        self.logstd = None if nets[0].logstd is None else \
+            np.stack([net.logstd.detach().numpy() for net in nets]).astype(np.float64)
+
+    @staticmethod
+    def _forward(layers: list[tuple[np.ndarray, np.ndarray]], x: np.ndarray) -> np.ndarray:
+        for w, b in layers[:-1]:
+            x = np.tanh(np.matmul(x, w) + b)
+        w, b = layers[-1]
+        if w.shape[-1] == 1:  # the value head: elementwise, so every K rounds the same
+            return (x * w[:, None, :, 0]).sum(-1, keepdims=True) + b
+        return np.matmul(x, w) + b
+
+    def value(self, obs: np.ndarray) -> np.ndarray:
+        """``obs [K, N, D]`` -> values ``[K, N]``."""
+        return self._forward(self.critic, obs)[..., 0]
+
+    def step(self, obs: np.ndarray, rngs: list[np.random.Generator]):
+        """``obs [K, N, D]`` -> per member (actions, log-probs, values, entropies)."""
+        head = self._forward(self.actor, obs)
+        values = self.value(obs)
+        out = []
+        for k, rng in enumerate(rngs):
+            h = head[k]
+            if self.discrete:
+                z = h - h.max(-1, keepdims=True)
+                logp_all = z - np.log(np.exp(z).sum(-1, keepdims=True))
+                g = -np.log(-np.log(rng.random(h.shape)))  # Gumbel-max sampling
+                actions = np.argmax(logp_all + g, axis=-1)
+                logp = np.take_along_axis(logp_all, actions[:, None], -1)[:, 0]
+                entropy = -(np.exp(logp_all) * logp_all).sum(-1)
+            else:
+                logstd = self.logstd[k]
+                noise = rng.standard_normal(h.shape)
+                actions = h + noise * np.exp(logstd)
+                logp = (-0.5 * noise * noise - logstd - 0.5 * LOG_2PI).sum(-1)
+                entropy = np.full(h.shape[0], (logstd + 0.5 * (1.0 + LOG_2PI)).sum())
+            out.append((actions, logp, values[k], entropy))
+        return out
 
 
 class NatureCNNActorCritic(nn.Module, _Heads):

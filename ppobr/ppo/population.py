@@ -23,12 +23,13 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 
 from ppobr.core import update_members
 from ppobr.errors import TrainingDivergedError
 from ppobr.ppo.config import PPOConfig
-from ppobr.ppo.networks import MLPActorCritic
+from ppobr.ppo.networks import MLPActorCritic, NumpyStackedPolicy
 from ppobr.ppo.trainer import PPOTrainer
 from ppobr.schedules import EpsilonSchedule
 from ppobr.stacked import StackedLearner
@@ -120,14 +121,15 @@ class PPOPopulation:
     def step(self, stops: Sequence[int], until_step: int | None = None) -> list[dict[str, Any] | None]:
         """One iteration of every member still training: each collects its rollout and steps
         its schedule, then one batched update, then each logs. Returns each member's row."""
+        ks = [k for k, m in enumerate(self.members) if k not in self.failed and not m.done(stops[k], until_step)]
         works: dict[int, Any] = {}
-        for k, m in enumerate(self.members):
-            if k in self.failed or m.done(stops[k], until_step):
-                continue
-            try:
-                works[k] = m.prepare()
-            except TrainingDivergedError as exc:
-                self._fail(k, exc)
+        if ks:
+            rollouts, rollout_s = self._collect(ks)
+            for k, rollout in rollouts.items():
+                try:
+                    works[k] = self.members[k].prepare(rollout, rollout_s)
+                except TrainingDivergedError as exc:
+                    self._fail(k, exc)
         rows: list[dict[str, Any] | None] = [None] * len(self.members)
         if not works:
             return rows
@@ -149,6 +151,32 @@ class PPOPopulation:
             except TrainingDivergedError as exc:
                 self._fail(k, exc)
         return rows
+
+    def _collect(self, ks: list[int]):
+        """Every member's rollout, stepped in lockstep: one policy call per env step for all."""
+        members = [self.members[k] for k in ks]
+        t0 = time.perf_counter()
+        for m in members:
+            m.anneal_learning_rate()
+        policy = NumpyStackedPolicy([m.net for m in members])
+        states = [m.rollout_begin() for m in members]
+        ok = [True] * len(ks)
+        # a diverging policy overflows numpy before its loss turns NaN: the trainer's checks
+        # say so in one line (as a single run's collect does)
+        with np.errstate(over="ignore", invalid="ignore"):
+            for t in range(members[0].cfg.num_steps):
+                outs = policy.step(np.stack([m.next_obs for m in members]), [m.rng for m in members])
+                for j, m in enumerate(members):
+                    if not ok[j]:
+                        continue
+                    try:
+                        m.rollout_step(states[j], t, *outs[j])
+                    except TrainingDivergedError as exc:
+                        ok[j] = False
+                        self._fail(ks[j], exc)
+            last = policy.value(np.stack([m.next_obs for m in members]))
+        rollouts = {k: m.rollout_end(states[j], last[j]) for j, (k, m) in enumerate(zip(ks, members)) if ok[j]}
+        return rollouts, (time.perf_counter() - t0) / len(ks)
 
     def _fail(self, k: int, exc: TrainingDivergedError) -> None:
         self.failed[k] = str(exc)

@@ -39,7 +39,7 @@ from ppobr.gae import compute_gae
 from ppobr.normalize import ObsNormalizer, RewardScaler
 from ppobr.ppo.config import PPOConfig
 from ppobr.ppo.envs import check_env_id, check_spaces, env_family, is_atari, make_env
-from ppobr.ppo.networks import MLPActorCritic, build_actor_critic
+from ppobr.ppo.networks import MLPActorCritic, NumpyStackedPolicy, build_actor_critic
 from ppobr.ppo.vecenv import make_vector_env
 from ppobr.runlog import RunDir
 from ppobr.schedules import EpsilonSchedule, TrainingSignals, as_schedule
@@ -228,6 +228,22 @@ class PPOTrainer(BaseTrainer):
             return self._collect()
 
     def _collect(self) -> tuple[Rollout, list[tuple[float, int]]]:
+        policy = NumpyStackedPolicy([self.net]) if isinstance(self.net, MLPActorCritic) else None
+        state = self.rollout_begin()
+        for t in range(self.cfg.num_steps):
+            if policy is not None:
+                step = policy.step(self.next_obs[None], [self.rng])[0]
+            else:
+                with torch.no_grad():
+                    a, lp, v, e = self.net.act_value(torch.from_numpy(self.next_obs))
+                step = (a.numpy(), lp.numpy(), v.numpy(), e.numpy())
+            self.rollout_step(state, t, *step)
+        last = self._value(self.next_obs) if policy is None else policy.value(self.next_obs[None])[0]
+        return self.rollout_end(state, last)
+
+    # the rollout in three pieces, so that a population can step its members in lockstep with
+    # one policy call for all of them
+    def rollout_begin(self) -> tuple[Rollout, list[tuple[float, int]], list[float]]:
         cfg = self.cfg
         T, N = cfg.num_steps, cfg.num_envs
         act_shape = () if self.discrete else self.act_space.shape
@@ -241,44 +257,40 @@ class PPOTrainer(BaseTrainer):
             truncated=np.zeros((T, N), bool),
             next_values=np.zeros((T, N), np.float32),
         )
-        episodes: list[tuple[float, int]] = []
-        policy = self.net.rollout_actor() if isinstance(self.net, MLPActorCritic) else None
-        obs = self.next_obs
-        entropy_sum = 0.0
-        for t in range(T):
-            buf.obs[t] = obs
-            if policy is not None:
-                actions, logp, values, ent = policy.step(obs, self.rng)
-            else:
-                with torch.no_grad():
-                    a, lp, v, e = self.net.act_value(torch.from_numpy(obs))
-                actions, logp, values, ent = a.numpy(), lp.numpy(), v.numpy(), e.numpy()
-            entropy_sum += float(np.sum(ent))
-            res = self.pool.step(self._env_actions(actions))
-            done = res.terminated | res.truncated
-            obs = self._prep_obs(res.obs, update=True)
-            rewards = res.rewards
-            if not np.isfinite(rewards).all():
-                raise self.diverged(f"{cfg.env} returned a non-finite reward {rewards}")
-            if self.reward_scaler is not None:
-                rewards = self.reward_scaler(rewards, done)
-            buf.actions[t] = actions
-            buf.logprobs[t] = logp
-            buf.values[t] = values
-            buf.rewards[t] = rewards
-            buf.terminated[t] = res.terminated
-            buf.truncated[t] = res.truncated
-            for i, final in res.final_obs.items():
-                if res.truncated[i] and not res.terminated[i]:
-                    buf.next_values[t, i] = self._value(self._prep_obs(final[None]))[0]
-            episodes.extend(res.episodes)
-        self.next_obs = obs
-        last_values = self._value(obs) if policy is None else policy.value(obs)
+        return buf, [], [0.0]
+
+    def rollout_step(self, state, t: int, actions: np.ndarray, logp: np.ndarray, values: np.ndarray,
+                     ent: np.ndarray) -> None:
+        """Step the envs with the policy's output for observation ``self.next_obs``."""
+        buf, episodes, entropy_sum = state
+        buf.obs[t] = self.next_obs
+        entropy_sum[0] += float(ent.sum())
+        res = self.pool.step(self._env_actions(actions))
+        done = res.terminated | res.truncated
+        self.next_obs = self._prep_obs(res.obs, update=True)
+        rewards = res.rewards
+        if not np.isfinite(rewards).all():
+            raise self.diverged(f"{self.cfg.env} returned a non-finite reward {rewards}")
+        if self.reward_scaler is not None:
+            rewards = self.reward_scaler(rewards, done)
+        buf.actions[t] = actions
+        buf.logprobs[t] = logp
+        buf.values[t] = values
+        buf.rewards[t] = rewards
+        buf.terminated[t] = res.terminated
+        buf.truncated[t] = res.truncated
+        for i, final in res.final_obs.items():
+            if res.truncated[i] and not res.terminated[i]:
+                buf.next_values[t, i] = self._value(self._prep_obs(final[None]))[0]
+        episodes.extend(res.episodes)
+
+    def rollout_end(self, state, last_values: np.ndarray) -> tuple[Rollout, list[tuple[float, int]]]:
+        buf, episodes, entropy_sum = state
         # V(s_{t+1}): the next step's value, except where the step ended an episode (truncated:
         # the final obs's value, filled above; terminated: masked out by GAE)
         nv = np.concatenate([buf.values[1:], last_values[None].astype(np.float32)], 0)
         buf.next_values = np.where(buf.truncated, buf.next_values, nv)
-        buf.entropy_sum = entropy_sum
+        buf.entropy_sum = entropy_sum[0]
         return buf, episodes
 
     def _value(self, obs: np.ndarray) -> np.ndarray:
@@ -298,13 +310,16 @@ class PPOTrainer(BaseTrainer):
     def loss_settings(self) -> LossSettings:
         return LossSettings.from_config(self.cfg, self.cfg.minibatch_size)
 
-    def prepare(self) -> IterationWork:
-        """Everything of one iteration before the epochs: the rollout, the threshold step from
-        its signals (Algorithm 1) and the advantages, as the update's batch."""
+    def prepare(self, rollout: tuple[Rollout, list[tuple[float, int]]] | None = None,
+                rollout_s: float = 0.0) -> IterationWork:
+        """Everything of one iteration before the epochs: the rollout (collected here unless
+        given, with the seconds it took), the threshold step from its signals (Algorithm 1)
+        and the advantages, as the update's batch."""
         cfg = self.cfg
-        t0 = time.perf_counter()
-        self.anneal_learning_rate()
-        buf, episodes = self.collect()
+        t0 = time.perf_counter() - rollout_s
+        if rollout is None:
+            self.anneal_learning_rate()
+        buf, episodes = self.collect() if rollout is None else rollout
         mean_entropy = buf.entropy_sum / cfg.batch_size
         method_s = self.step_schedules([TrainingSignals(
             iteration=self.iteration,
