@@ -73,6 +73,15 @@ class Objective:
         (loss [K], clip fraction [K], approx KL [K])."""
         raise NotImplementedError
 
+    analytic_grad = False
+    """Whether :meth:`member_grad` is implemented (the fused update path of stacked MLPs)."""
+
+    def member_grad(self, new_logp: torch.Tensor, old_logp: torch.Tensor, adv: torch.Tensor,
+                    coef: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """:meth:`member_loss` without a mask and without autograd, with its gradient:
+        (loss [K], d loss / d new_logp [K, mb], clip fraction [K], approx KL [K])."""
+        raise NotImplementedError
+
     @property
     def needs_kl_after_update(self) -> bool:
         return False
@@ -106,6 +115,22 @@ class ClipObjective(Objective):
             approx_kl = _member_mean((ratio - 1.0) - log_ratio, mask)
         return -_member_mean(objective, mask), clip_frac, approx_kl
 
+    analytic_grad = True
+
+    def member_grad(self, new_logp, old_logp, adv, coef):
+        log_ratio = new_logp - old_logp
+        ratio = log_ratio.exp()
+        lo, hi = 1.0 - coef, 1.0 + coef
+        unclipped = ratio * adv
+        objective = torch.minimum(unclipped, torch.minimum(torch.maximum(ratio, lo), hi) * adv)
+        n = new_logp.shape[1]
+        # d min(r A, clip(r) A) / d log r = r A where the unclipped term is the one taken (inside
+        # the range both terms are equal, and so are their gradients), 0 where the clip binds
+        g = torch.where(unclipped <= objective, unclipped, 0.0) * (-1.0 / n)
+        clip_frac = ((ratio < lo) | (ratio > hi)).to(ratio.dtype).mean(1)
+        approx_kl = ((ratio - 1.0) - log_ratio).mean(1)
+        return -objective.mean(1), g, clip_frac, approx_kl
+
 
 class KLPenaltyObjective(Objective):
     """KL-PPO: no clipping, an adaptive KL penalty (the PPO paper's section 4 rule)."""
@@ -130,6 +155,18 @@ class KLPenaltyObjective(Objective):
         with torch.no_grad():
             approx_kl = _member_mean(kl, mask)
         return loss, torch.zeros_like(approx_kl), approx_kl
+
+    analytic_grad = True
+
+    def member_grad(self, new_logp, old_logp, adv, coef):
+        log_ratio = new_logp - old_logp
+        ratio = log_ratio.exp()
+        kl = (ratio - 1.0) - log_ratio
+        n = new_logp.shape[1]
+        # d (r A - beta kl) / d log r = r A - beta (r - 1)
+        g = (ratio * adv - coef * (ratio - 1.0)) * (-1.0 / n)
+        approx_kl = kl.mean(1)
+        return -(ratio * adv - coef * kl).mean(1), g, torch.zeros_like(approx_kl), approx_kl
 
     @property
     def needs_kl_after_update(self) -> bool:
@@ -304,6 +341,9 @@ def update_members(
     total_per = torch.zeros(K, *batch["logp"].shape[2:]) if per_entry else None
     count_per = torch.zeros_like(total_per) if per_entry else None
     live_all = bool(live.all())
+    # stacked MLPs with an objective that knows its own gradient skip autograd altogether
+    fused = (hasattr(learner, "loss_and_grad") and objective.analytic_grad and not has_mask
+             and not per_entry and "value_mask" not in batch)
     for _epoch in range(settings.update_epochs):
         if not bool(live.any()):
             break
@@ -322,21 +362,25 @@ def update_members(
                 all_step = bool(step.all())
                 if not all_step and not bool(step.any()):
                     continue  # nobody alive in these samples: nothing to learn from
-            new_logp, entropy, new_value = learner.forward(part)
             adv = part["adv"]
             if settings.norm_adv:
                 adv = _normalize_members(adv, mask)
-            pg, clip_frac, approx_kl = objective.member_loss(new_logp, part["logp"], adv, coef, mask)
-            v_mask = part.get("value_mask", mask)
-            d = new_value - part["ret"]
-            err = d * d  # not ** 2: its backward builds scalar tensors, a few ops more per step
-            if settings.value_clip is not None:
-                old = part["value"]
-                dc = old + (new_value - old).clamp(-settings.value_clip, settings.value_clip) - part["ret"]
-                err = torch.maximum(err, dc * dc)
-            v_loss = 0.5 * _member_mean(err, v_mask)
-            ent = _member_mean(entropy, mask)
-            loss = pg - settings.ent_coef * ent + settings.vf_coef * v_loss
+            if fused:
+                (loss, pg, v_loss, ent, approx_kl, clip_frac), grad = learner.loss_and_grad(
+                    part, adv, coef, objective, settings)
+            else:
+                new_logp, entropy, new_value = learner.forward(part)
+                pg, clip_frac, approx_kl = objective.member_loss(new_logp, part["logp"], adv, coef, mask)
+                v_mask = part.get("value_mask", mask)
+                d = new_value - part["ret"]
+                err = d * d  # not ** 2: its backward builds scalar tensors, a few ops more per step
+                if settings.value_clip is not None:
+                    old = part["value"]
+                    dc = old + (new_value - old).clamp(-settings.value_clip, settings.value_clip) - part["ret"]
+                    err = torch.maximum(err, dc * dc)
+                v_loss = 0.5 * _member_mean(err, v_mask)
+                ent = _member_mean(entropy, mask)
+                loss = pg - settings.ent_coef * ent + settings.vf_coef * v_loss
             total_loss = (loss if all_step else torch.where(step, loss, 0.0)).sum()
             if not bool(torch.isfinite(total_loss)):  # one check for all members; then who
                 finite = torch.isfinite(loss)
@@ -349,8 +393,11 @@ def update_members(
                 if not bool(step.any()):
                     continue
                 total_loss = torch.where(step, loss, 0.0).sum()
-            learner.zero_grad()
-            total_loss.backward()
+            if fused:
+                learner.set_grad(grad)  # rows of members that do not step are never read
+            else:
+                learner.zero_grad()
+                total_loss.backward()
             learner.clip_and_step(step, settings.max_grad_norm, all_step)
             terms = torch.stack([pg.detach(), v_loss.detach(), ent.detach(), approx_kl, clip_frac])
             if all_step:

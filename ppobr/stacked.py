@@ -93,7 +93,8 @@ class StackedActorCritic:
         return x
 
     def evaluate(self, obs: torch.Tensor, actions: torch.Tensor):
-        """(log-prob, entropy, value), each ``[K, B]``, for ``obs [K, B, D]`` and the actions."""
+        """(log-prob, entropy, value), each ``[K, B]``, for ``obs [K, B, D]`` and the actions,
+        through autograd op by op (the reference :meth:`evaluate_fused` is tested against)."""
         pieces = self._pieces()
         head = self._mlp(pieces, self._actor, obs)
         value = self._mlp(pieces, self._critic, obs).squeeze(-1)
@@ -107,6 +108,168 @@ class StackedActorCritic:
         logp = (-0.5 * z * z - logstd - 0.5 * LOG_2PI).sum(-1)
         entropy = (logstd.squeeze(1) + 0.5 * (1.0 + LOG_2PI)).sum(-1, keepdim=True).expand(logp.shape)
         return logp, entropy, value
+
+    def evaluate_fused(self, obs: torch.Tensor, actions: torch.Tensor):
+        """:meth:`evaluate` as one autograd node with a hand-written backward.
+
+        A minibatch of two 64-64 MLPs on 64 samples is almost all per-op overhead, and autograd
+        adds a node per op and per parameter slice (each slice's backward scatters into a full
+        ``[K, P]`` zero tensor). Here the forward runs without recording, keeps the activations,
+        and the backward computes the gradient of the whole ``[K, P]`` row in a few batched
+        matmuls per layer, straight into one tensor. Same values as :meth:`evaluate`; gradients
+        equal to it up to float rounding (tested)."""
+        return _FusedEvaluate.apply(self.flat, obs, actions, self)
+
+    # ---- the fused path's forward and backward ------------------------------------------
+    def _views(self) -> list[torch.Tensor]:
+        # views of the leaf's storage: Adam steps it in place, so these always hold the
+        # current weights and cost nothing to build again
+        if getattr(self, "_cached_views", None) is None:
+            self._cached_views = [p.view(self.K, *s) for p, s in
+                                  zip(self.flat.detach().split(self.sizes, dim=1), self.shapes)]
+        return self._cached_views
+
+    def _forward_keep(self, obs: torch.Tensor, actions: torch.Tensor):
+        """The forward of :meth:`evaluate_fused`, without recording, keeping what :meth:`_grad`
+        needs: (pieces, saved, log-prob, entropy, value)."""
+        pieces = self._views()
+        head, saved_actor = self._mlp_keep(pieces, self._actor, obs)
+        value, saved_critic = self._mlp_keep(pieces, self._critic, obs)
+        if self.discrete:
+            logp_all = torch.log_softmax(head, dim=-1)
+            idx = actions.long().unsqueeze(-1)
+            logp = logp_all.gather(-1, idx).squeeze(-1)
+            p = logp_all.exp()
+            entropy = -(p * logp_all).sum(-1)
+            dist = (logp_all, p, entropy, idx)
+        else:
+            logstd = pieces[self._logstd]  # [K, A]
+            inv_std = torch.exp(-logstd).unsqueeze(1)
+            z = (actions - head) * inv_std
+            logp = (-0.5 * z * z - logstd.unsqueeze(1) - 0.5 * LOG_2PI).sum(-1)
+            entropy = (logstd + 0.5 * (1.0 + LOG_2PI)).sum(-1, keepdim=True).expand(logp.shape)
+            dist = (z, inv_std)
+        return pieces, (saved_actor, saved_critic, dist), logp, entropy, value.squeeze(-1)
+
+    def _grad(self, pieces, saved, g_logp, g_entropy, g_value) -> torch.Tensor:
+        """The gradient ``[K, P]`` of a loss whose gradients with respect to the log-probs,
+        entropies and values (``[K, B]`` each, or None for none) are given."""
+        saved_actor, saved_critic, dist = saved
+        K, B = self.K, saved_actor[0][0].shape[1]
+        grads: list[torch.Tensor | None] = [None] * len(self.sizes)
+        gl = (torch.zeros(K, B) if g_logp is None else g_logp).unsqueeze(-1)
+        if self.discrete:
+            logp_all, p, entropy, idx = dist
+            # d log p(a) / d logits = onehot(a) - p;  d H / d logits = -p (log p + H)
+            g_head = (p * -gl).scatter_add_(-1, idx, gl)
+            if g_entropy is not None:
+                g_head = g_head - p * (logp_all + entropy.unsqueeze(-1)) * g_entropy.unsqueeze(-1)
+        else:
+            z, inv_std = dist
+            # d log p / d mean = z / std;  d log p / d logstd = z^2 - 1;  d H / d logstd = 1
+            g_head = gl * z * inv_std
+            g_logstd = (gl * torch.addcmul(_MINUS_ONE, z, z)).sum(1)
+            if g_entropy is not None:
+                g_logstd = g_logstd + g_entropy.sum(1, keepdim=True)
+            grads[self._logstd] = g_logstd
+        self._mlp_grad(pieces, self._actor, saved_actor, g_head, grads)
+        gv = torch.zeros(K, B) if g_value is None else g_value
+        self._mlp_grad(pieces, self._critic, saved_critic, gv.unsqueeze(-1), grads)
+        return torch.cat([g.reshape(K, -1) for g in grads], 1)
+
+    @torch.no_grad()
+    def loss_and_grad(self, part: dict[str, torch.Tensor], adv: torch.Tensor, coef: torch.Tensor,
+                      objective: Any, settings: Any):
+        """One minibatch's PPO loss and its gradient with no autograd at all: the forward, the
+        objective's own gradient with respect to the new log-probs (:meth:`Objective.member_grad
+        <ppobr.core.Objective.member_grad>`), the value and entropy terms, then :meth:`_grad`.
+        Returns (loss, policy loss, value loss, entropy, approx KL, clip fraction), each ``[K]``,
+        and the gradient ``[K, P]``; the terms equal :func:`ppobr.core.update_members`'s autograd
+        path's, the gradient up to float rounding (tested)."""
+        pieces, saved, logp, entropy, value = self._forward_keep(part["obs"], part["act"])
+        n = logp.shape[1]
+        pg, g_logp, clip_frac, approx_kl = objective.member_grad(logp, part["logp"], adv, coef)
+        d = value - part["ret"]
+        err = d * d
+        g_err = d  # d (0.5 * err) / d value
+        if settings.value_clip is not None:
+            old = part["value"]
+            step = value - old
+            inside = step.abs() <= settings.value_clip
+            dc = old + step.clamp(-settings.value_clip, settings.value_clip) - part["ret"]
+            err_clipped = dc * dc
+            use_clipped = err_clipped > err
+            err = torch.maximum(err, err_clipped)
+            g_err = torch.where(use_clipped, dc * inside, d)
+        v_loss = 0.5 * err.mean(1)
+        ent = entropy.mean(1)
+        loss = pg - settings.ent_coef * ent + settings.vf_coef * v_loss
+        g_value = g_err * (settings.vf_coef / n)
+        g_entropy = torch.full_like(entropy, -settings.ent_coef / n) if settings.ent_coef else None
+        grad = self._grad(pieces, saved, g_logp, g_entropy, g_value)
+        return (loss, pg, v_loss, ent, approx_kl, clip_frac), grad
+
+    @staticmethod
+    def _mlp_keep(pieces, layers, x):
+        """The MLP forward, keeping what the backward needs: per layer its input and, for a
+        hidden layer, ``1 - tanh^2`` (the activation's derivative)."""
+        saved = []
+        last = len(layers) - 1
+        for j, (w, b) in enumerate(layers):
+            W, B = pieces[w], pieces[b]
+            if W.shape[1] == 1:  # the value head, elementwise as in :meth:`_mlp`
+                saved.append((x, None))
+                x = (x * W).sum(-1, keepdim=True) + B.unsqueeze(1)
+                continue
+            y = torch.baddbmm(B.unsqueeze(1), x, W.transpose(1, 2))
+            if j < last:
+                y = torch.tanh(y)
+                saved.append((x, torch.addcmul(_ONE, y, y, value=-1.0)))
+            else:
+                saved.append((x, None))
+            x = y
+        return x, saved
+
+    @staticmethod
+    def _mlp_grad(pieces, layers, saved, g, grads) -> None:
+        for j in range(len(layers) - 1, -1, -1):
+            w, b = layers[j]
+            x, dact = saved[j]
+            W = pieces[w]
+            if dact is not None:
+                g = g * dact
+            if W.shape[1] == 1:
+                grads[w] = (g * x).sum(1, keepdim=True)
+                grads[b] = g.sum(1)
+                if j:
+                    g = g * W
+                continue
+            grads[w] = torch.bmm(g.transpose(1, 2), x)
+            grads[b] = g.sum(1)
+            if j:
+                g = torch.bmm(g, W)
+
+
+_ONE = torch.ones(())
+
+
+class _FusedEvaluate(torch.autograd.Function):
+    """(log-prob, entropy, value) of a :class:`StackedActorCritic`, with its own backward."""
+
+    @staticmethod
+    def forward(ctx, flat, obs, actions, net):
+        pieces, saved, logp, entropy, value = net._forward_keep(obs, actions)
+        ctx.state = (net, pieces, saved)
+        return logp, entropy, value
+
+    @staticmethod
+    def backward(ctx, g_logp, g_entropy, g_value):
+        net, pieces, saved = ctx.state
+        ctx.state = None
+        return net._grad(pieces, saved, g_logp, g_entropy, g_value), None, None, None
+
+
+_MINUS_ONE = -torch.ones(())
 
 
 class StackedAdam:
@@ -246,7 +409,13 @@ class StackedLearner:
         self.optimizers = [MemberOptimizer(self.adam, k, self.net) for k in range(self.K)]
 
     def forward(self, part: dict[str, torch.Tensor]):
-        return self.net.evaluate(part["obs"], part["act"])
+        return self.net.evaluate_fused(part["obs"], part["act"])
+
+    def loss_and_grad(self, part, adv, coef, objective, settings):
+        return self.net.loss_and_grad(part, adv, coef, objective, settings)
+
+    def set_grad(self, grad: torch.Tensor) -> None:
+        self.net.flat.grad = grad
 
     def zero_grad(self) -> None:
         self.adam.zero_grad()

@@ -1,0 +1,113 @@
+"""The stacked MLP's update without autograd (``StackedActorCritic.loss_and_grad``, the path every
+single-agent MLP run takes) against autograd through the op-by-op reference ``evaluate``."""
+
+from __future__ import annotations
+
+import copy
+
+import gymnasium as gym
+import pytest
+import torch
+
+from ppobr.core import ClipObjective, KLPenaltyObjective, LossSettings, update_members
+from ppobr.ppo.networks import MLPActorCritic
+from ppobr.stacked import StackedLearner
+
+OBS_DIM = 5
+
+
+def _learner(discrete: bool, K: int, seed: int = 0) -> StackedLearner:
+    torch.manual_seed(seed)
+    space = gym.spaces.Discrete(3) if discrete else gym.spaces.Box(-1.0, 1.0, (2,))
+    nets = [MLPActorCritic(OBS_DIM, space, (16, 16)) for _ in range(K)]
+    learner = StackedLearner(nets, 3e-4)
+    with torch.no_grad():  # away from the initialisation's near-zero heads, and a real log-std
+        learner.net.flat.add_(0.3 * torch.randn_like(learner.net.flat))
+    return learner
+
+
+def _part(learner: StackedLearner, K: int, n: int, discrete: bool) -> dict[str, torch.Tensor]:
+    g = torch.Generator().manual_seed(1)
+    obs = torch.randn(K, n, OBS_DIM, generator=g)
+    act = torch.randint(0, 3, (K, n), generator=g) if discrete else torch.randn(K, n, 2, generator=g)
+    with torch.no_grad():
+        logp, _, value = learner.net.evaluate(obs, act)
+    # old log-probs spread around the new ones, so that the clip binds on some samples both ways
+    return {"obs": obs, "act": act, "logp": logp + 0.4 * torch.randn(K, n, generator=g),
+            "value": value + 0.3 * torch.randn(K, n, generator=g),
+            "adv": torch.randn(K, n, generator=g), "ret": torch.randn(K, n, generator=g)}
+
+
+def _autograd_loss(learner, part, adv, coef, objective, settings):
+    """The loss of :func:`update_members`'s autograd path, written out as it is there."""
+    new_logp, entropy, new_value = learner.net.evaluate(part["obs"], part["act"])
+    pg, clip_frac, approx_kl = objective.member_loss(new_logp, part["logp"], adv, coef, None)
+    d = new_value - part["ret"]
+    err = d * d
+    if settings.value_clip is not None:
+        old = part["value"]
+        dc = old + (new_value - old).clamp(-settings.value_clip, settings.value_clip) - part["ret"]
+        err = torch.maximum(err, dc * dc)
+    v_loss = 0.5 * err.mean(1)
+    ent = entropy.mean(1)
+    loss = pg - settings.ent_coef * ent + settings.vf_coef * v_loss
+    return (loss, pg, v_loss, ent, approx_kl, clip_frac)
+
+
+def _settings(value_clip, ent_coef, epochs=1, minibatch=64):
+    return LossSettings(update_epochs=epochs, minibatch_size=minibatch, norm_adv=True, ent_coef=ent_coef,
+                        vf_coef=0.5, max_grad_norm=0.5, value_clip=value_clip, target_kl=None)
+
+
+@pytest.mark.parametrize("discrete", [False, True], ids=["gaussian", "categorical"])
+@pytest.mark.parametrize("K", [1, 3])
+@pytest.mark.parametrize("value_clip,ent_coef", [(None, 0.0), (0.2, 0.01)])
+@pytest.mark.parametrize("objective", [ClipObjective(), KLPenaltyObjective(kl_beta=0.7)], ids=["clip", "kl"])
+def test_loss_and_grad_match_autograd(discrete, K, value_clip, ent_coef, objective):
+    learner = _learner(discrete, K)
+    part = _part(learner, K, 64, discrete)
+    adv = part["adv"]
+    coef = torch.tensor([0.1, 0.2, 0.3][:K]).unsqueeze(1)  # each member its own threshold
+    settings = _settings(value_clip, ent_coef)
+
+    terms, grad = learner.loss_and_grad(part, adv, coef, objective, settings)
+    ref = _autograd_loss(learner, part, adv, coef, objective, settings)
+    learner.net.flat.grad = None
+    ref[0].sum().backward()
+    want = learner.net.flat.grad
+
+    if isinstance(objective, ClipObjective):
+        assert 0.05 < float(ref[5].mean()) < 0.95, "the test should make the clip bind on some samples"
+    for name, got, exp in zip(("loss", "policy", "value", "entropy", "approx_kl", "clip_fraction"), terms, ref):
+        torch.testing.assert_close(got, exp.detach(), rtol=1e-6, atol=1e-7, msg=name)
+    assert grad.shape == want.shape
+    # the same gradient up to float rounding: every entry, relative to the row's largest
+    scale = want.abs().amax(1, keepdim=True)
+    assert float(((grad - want).abs() / scale).max()) < 1e-5
+    assert float(want.abs().amax()) > 0
+
+
+@pytest.mark.parametrize("discrete", [False, True], ids=["gaussian", "categorical"])
+def test_fused_update_follows_the_autograd_update(discrete, monkeypatch):
+    """Four epochs of minibatches through each path: the same losses and parameters, to rounding."""
+    K = 2
+    a = _learner(discrete, K)
+    b = copy.deepcopy(a)
+    b.adam.param = b.net.flat  # the deep copy's optimizer must step the copy's leaf
+    part = _part(a, K, 256, discrete)
+    settings = _settings(0.2, 0.01, epochs=4)
+
+    def run(learner, analytic):
+        monkeypatch.setattr(ClipObjective, "analytic_grad", analytic)
+        gens = [torch.Generator().manual_seed(k) for k in range(K)]
+        return update_members(part, learner, objective=ClipObjective(), coef=torch.tensor([0.2, 0.1]),
+                              settings=settings, permutations=[lambda n, g=g: torch.randperm(n, generator=g)
+                                                               for g in gens])
+
+    fused, plain = run(a, True), run(b, False)
+    for f, p in zip(fused, plain):
+        assert f.nonfinite is None and p.nonfinite is None
+        for key in f.stats:
+            assert f.stats[key] == pytest.approx(p.stats[key], rel=1e-4, abs=1e-6), key
+    torch.testing.assert_close(a.net.flat, b.net.flat, rtol=1e-5, atol=1e-6)
+    assert not torch.equal(a.net.flat, _learner(discrete, K).net.flat), "the update must have moved the weights"
