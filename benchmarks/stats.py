@@ -1,10 +1,18 @@
-"""Statistics for the report, in the style of rliable (Agarwal et al., 2021), written from the
+"""Statistics for the report, as rliable (Agarwal et al., 2021) computes them, written from the
 definitions: interquartile mean, stratified bootstrap confidence intervals, probability of
 improvement, performance profiles; plus the paper's Wilcoxon test where n allows.
+``tests/test_rliable.py`` checks each against rliable itself on the committed results.
 
 Scores are normalised per task before aggregating: ``(R - R_low) / (R_high - R_low)`` with
 ``R_low`` the mean initial return of all runs of the task and ``R_high`` the best final return
 any run of the task reached, so 0 = where training starts and 1 = the best seen.
+
+Scores come as ``{task: [score of each run]}`` rather than rliable's ``(num_runs, num_tasks)``
+matrix, so a task may have fewer runs than another (a crashed seed, a suite that gave one task
+more seeds). Where it does, the aggregates pool runs: every run weighs the same, so a task with
+more runs weighs more, which is what rliable's own functions do when handed the pooled runs (its
+``aggregate_iqm`` flattens its matrix, and its bootstrap takes per-task arrays of different
+lengths as independent samples). With equal counts the two layouts give the same numbers.
 """
 
 from __future__ import annotations
@@ -19,21 +27,26 @@ __all__ = ["iqm", "stratified_bootstrap_ci", "probability_of_improvement", "perf
 
 
 def iqm(x: Sequence[float]) -> float:
-    """Mean of the middle 50% (scipy's trim_mean(x, 0.25), with fractional trimming)."""
-    a = np.sort(np.asarray(x, float))
+    """Interquartile mean: sort, drop ``floor(n / 4)`` runs from each end, average the rest.
+
+    This is ``scipy.stats.trim_mean(x, 0.25)``, which rliable's ``aggregate_iqm`` calls, so our
+    IQM is the number rliable prints. When ``n`` is not a multiple of 4 it keeps slightly more
+    than the middle 50% (4 of 6 runs, 6 of 9); we keep rliable's rule rather than trimming
+    fractionally, so that an IQM here compares with IQMs published with rliable.
+    """
+    a = np.sort(np.asarray(x, float).ravel())
     n = len(a)
     if n == 0:
         return float("nan")
-    lo, hi = 0.25 * n, 0.75 * n
-    # weight each sorted element by how much of it lies inside [lo, hi]
-    idx = np.arange(n)
-    w = np.clip(np.minimum(idx + 1, hi) - np.maximum(idx, lo), 0, 1)
-    return float((a * w).sum() / w.sum())
+    k = n // 4
+    return float(a[k:n - k].mean())
 
 
 def stratified_bootstrap_ci(scores: dict[str, Sequence[float]], stat=iqm, reps: int = 2000,
                             alpha: float = 0.05, seed: int = 0) -> tuple[float, float, float]:
-    """(point, low, high): resample runs with replacement *within each task*, pool, apply stat."""
+    """(point, low, high): resample runs with replacement *within each task*, pool, apply stat;
+    the interval is the percentile one (rliable's default ``method='percentile'``), ``alpha``
+    split evenly between the tails, quantiles interpolated linearly as ``np.percentile`` does."""
     rng = np.random.default_rng(seed)
     tasks = [np.asarray(v, float) for v in scores.values() if len(v)]
     if not tasks:
@@ -46,8 +59,9 @@ def stratified_bootstrap_ci(scores: dict[str, Sequence[float]], stat=iqm, reps: 
 
 
 def probability_of_improvement(x: dict[str, Sequence[float]], y: dict[str, Sequence[float]]) -> float:
-    """P(X > Y): per task, the fraction of (x run, y run) pairs where x wins (ties count 1/2),
-    averaged over the tasks both have."""
+    """P(X > Y): per task, the fraction of (x run, y run) pairs where x wins (ties count 1/2:
+    the Mann-Whitney U of x over ``n_x n_y``, as rliable computes it), averaged over the tasks
+    both have (rliable's matrices must hold the same tasks; here a task only one has is left out)."""
     per_task = []
     for task in x:
         if task not in y or not len(x[task]) or not len(y[task]):
@@ -59,7 +73,8 @@ def probability_of_improvement(x: dict[str, Sequence[float]], y: dict[str, Seque
 
 
 def performance_profile(scores: Sequence[float], taus: Sequence[float]) -> list[float]:
-    """Fraction of runs whose normalised score exceeds each tau."""
+    """Fraction of runs whose normalised score is strictly above each tau (rliable's score
+    distribution, ``create_performance_profile``'s default)."""
     s = np.asarray(scores, float)
     return [float((s > t).mean()) if len(s) else float("nan") for t in taus]
 
