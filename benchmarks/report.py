@@ -407,6 +407,18 @@ def _version_lines(manifest: dict[str, Any], rows: list[dict[str, Any]]) -> list
     return lines
 
 
+def _commit_lines(rows: list[dict]) -> list[str]:
+    """Which commit trained how many runs, from the summaries that record it (a suite resumed
+    on newer code mixes commits; summaries written before runs recorded theirs say nothing)."""
+    counts: dict[str, int] = defaultdict(int)
+    for r in rows:
+        if r.get("commit"):
+            counts[r["commit"]] += 1
+    if not counts:
+        return []
+    return ["- runs per commit: " + ", ".join(f"`{c}` {n}" for c, n in sorted(counts.items()))]
+
+
 def _threshold_dynamics(by_task: dict[str, list[dict]], order: list[str]) -> list[str]:
     """How the threshold moved (summaries that record ``epsilon_jump_rate``; absent before)."""
     ok = {t: [r for r in rs if r["status"] == "ok" and r.get("epsilon_jump_rate") is not None]
@@ -480,6 +492,7 @@ def build_report(results: str | Path, out: str | Path | None = None) -> Path:
         + "".join(f", resumed at `{r['commit']}`" + (f" with `{r['command']}`" if r.get("command") else "")
                   for r in manifest.get("resumed", [])),
         f"- machine: {manifest.get('machine', {})}",
+        *_commit_lines(rows),
         *_version_lines(manifest, rows),
         f"- runs: {sum(r['status'] == 'ok' for r in rows)} finished, "
         f"{sum(r['status'] != 'ok' for r in rows)} crashed, over {len(by_task)} tasks",

@@ -435,10 +435,12 @@ def run_specs(specs: list[RunSpec], results: str | os.PathLike[str], *, jobs: in
                 continue
         todo.append(spec)
     groups = group_specs(todo, population)
+    commit = git_commit()  # the code every run launched from here trains with
     print(f"{len(done)} runs already finished, {len(todo)} to run in {len(groups)} processes "
           f"({backend}, {jobs} at a time)", flush=True)
 
     def record(spec: RunSpec, summary: dict[str, Any]) -> None:
+        summary.setdefault("commit", commit)
         tmp = summary_path(results, spec).with_suffix(".tmp")
         tmp.write_text(json.dumps(summary) + "\n")
         os.replace(tmp, summary_path(results, spec))
