@@ -440,7 +440,7 @@ def _threshold_dynamics(by_task: dict[str, list[dict]], order: list[str]) -> lis
             dg = _digits(*finals) if finals else 1
             lo = statistics.median(r["epsilon_range"][0] for r in mr)
             hi = statistics.median(r["epsilon_range"][1] for r in mr)
-            std = statistics.stdev(finals) if len(finals) > 1 else 0.0
+            std = statistics.pstdev(finals) if len(finals) > 1 else 0.0
             lines.append(f"| {m} | {len(mr)} | {_fmt(statistics.fmean(finals), dg) if finals else '–'} ± "
                          f"{_fmt(std, dg)} | {_fmt(statistics.fmean(r['final_phase_std'] for r in mr), dg)} | "
                          f"{lo:.3f}–{hi:.3f} | {statistics.fmean(r['epsilon_jump_rate'] for r in mr):.3f} |")
