@@ -198,6 +198,30 @@ def _plot_task(ts: TaskStats, methods: list[str], fig_dir: Path) -> list[str]:
         plt.close(fig)
         files.append(name)
 
+    clip_runs = [r for r in ts.ok if r.get("clip_fraction_curve")]
+    if clip_runs:
+        keys = sorted({k for r in clip_runs for k in r["clip_fraction_curve"]},
+                      key=lambda k: (k != "clip_fraction", k))
+        fig, axes = plt.subplots(1, len(keys), figsize=(min(4.2 * len(keys), 16), 3.6), squeeze=False)
+        for ax, k in zip(axes[0], keys):
+            for m in methods:
+                curves = [r["clip_fraction_curve"][k] for r in ts.by_method.get(m, [])
+                          if r.get("clip_fraction_curve", {}).get(k)]
+                if not curves:
+                    continue
+                grid = np.linspace(0, min(c[-1][0] for c in curves), 100)
+                ys = np.array([np.interp(grid, [p[0] for p in c], [p[1] for p in c]) for c in curves])
+                ax.plot(grid, ys.mean(0), label=f"{m} (n={len(curves)})")
+            who = "all samples" if k == "clip_fraction" else k.split("/", 1)[1]
+            ax.set(title=f"{ts.task}: clip fraction, {who}", xlabel="env steps", ylabel="share clipped")
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize=6)
+        fig.tight_layout()
+        name = f"{ts.task.replace('/', '_')}_clip_fraction.png"
+        fig.savefig(fig_dir / name, dpi=110)
+        plt.close(fig)
+        files.append(name)
+
     if ts.kind == "lm":
         fig, ax = plt.subplots(figsize=(6, 3.6))
         for m in methods:

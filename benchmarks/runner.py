@@ -143,6 +143,9 @@ def summarize_run(run_dir: Path) -> dict[str, Any]:
                           for k in sorted({k for r in rows for k in r if k == "clip_fraction"
                                            or k.startswith("clip_fraction/")})
                           if (v := [r[k] for r in rows if r.get(k) is not None])},
+        "clip_fraction_curve": {k: _downsample([[r["global_step"], r[k]] for r in rows if r.get(k) is not None])
+                                for k in sorted({k for r in rows for k in r if k == "clip_fraction"
+                                                 or k.startswith("clip_fraction/")})},
         "approx_kl": _downsample([[r["global_step"], r["approx_kl"]] for r in rows if r.get("approx_kl") is not None]),
     }
 

@@ -39,6 +39,7 @@ def test_paper_suite_smoke_runs_and_reports(tmp_path):
     for task in suites.SUITES["paper"].tasks:
         assert f"### {task}" in report
         assert (results / "figures" / f"{task}_curves.png").is_file()
+        assert (results / "figures" / f"{task}_clip_fraction.png").is_file()
     assert "## The paper's claims" in report and "29.1% faster convergence" in report
     assert "IQM" in report and (results / "figures" / "performance_profiles.png").is_file()
     # the manifest and the report say which package versions and env ids the runs used
@@ -228,6 +229,11 @@ def test_marl_suite_records_the_env_version_each_run_resolved(tmp_path):
     (summary,) = [json.loads(p.read_text()) for p in (results / "summaries").glob("*.json")]
     assert summary["status"] == "ok" and summary["env"] == resolve_env_path("mpe2.simple_spread")
     assert f"simple_spread = `{summary['env']}`" in (results / "report.md").read_text()
+    # how often the clip binds, per agent, over training: in the summary and drawn in the report
+    agents = [k for k in summary["clip_fraction_curve"] if k.startswith("clip_fraction/")]
+    assert len(agents) == 3 and all(len(summary["clip_fraction_curve"][k]) > 1 for k in agents)
+    assert (results / "figures" / "simple_spread_clip_fraction.png").is_file()
+    assert "simple_spread_clip_fraction.png" in (results / "report.md").read_text()
 
 
 def test_every_method_but_the_reference_gets_claim_rows_against_its_baselines(tmp_path):
