@@ -453,11 +453,18 @@ def _threshold_dynamics(by_task: dict[str, list[dict]], order: list[str]) -> lis
              "Jump rate: the share of iterations whose epsilon moved by more than half the range the "
              "run's epsilon covered (bang-bang switching scores high, a gradual trace near 0); mean "
              "over seeds. Range: the median over seeds of the lowest and highest epsilon.", ""]
+    rho_cols = any(r.get("reward_term") for rs in ok.values() for r in rs)
+    if rho_cols:
+        lines += ["Reward term (PPO-BR's rho_t, once it switches on): *graded* = share of iterations "
+                  "with 0.05 < rho < 0.95 (a gradual contraction; a bang-bang term sits at 0 or 1), "
+                  "*flips* = share of iterations where rho moves by more than 0.5, *mean rho*; mean "
+                  "over seeds, – for schedules without a reward term.", ""]
     for task, rs in ok.items():
         if not rs:
             continue
+        extra_head, extra_rule = (" rho graded | rho flips | mean rho |", "---|---|---|") if rho_cols else ("", "")
         lines += [f"### {task}", "", "| method | n | final return (mean ± std) | final-phase std | "
-                  "epsilon range | jump rate |", "|---|---|---|---|---|---|"]
+                  "epsilon range | jump rate |" + extra_head, "|---|---|---|---|---|---|" + extra_rule]
         for m in [m for m in order if any(r["method"] == m for r in rs)]:
             mr = [r for r in rs if r["method"] == m]
             finals = [r["final_return"] for r in mr if r.get("final_return") is not None]
@@ -467,9 +474,18 @@ def _threshold_dynamics(by_task: dict[str, list[dict]], order: list[str]) -> lis
             std = statistics.pstdev(finals) if len(finals) > 1 else 0.0
             lines.append(f"| {m} | {len(mr)} | {_fmt(statistics.fmean(finals), dg) if finals else '–'} ± "
                          f"{_fmt(std, dg)} | {_fmt(statistics.fmean(r['final_phase_std'] for r in mr), dg)} | "
-                         f"{lo:.3f}–{hi:.3f} | {statistics.fmean(r['epsilon_jump_rate'] for r in mr):.3f} |")
+                         f"{lo:.3f}–{hi:.3f} | {statistics.fmean(r['epsilon_jump_rate'] for r in mr):.3f} |"
+                         + (_rho_cells(mr) if rho_cols else ""))
         lines.append("")
     return lines
+
+
+def _rho_cells(runs: list[dict]) -> str:
+    terms = [r["reward_term"] for r in runs if r.get("reward_term")]
+    if not terms:
+        return " – | – | – |"
+    return "".join(f" {statistics.fmean(t[k] for t in terms):.2f} |" if k != "flip_rate" else
+                   f" {statistics.fmean(t[k] for t in terms):.3f} |" for k in ("graded", "flip_rate", "mean"))
 
 
 def _clip_binding(by_task: dict[str, list[dict]], order: list[str]) -> list[str]:

@@ -92,6 +92,24 @@ def _downsample(points: list[list[float]], n: int = CURVE_POINTS) -> list[list[f
     return [points[round(i * step)] for i in range(n)]
 
 
+def reward_term_stats(rho: list[float | None]) -> dict[str, float] | None:
+    """How PPO-BR's reward term rho_t behaved once it switched on (its first non-zero value):
+    the share of those iterations with rho strictly inside (0.05, 0.95) (``graded``: a gradual
+    contraction; a bang-bang term sits at 0 or 1), the share of steps where it moved by more
+    than 0.5 from one iteration to the next (``flip_rate``), and its mean. None for schedules
+    without a reward term."""
+    vals = [v for v in rho if v is not None]
+    on = next((i for i, v in enumerate(vals) if v > 0), None)
+    if on is None:
+        return None
+    act = vals[on:]
+    flips = [abs(b - a) > 0.5 for a, b in zip(act, act[1:])]
+    return {"active_share": len(act) / len(vals),
+            "graded": statistics.fmean(0.05 < v < 0.95 for v in act),
+            "flip_rate": statistics.fmean(flips) if flips else 0.0,
+            "mean": statistics.fmean(act)}
+
+
 def summarize_run(run_dir: Path) -> dict[str, Any]:
     """The numbers the report needs, computed from metrics.jsonl (curves downsampled)."""
     from ppobr.runlog import read_metrics
@@ -115,6 +133,7 @@ def summarize_run(run_dir: Path) -> dict[str, Any]:
     eps = [r["epsilon"] for r in rows if r.get("epsilon") is not None]
     span = max(eps) - min(eps) if eps else 0.0
     jumps = [abs(b - a) > 0.5 * span for a, b in zip(eps, eps[1:])] if span > 0 else []
+    reward_term = reward_term_stats([r.get("epsilon_rho") for r in rows])
     env = None  # the env the run actually used (a multi-agent name resolves to its newest _vN)
     if (Path(run_dir) / "config.json").is_file():
         env = json.loads((Path(run_dir) / "config.json").read_text()).get("env")
@@ -135,6 +154,7 @@ def summarize_run(run_dir: Path) -> dict[str, Any]:
         # one iteration to the next (bang-bang switching scores high, a gradual trace near 0)
         "epsilon_range": [min(eps), max(eps)] if eps else None,
         "epsilon_jump_rate": statistics.fmean(jumps) if jumps else (0.0 if eps else None),
+        "reward_term": reward_term,
         "curve": _downsample(curve),
         "epsilon": {k: _downsample([[r["global_step"], r[k]] for r in rows if r.get(k) is not None])
                     for k in eps_keys},

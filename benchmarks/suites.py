@@ -109,11 +109,11 @@ GYM_METHODS = {
                role="alternative", versus=("ppo",)),
         Method("kl-ppo", "gym", ("--schedule", "kl"), "adaptive KL penalty, no clipping",
                role="alternative", versus=("ppo",)),
-        # the open-point sweep: PPO-BR's reward-term temperature tau and smoothing window k
-        # (ppobr-plateau is tau 0.05, window 10)
+        # the open-point sweep: PPO-BR's reward-term temperature tau and smoothing window k,
+        # every pair spelled out (the default has moved once; the sweep's names never do)
         *[Method(f"ppobr-tau{tau:g}-w{w}", "gym", ("--schedule", f"ppobr:temperature={tau:g},window={w}"),
                  f"sweep: PPO-BR with tau = {tau:g}, window = {w}", role="ablation", versus=("ppo",))
-          for tau in SWEEP_TAUS for w in SWEEP_WINDOWS if (tau, w) != (0.05, 10)],
+          for tau in SWEEP_TAUS for w in SWEEP_WINDOWS],
     ]
 }
 MARL_METHODS = {
@@ -270,8 +270,8 @@ class Suite:
     description: str = ""
 
 
-SWEEP_METHODS = ("ppo", "ppobr-plateau", *(m for m in GYM_METHODS if m.startswith("ppobr-tau")))
-_ALL_GYM = tuple(m for m in GYM_METHODS if m not in SWEEP_METHODS[2:])
+SWEEP_METHODS = ("ppo", *(m for m in GYM_METHODS if m.startswith("ppobr-tau")))
+_ALL_GYM = tuple(m for m in GYM_METHODS if m not in SWEEP_METHODS[1:])
 SUITES: dict[str, Suite] = {s.name: s for s in [
     Suite("paper", ("CartPole-v1", "LunarLander-v3", "Hopper-v5", "HalfCheetah-v5", "Walker2d-v5",
                     "Humanoid-v5", "Pong"),

@@ -321,8 +321,10 @@ class PPOBRSchedule(Schedule):
         contraction: ``"plateau"`` (contract as progress stalls, the described behaviour) or
             ``"progress"`` (Eq. 6 literally: contract while returns rise).
         temperature: tau of ``psi(x) = 1 - exp(-x / tau)`` on the range-normalised change
-            ``x``; 0.05 means a rise of 5% of the observed return range over ``window``
-            iterations counts as ~63% of full progress.
+            ``x``; 0.2 means a rise of 20% of the observed return range over ``window``
+            iterations counts as ~63% of full progress. Chosen by the tau x window sweep
+            (``benchmarks/results/sweep``): at 0.05 (the first default) psi saturates and rho
+            is bang-bang, 0 or 1; at 0.2 it is graded; at 0.5 or more it stays near 1.
         return_scale_floor: smallest return range used to normalise ``dR`` (avoids 0/0 on
             constant returns).
     """
@@ -339,7 +341,7 @@ class PPOBRSchedule(Schedule):
         eps_min: float | None = None,
         eps_max: float | None = None,
         contraction: str = "plateau",
-        temperature: float = 0.05,
+        temperature: float = 0.2,
         return_scale_floor: float = 1e-8,
     ) -> None:
         super().__init__()
