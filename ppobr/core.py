@@ -648,6 +648,33 @@ class BaseTrainer:
             path = self.run.latest_checkpoint
         return save_checkpoint(path, self.state_payload())
 
+    schedules_from_config = True
+    """Whether :attr:`schedules` were built from the config's ``schedule`` (not handed in)."""
+
+    def _keep_trained_schedule_params(self, states: list[dict[str, Any]], path: Any) -> None:
+        """A run resumes with the schedule it was trained with. When a default of the schedule
+        changed since the run was written (PPO-BR's tau went from 0.05 to 0.2) and ``--schedule``
+        did not set that parameter, the checkpoint's parameters win, with one warning; a
+        parameter the user set that differs stays an error (in ``load_state_dict``)."""
+        if not self.schedules_from_config:
+            return
+        from ppobr.schedules import schedule_from_state
+
+        for i, (sched, state) in enumerate(zip(self.schedules, states)):
+            changed = _differing_defaults(self.cfg, sched, state)
+            if not changed:
+                continue
+            self.schedules[i] = schedule_from_state(state)
+            if i == 0:
+                import warnings
+
+                warnings.warn(
+                    f"{path} was trained with schedule parameters "
+                    + ", ".join(f"{k}={state['params'][k]!r}" for k in changed)
+                    + " (today's defaults: " + ", ".join(f"{k}={sched.params()[k]!r}" for k in changed)
+                    + "); the run resumes with the parameters it was trained with",
+                    RuntimeWarning, stacklevel=3)
+
     def load_for_resume(self, path: str | os.PathLike[str]) -> None:
         """Restore everything :meth:`state_payload` wrote, into the live objects (so a
         user's own schedule objects resume too)."""
@@ -657,6 +684,7 @@ class BaseTrainer:
         if len(ck["schedules"]) != len(self.schedules):
             raise CheckpointError(f"{path} has {len(ck['schedules'])} schedule(s); this run has "
                                   f"{len(self.schedules)}")
+        self._keep_trained_schedule_params(ck["schedules"], path)
         try:
             self.model.load_state_dict(ck["model"])
             self.optimizer.load_state_dict(ck["optimizer"])
@@ -678,6 +706,24 @@ class BaseTrainer:
             raise CheckpointError(
                 f"{path} does not match this run ({type(exc).__name__}: "
                 f"{str(exc).splitlines()[0] if str(exc) else ''})") from None
+
+
+def _differing_defaults(cfg: Any, sched: Any, state: dict[str, Any]) -> list[str] | None:
+    """The parameters in which a schedule built from ``cfg`` differs from the checkpoint's
+    ``state`` only because a default changed (none of them set by ``--schedule``), or None when
+    the difference is the user's (or the types differ): then the usual mismatch error stands."""
+    params = getattr(sched, "params", None)
+    if not callable(params) or not isinstance(state, dict) or state.get("type") != getattr(sched, "name", None):
+        return None
+    saved, now = state.get("params"), params()
+    if not isinstance(saved, dict) or saved.keys() != now.keys() or saved == now:
+        return None
+    try:
+        explicit = set(cfg.schedule_spec().params)
+    except (AttributeError, ValueError):
+        return None
+    changed = [k for k in now if saved[k] != now[k]]
+    return None if any(k in explicit for k in changed) else changed
 
 
 def extend_if_asked(run: RunDir, cfg: Any) -> Any:

@@ -252,3 +252,39 @@ def test_runs_written_before_the_shared_core_evaluate_resume_and_extend(kind, tm
     assert rc == 0, capsys.readouterr().err
     rows = read_metrics(run)
     assert [r["iteration"] for r in rows] == [3, 4]  # continued after the old run's two iterations
+
+
+def _patch_checkpoint_temperature(run, value):
+    from ppobr.checkpoint import load_checkpoint, save_checkpoint
+
+    path = run / "checkpoints" / "latest.pt"
+    ck = load_checkpoint(path)
+    ck["schedules"][0]["params"]["temperature"] = value
+    save_checkpoint(path, ck)
+
+
+@pytest.mark.parametrize("spec,keeps", [("ppobr", True), ("ppobr:temperature=0.2", False)])
+def test_resume_keeps_the_schedule_a_run_was_trained_with(spec, keeps, tmp_path):
+    # a run written when a schedule default was different (tau was 0.05 before the sweep) resumes
+    # with its own parameters; a parameter the user set on the command line is never overridden
+    from ppobr.checkpoint import CheckpointError
+    from ppobr.ppo import PPOConfig, PPOTrainer
+
+    kw = dict(env="CartPole-v1", schedule=spec, num_envs=2, num_steps=32, num_minibatches=2, update_epochs=1,
+              hidden_sizes=(8,), run_dir=str(tmp_path / "r"), progress=False, tensorboard=False, seed=1)
+    first = PPOTrainer(PPOConfig(total_timesteps=128, **kw))
+    first.train()
+    first.close()
+    _patch_checkpoint_temperature(tmp_path / "r", 0.05)
+    cfg = PPOConfig(total_timesteps=256, resume=True, **kw)
+    if keeps:
+        with pytest.warns(RuntimeWarning, match=r"trained with schedule parameters temperature=0\.05 "
+                                                r"\(today's defaults: temperature=0\.2\)"):
+            resumed = PPOTrainer(cfg)
+        assert resumed.schedule.params()["temperature"] == 0.05
+        resumed.train()
+        assert resumed.global_step == 256
+        resumed.close()
+    else:
+        with pytest.raises(CheckpointError, match="schedule state was saved with params"):
+            PPOTrainer(cfg)

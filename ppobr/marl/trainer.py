@@ -96,6 +96,7 @@ class MARLTrainer(BaseTrainer):
         self.value_norm = ValueNorm(A, shared=cfg.share_parameters, enabled=cfg.value_norm)
         self.objective = make_objective(cfg.objective, kl_target=cfg.kl_target, kl_beta=cfg.kl_beta)
         self.schedules: list[EpsilonSchedule] = self._build_schedules(schedule)
+        self.schedules_from_config = schedule is None
         self._init_counters()
         self.run = RunDir(cfg.run_dir) if cfg.run_dir else None
         if cfg.resume:

@@ -119,6 +119,7 @@ class PPOTrainer(BaseTrainer):
         self.run = RunDir(cfg.run_dir)
         self._prepare_run_dir()
         self.schedules = [build_schedule(cfg) if schedule is None else as_schedule(schedule)]
+        self.schedules_from_config = schedule is None
         self.objective = make_objective(cfg.objective, kl_target=cfg.kl_target, kl_beta=cfg.kl_beta)
 
         random.seed(cfg.seed)
