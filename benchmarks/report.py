@@ -150,7 +150,14 @@ def _plot_task(ts: TaskStats, methods: list[str], fig_dir: Path) -> list[str]:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    files = []
+    files: list[str] = []
+
+    def save(fig, name: str) -> None:
+        fig.tight_layout()
+        fig.savefig(fig_dir / name, dpi=110)
+        plt.close(fig)
+        files.append(name)
+
     fig, (ax_r, ax_e) = plt.subplots(1, 2, figsize=(11, 4))
     for m in methods:
         runs = ts.by_method.get(m, [])
@@ -171,11 +178,7 @@ def _plot_task(ts: TaskStats, methods: list[str], fig_dir: Path) -> list[str]:
     for ax in (ax_r, ax_e):
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
-    fig.tight_layout()
-    name = f"{ts.task.replace('/', '_')}_curves.png"
-    fig.savefig(fig_dir / name, dpi=110)
-    plt.close(fig)
-    files.append(name)
+    save(fig, f"{ts.task.replace('/', '_')}_curves.png")
 
     agent_runs = [r for r in ts.ok if any(k.startswith("epsilon/") for k in r.get("epsilon", {}))]
     if agent_runs:
@@ -192,11 +195,7 @@ def _plot_task(ts: TaskStats, methods: list[str], fig_dir: Path) -> list[str]:
             ax.set(title=f"{m} seed {r['seed']}", xlabel="env steps", ylabel="epsilon per agent")
             ax.grid(alpha=0.3)
             ax.legend(fontsize=6)
-        fig.tight_layout()
-        name = f"{ts.task.replace('/', '_')}_agent_epsilon.png"
-        fig.savefig(fig_dir / name, dpi=110)
-        plt.close(fig)
-        files.append(name)
+        save(fig, f"{ts.task.replace('/', '_')}_agent_epsilon.png")
 
     clip_runs = [r for r in ts.ok if r.get("clip_fraction_curve")]
     if clip_runs:
@@ -216,11 +215,7 @@ def _plot_task(ts: TaskStats, methods: list[str], fig_dir: Path) -> list[str]:
             ax.set(title=f"{ts.task}: clip fraction, {who}", xlabel="env steps", ylabel="share clipped")
             ax.grid(alpha=0.3)
             ax.legend(fontsize=6)
-        fig.tight_layout()
-        name = f"{ts.task.replace('/', '_')}_clip_fraction.png"
-        fig.savefig(fig_dir / name, dpi=110)
-        plt.close(fig)
-        files.append(name)
+        save(fig, f"{ts.task.replace('/', '_')}_clip_fraction.png")
 
     if ts.kind == "lm":
         fig, ax = plt.subplots(figsize=(6, 3.6))
@@ -231,11 +226,7 @@ def _plot_task(ts: TaskStats, methods: list[str], fig_dir: Path) -> list[str]:
         ax.set(title=f"{ts.task}: approx KL (seed 1)", xlabel="iteration", ylabel="approx KL")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
-        fig.tight_layout()
-        name = f"{ts.task}_kl.png"
-        fig.savefig(fig_dir / name, dpi=110)
-        plt.close(fig)
-        files.append(name)
+        save(fig, f"{ts.task}_kl.png")
     return files
 
 
