@@ -340,6 +340,109 @@ def _aggregate_table(task_stats: dict[str, TaskStats], norm_scores: dict[str, di
     return lines
 
 
+# the four claims pooled over tasks: what each run contributes, and which direction is better
+_POOLED = (
+    ("higher final return (Table III)", "normalised final return", +1),
+    ("29.1% faster convergence", "convergence step / budget (not converged = 1)", -1),
+    ("2.3x lower reward variance", "final-phase std / (R_high - R_low)", -1),
+    ("< 2% runtime overhead", "threshold rule's share of training time", -1),
+)
+
+
+def _run_measures(ts: TaskStats, run: dict) -> dict[str, float | None]:
+    """One run's number for each pooled claim, on a scale comparable across tasks."""
+    span = ts.r_high - ts.r_low
+    conv = ts.conv(run)
+    budget = run.get("global_step") or 0
+    return {
+        _POOLED[0][0]: ts.norm(run["final_return"]),
+        # a run that never converges counts as the whole budget: censored, so conservative
+        _POOLED[1][0]: (min(1.0, conv / budget) if conv is not None else 1.0) if budget else None,
+        _POOLED[2][0]: run["final_phase_std"] / span if span > 0 else None,
+        _POOLED[3][0]: run.get("schedule_share"),
+    }
+
+
+def _pooled_verdict(claim: str, effect: float, p: float | None) -> str:
+    """win / partial / loss only when the paired test separates the methods (p < 0.05)."""
+    if p is None:
+        return "inconclusive (too few pairs)"
+    if p >= 0.05:
+        return "tie (not significant)"
+    if claim.startswith("higher"):
+        return "win" if effect > 0 else "loss"
+    target = 2.3 if claim.startswith("2.3x") else 29.1
+    better = effect > 1 if claim.startswith("2.3x") else effect > 0
+    return "win" if effect >= target else "partial" if better else "loss"
+
+
+def _pooled_claims(task_stats: dict[str, TaskStats], method_order: list[str]) -> list[str]:
+    """The paper's four claims pooled over every task: per method and baseline, IQM with
+    stratified-bootstrap CI of each side, the effect, P(method better) and the paired Wilcoxon."""
+    measures: dict[str, dict[str, dict[str, dict[int, float]]]] = defaultdict(lambda: defaultdict(dict))
+    for task, ts in task_stats.items():
+        for m, runs in ts.by_method.items():
+            for r in runs:
+                for claim, value in _run_measures(ts, r).items():
+                    if value is not None:
+                        measures[claim][m].setdefault(task, {})[r["seed"]] = value
+    present = [m for m in method_order if m in measures[_POOLED[0][0]]]
+    pairs = [(m, _baseline(m)) for m in present if _baseline(m) in present]
+    pairs += [(m, b) for m, b in comparisons(present) if b != _baseline(m)]
+    if not pairs:
+        return []
+    lines = ["## The paper's claims, pooled over tasks", "",
+             "Each run gives one number per claim, on a scale that pools across tasks: "
+             + "; ".join(f"*{c.split(' (')[0]}*: {how} ({'higher' if s > 0 else 'lower'} is better)"
+                         for c, how, s in _POOLED)
+             + ". IQM with a 95% stratified bootstrap CI per method; *P(better)* is the probability "
+             "that a run of the method beats a run of the baseline (rliable's probability of "
+             "improvement, taken in the claim's direction); Wilcoxon pairs runs by task and seed. "
+             "A verdict other than tie needs p < 0.05; *win* also needs the paper's size (2.3x, "
+             "29.1%); overhead is judged on the slowest run.", "",
+             "| claim | method vs baseline | tasks | runs | method: IQM [95% CI] | baseline: IQM [95% CI] "
+             "| effect | P(better) | Wilcoxon (paired by task, seed) | verdict |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for claim, _how, sign in _POOLED:
+        for m, b in pairs:
+            xs, ys = measures[claim].get(m, {}), measures[claim].get(b, {})
+            tasks = sorted(set(xs) & set(ys))
+            if not tasks:
+                continue
+            sx = {t: [sign * v for v in xs[t].values()] for t in tasks}
+            sy = {t: [sign * v for v in ys[t].values()] for t in tasks}
+            raw_x = {t: list(xs[t].values()) for t in tasks}
+            raw_y = {t: list(ys[t].values()) for t in tasks}
+            (px, lx, hx), (py, ly, hy) = (stats.stratified_bootstrap_ci(raw_x), stats.stratified_bootstrap_ci(raw_y))
+            poi = stats.probability_of_improvement(sx, sy)
+            a = [xs[t][s] for t in tasks for s in sorted(set(xs[t]) & set(ys[t]))]
+            c = [ys[t][s] for t in tasks for s in sorted(set(xs[t]) & set(ys[t]))]
+            p, n = stats.paired_wilcoxon(a, c)
+            wil = f"{_p(p)} (n={n})" if p is not None else f"n={n} too small"
+            digits = 2
+            if claim.startswith("higher"):
+                effect, cell = px - py, f"{px - py:+.2f}"
+            elif claim.startswith("29.1"):
+                effect = (py - px) / py * 100 if py > 0 else 0.0
+                cell = f"{effect:+.1f}% faster"
+            elif claim.startswith("2.3x"):
+                effect = py / px if px > 0 else float("inf")
+                cell = f"{effect:.2f}x lower" if effect >= 1 else f"{1 / effect:.2f}x higher"
+                digits = 3
+            else:
+                worst = max(v for t in tasks for v in xs[t].values())
+                effect = (worst - py) / max(1e-12, 1 - worst) * 100
+                cell = f"{effect:+.3f}% (slowest run)"
+                px, lx, hx, py, ly, hy = (v * 100 for v in (px, lx, hx, py, ly, hy))
+                digits = 3
+            verdict = ("win" if effect < 2 else "loss") if claim.startswith("<") else _pooled_verdict(claim, effect, p)
+            unit = "%" if claim.startswith("<") else ""
+            lines.append(f"| {claim} | {m} vs {b} | {len(tasks)} | {sum(len(xs[t]) for t in tasks)} vs "
+                         f"{sum(len(ys[t]) for t in tasks)} | {px:.{digits}f}{unit} [{lx:.{digits}f}, {hx:.{digits}f}] "
+                         f"| {py:.{digits}f}{unit} [{ly:.{digits}f}, {hy:.{digits}f}] | {cell} | {poi:.2f} | {wil} | {verdict} |")
+    return lines + [""]
+
+
 def summary_table(results_dirs: list[str | Path]) -> str:
     """One Markdown table over several results directories: each method vs what it is compared
     against (``Method.versus``).
@@ -582,6 +685,7 @@ def build_report(results: str | Path, out: str | Path | None = None) -> Path:
     lines += _aggregate_table(task_stats, norm_scores, method_order)
     prof = _profile_figure(norm_scores, fig_dir)
     lines += ["", f"![performance profiles](figures/{prof})", ""]
+    lines += _pooled_claims(task_stats, method_order)
     out_path = Path(out) if out else results / "report.md"
     out_path.write_text("\n".join(lines) + "\n")
     return out_path

@@ -294,3 +294,54 @@ def test_power_of_the_report_tests():
     assert power.pooled_wilcoxon_power(10, 4, 0.75, 1000, rng) > power.mann_whitney_power(10, 0.75, 1000, rng)
     out = power.table([5, 10], 4, 200)
     assert "| Mann-Whitney, one task | 10 |" in out and "Wilcoxon, 4 tasks pooled" in out
+
+
+def _fake_run(task, method, seed, final, conv_at, phase_std, share=1e-5, budget=1000):
+    """A summary whose smoothed return climbs linearly to ``final`` by ``conv_at`` (None: it
+    stays at 0 the whole run, never converging)."""
+    steps = range(0, budget + 1, 100)
+    curve = [[s, 0.0 if conv_at is None else final * min(1.0, s / conv_at)] for s in steps]
+    return {"task": task, "task_kind": "gym", "status": "ok", "method": method, "seed": seed,
+            "final_return": final if conv_at is not None else 0.0, "initial_return": 0.0,
+            "curve": curve, "final_phase_std": phase_std, "global_step": budget,
+            "steps_per_second": 100.0, "schedule_share": share}
+
+
+def test_pooled_claims_pool_every_task_and_read_each_claim_in_its_direction():
+    from benchmarks.report import TaskStats, _pooled_claims
+
+    runs = {t: [] for t in ("A", "B")}
+    for t, scale in (("A", 1.0), ("B", 100.0)):
+        for seed in range(1, 5):
+            runs[t].append(_fake_run(t, "ppo", seed, scale * (1 + seed / 100), 800, 0.3 * scale))
+            # better on every claim: higher return, converged at 300 not 800, 3x less fluctuation
+            runs[t].append(_fake_run(t, "ppobr-plateau", seed, scale * (2 + seed / 100), 300, 0.1 * scale,
+                                     share=2e-5))
+    rows = {ln.split(" | ")[0][2:]: ln.split(" | ") for ln in _pooled_claims(
+        {t: TaskStats(t, rs) for t, rs in runs.items()}, ["ppo", "ppobr-plateau"]) if ln.startswith("| ")
+        and "vs ppo |" in ln}
+    assert set(rows) == {"higher final return (Table III)", "29.1% faster convergence",
+                         "2.3x lower reward variance", "< 2% runtime overhead"}
+    for claim, cols in rows.items():
+        assert cols[2] == "2" and cols[3] == "8 vs 8", claim  # both tasks, every run
+        assert cols[-1].strip(" |") == "win", claim
+        # every method run beats every baseline run, but the rule's own time is never below none
+        assert float(cols[7]) == (0.0 if claim.startswith("<") else 1.0), claim
+    assert rows["2.3x lower reward variance"][6] == "3.00x lower"  # scale-free: each task's span
+    # the threshold (90% of PPO's final) is crossed on the 100-step grid at 200 vs 800 of 1000
+    assert rows["29.1% faster convergence"][6] == "+75.0% faster"
+    assert "p=0.008 (n=8)" in rows["higher final return (Table III)"][8]
+
+    # a method that never converges counts as the whole budget; swapped roles read as losses
+    worse = {t: [_fake_run(t, "ppo", s, 10.0, 300, 0.1) for s in range(1, 5)]
+             + [_fake_run(t, "ppobr-plateau", s, 0.0, None, 0.5) for s in range(1, 5)] for t in ("A", "B")}
+    rows = {ln.split(" | ")[0][2:]: ln.split(" | ") for ln in _pooled_claims(
+        {t: TaskStats(t, rs) for t, rs in worse.items()}, ["ppo", "ppobr-plateau"]) if ln.startswith("| ")}
+    assert rows["29.1% faster convergence"][4].startswith("1.00 ")
+    for claim in ("higher final return (Table III)", "29.1% faster convergence", "2.3x lower reward variance"):
+        assert rows[claim][-1].strip(" |") == "loss", claim
+    # too few pairs for the paired test is said, not read as a tie
+    few = {t: rs[:1] + rs[4:5] for t, rs in worse.items()}
+    rows = [ln for ln in _pooled_claims({t: TaskStats(t, rs) for t, rs in few.items()}, ["ppo", "ppobr-plateau"])
+            if ln.startswith("| higher")]
+    assert rows and rows[0].endswith("| n=2 too small | inconclusive (too few pairs) |")
