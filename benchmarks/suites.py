@@ -77,6 +77,8 @@ class Task:
     """Extra arguments for every run of the task."""
     smoke_args: tuple[str, ...] = ()
     """Extra arguments at the smoke scale only (tiny rollouts so a run takes seconds)."""
+    paper_args: tuple[str, ...] = ()
+    """Extra arguments at the paper scale only."""
 
 
 # ---- methods -------------------------------------------------------------------------
@@ -199,6 +201,7 @@ def _gym(name: str, env: str, small: int, paper: int, smoke: int = 1024, args: t
                 {"smoke": 1, "small": 3, "paper": 5}, args, smoke_args)
 
 
+_MARL_PAPER_ARGS = ("--update-epochs", "10")
 TASKS: dict[str, Task] = {t.name: t for t in [
     # small: sized so the control suite (3 tasks x 7 methods x 3 seeds) is ~1 hour on 2 cores
     _gym("CartPole-v1", "CartPole-v1", small=100_000, paper=500_000),
@@ -210,17 +213,23 @@ TASKS: dict[str, Task] = {t.name: t for t in [
     _gym("Pong", "ALE/Pong-v5", small=1_000_000, paper=10_000_000, smoke=64, smoke_args=_SMOKE_ATARI),
     # multi-agent envs are named without their _vN: each run resolves the newest installed
     # version and records it (config.json, the summary); the manifest records package versions
+    # paper scale (the marl-paper suite): 10 epochs per rollout, not the preset's 4. At the
+    # preset the clip binds on 1-2% of samples at any budget (simple_speaker_listener at 1M:
+    # 1.0-2.0%, falling as the learning rate anneals; knights_archers_zombies 1.4%), so the
+    # threshold hardly matters; 10 epochs (CleanRL's MuJoCo and MAPPO's MPE setting) make it
+    # bind on 3-5%, with per-agent differences
     Task("simple_spread", "marl", "mpe2.simple_spread",
-         {"smoke": 512, "small": 60_000, "paper": 2_000_000}, {"smoke": 1, "small": 3, "paper": 5},
-         ("--env-kwargs", '{"N": 3, "max_cycles": 25}', "--gamma", "0.95"), _SMOKE_MARL),
+         {"smoke": 512, "small": 60_000, "paper": 1_000_000}, {"smoke": 1, "small": 3, "paper": 5},
+         ("--env-kwargs", '{"N": 3, "max_cycles": 25}', "--gamma", "0.95"), _SMOKE_MARL,
+         _MARL_PAPER_ARGS),
     # heterogeneous agents: the speaker and the listener differ in observation and action spaces
     Task("simple_speaker_listener", "marl", "mpe2.simple_speaker_listener",
          {"smoke": 512, "small": 100_000, "paper": 1_000_000}, {"smoke": 1, "small": 3, "paper": 5},
-         ("--gamma", "0.95"), _SMOKE_MARL),
+         ("--gamma", "0.95"), _SMOKE_MARL, _MARL_PAPER_ARGS),
     # agents die (a zombie reaching one, or the wall); archers and knights act differently
     Task("knights_archers_zombies", "marl", "pettingzoo.butterfly.knights_archers_zombies",
          {"smoke": 512, "small": 100_000, "paper": 500_000}, {"smoke": 1, "small": 3, "paper": 5},
-         (), _SMOKE_MARL),
+         (), _SMOKE_MARL, _MARL_PAPER_ARGS),
     Task("multiwalker", "marl", "pettingzoo.sisl.multiwalker",
          {"smoke": 512, "small": 30_000, "paper": 2_000_000}, {"smoke": 1, "small": 3, "paper": 5},
          ("--no-share-parameters",), _SMOKE_MARL),
@@ -292,7 +301,8 @@ SUITES: dict[str, Suite] = {s.name: s for s in [
     Suite("marl-paper", ("simple_speaker_listener", "knights_archers_zombies", "simple_spread"),
           {"marl": tuple(MARL_METHODS)},
           "multi-agent where agents differ (heterogeneous spaces; agents that die) and simple_spread "
-          "at 2M steps: IPPO and MAPPO, constant vs shared vs per-agent PPO-BR (--scale paper)"),
+          "at 1M steps: IPPO and MAPPO, constant vs shared vs per-agent PPO-BR, 10 epochs per "
+          "rollout (--scale paper)"),
     Suite("lm", ("lm-arith", "lm-arith-cold"),
           {"lm": ("trl-ppo", "ppobr-ppo", "ppobr-ppo-token", "grpo", "grpo-ppobr", "grpo-ppobr-token")},
           "language models: TRL PPO vs PPO-BR PPO (scalar, token), GRPO vs GRPO + PPO-BR"),
@@ -332,7 +342,8 @@ class RunSpec:
     def command(self, run_dir: str) -> list[str]:
         t, m = self.task, self.method
         budget = str(t.budgets[self.scale])
-        extra = list(t.args) + (list(t.smoke_args) if self.scale == "smoke" else [])
+        extra = list(t.args) + (list(t.smoke_args) if self.scale == "smoke" else []) + (
+            list(t.paper_args) if self.scale == "paper" else [])
         if t.kind == "gym":
             return ["ppobr", "train", "--env", t.env, *m.args, "--total-timesteps", budget,
                     "--seed", str(self.seed), "--run-dir", run_dir, "--no-progress", *extra]

@@ -345,3 +345,15 @@ def test_pooled_claims_pool_every_task_and_read_each_claim_in_its_direction():
     rows = [ln for ln in _pooled_claims({t: TaskStats(t, rs) for t, rs in few.items()}, ["ppo", "ppobr-plateau"])
             if ln.startswith("| higher")]
     assert rows and rows[0].endswith("| n=2 too small | inconclusive (too few pairs) |")
+
+
+def test_paper_scale_arguments_reach_only_paper_scale_commands():
+    # marl-paper trains 10 epochs per rollout so that the clip binds; smaller scales keep the preset
+    for spec in suites.expand("marl-paper", "paper"):
+        cmd = spec.command("RUN")
+        assert cmd[cmd.index("--update-epochs") + 1] == "10", spec.run_id
+    for scale in ("smoke", "small"):  # the smoke scale's own tiny settings, the preset's 4 epochs
+        for spec in suites.expand("marl-paper", scale):
+            cmd = spec.command("RUN")
+            assert cmd.count("--update-epochs") <= 1 and "10" not in cmd, spec.run_id
+    assert suites.TASKS["simple_spread"].budgets["paper"] >= 1_000_000
