@@ -214,10 +214,10 @@ TASKS: dict[str, Task] = {t.name: t for t in [
     # multi-agent envs are named without their _vN: each run resolves the newest installed
     # version and records it (config.json, the summary); the manifest records package versions
     # paper scale (the marl-paper suite): 10 epochs per rollout, not the preset's 4. At the
-    # preset the clip binds on 1-2% of samples at any budget (simple_speaker_listener at 1M:
-    # 1.0-2.0%, falling as the learning rate anneals; knights_archers_zombies 1.4%), so the
-    # threshold hardly matters; 10 epochs (CleanRL's MuJoCo and MAPPO's MPE setting) make it
-    # bind on 3-5%, with per-agent differences
+    # preset the clip binds on 1-2% of samples whatever the budget (simple_speaker_listener,
+    # first 500k steps of a 1M run: 1.0-2.0% per 50k, falling; knights_archers_zombies over
+    # 150k: 1.2%), so the threshold hardly matters; with 10 epochs per rollout (CleanRL's MuJoCo
+    # setting) it binds on 3.4% of samples in both (5% early), and differently per agent
     Task("simple_spread", "marl", "mpe2.simple_spread",
          {"smoke": 512, "small": 60_000, "paper": 1_000_000}, {"smoke": 1, "small": 3, "paper": 5},
          ("--env-kwargs", '{"N": 3, "max_cycles": 25}', "--gamma", "0.95"), _SMOKE_MARL,
