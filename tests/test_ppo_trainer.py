@@ -271,3 +271,31 @@ def test_cli_train_evaluate_plot_and_corrupt_resume(tmp_path):
     bad = _cli("train", "--num-envs", "2", "--num-steps", "64", "--num-minibatches", "2",
                "--total-timesteps", "512", "--run-dir", str(run), "--no-progress", "--resume", cwd=tmp_path)
     assert bad.returncode == 2 and "corrupt" in bad.stderr and "Traceback" not in bad.stderr
+
+
+def test_atari_cnn_in_nhwc_gives_the_nchw_values_and_gradients():
+    import copy
+
+    import torch
+    from gymnasium import spaces
+
+    from ppobr.ppo.networks import NatureCNNActorCritic
+
+    torch.manual_seed(0)
+    net = NatureCNNActorCritic(spaces.Discrete(6))
+    assert net.trunk[0].weight.is_contiguous(memory_format=torch.channels_last)
+    ref = copy.deepcopy(net).to(memory_format=torch.contiguous_format)
+    obs = torch.randint(0, 256, (16, 4, 84, 84), dtype=torch.uint8)
+    actions = torch.randint(0, 6, (16,))
+    outs = []
+    for n in (net, ref):
+        logp, ent, v = n.evaluate(obs, actions)
+        (logp.sum() + ent.sum() + v.sum()).backward()
+        outs.append([logp, ent, v] + [p.grad for p in n.parameters()])
+    for a, b in zip(*outs):
+        assert torch.allclose(a, b, rtol=1e-4, atol=1e-5)
+    # a checkpoint round trip keeps the values (the layout is the module's own)
+    fresh = NatureCNNActorCritic(spaces.Discrete(6))
+    fresh.load_state_dict(ref.state_dict())
+    with torch.no_grad():
+        assert torch.allclose(fresh.value(obs), ref.value(obs), atol=1e-5)
