@@ -225,8 +225,9 @@ class NatureCNNActorCritic(nn.Module, _Heads):
         )
         self.actor = _layer(512, int(action_space.n), 0.01)
         self.critic = _layer(512, 1, 1.0)
-        # NHWC: oneDNN's CPU convolutions, the backward above all, run about 1.5x faster on a
-        # 256-frame minibatch than in the default NCHW layout (same values to float rounding)
+        # NHWC: oneDNN's CPU convolutions take about 1.1x less CPU time for a 256-frame
+        # minibatch's forward + backward than in the default NCHW layout (same values to
+        # float rounding)
         self.trunk.to(memory_format=torch.channels_last)
 
     @staticmethod
