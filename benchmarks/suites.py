@@ -214,10 +214,11 @@ TASKS: dict[str, Task] = {t.name: t for t in [
     # multi-agent envs are named without their _vN: each run resolves the newest installed
     # version and records it (config.json, the summary); the manifest records package versions
     # paper scale (the marl-paper suite): 10 epochs per rollout, not the preset's 4. At the
-    # preset the clip binds on 1-2% of samples whatever the budget (simple_speaker_listener,
-    # first 500k steps of a 1M run: 1.0-2.0% per 50k, falling; knights_archers_zombies over
-    # 150k: 1.2%), so the threshold hardly matters; with 10 epochs per rollout (CleanRL's MuJoCo
-    # setting) it binds on 3.4% of samples in both (5% early), and differently per agent
+    # preset the clip binds on about 1% of samples whatever the budget (simple_speaker_listener,
+    # first 500k steps of a 1M run: 1.4%, falling; knights_archers_zombies over 150k: 0.9%),
+    # so the threshold hardly matters; with 10 epochs per rollout (CleanRL's MuJoCo setting) it
+    # binds on 3.4% in both (5% early), and differently per agent
+    # (benchmarks/results/marl-paper/clip_probe.json)
     Task("simple_spread", "marl", "mpe2.simple_spread",
          {"smoke": 512, "small": 60_000, "paper": 1_000_000}, {"smoke": 1, "small": 3, "paper": 5},
          ("--env-kwargs", '{"N": 3, "max_cycles": 25}', "--gamma", "0.95"), _SMOKE_MARL,
