@@ -141,3 +141,13 @@ def test_results_learning_table_is_the_committed_runs():
     for task, _steps, ppo, ppobr, _cleanrl in rows:  # CleanRL's column is CleanRL's published runs
         assert ppo.split(" (")[0] == finals[task, "ppo"][1], task
         assert ppobr.split(" (")[0] == finals[task, "ppobr-plateau"][1], task
+
+
+def test_readme_paper_scale_rows_are_the_paper_mujoco_report_rows():
+    report = (RESULTS / "paper-mujoco" / "report.md").read_text().splitlines()
+    claims = ("| higher final return", "| 29.1% faster", "| 2.3x lower", "| < 2% runtime")
+    quoted = [ln for ln in (ROOT / "README.md").read_text().splitlines()
+              if ln.startswith(claims) and " vs " in ln.split(" | ")[1]]
+    assert len(quoted) == 4, "the README's paper-scale table should quote one row per claim"
+    for ln in quoted:
+        assert ln in report, f"README row not in benchmarks/results/paper-mujoco/report.md: {ln}"
