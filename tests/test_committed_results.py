@@ -151,3 +151,11 @@ def test_readme_paper_scale_rows_are_the_paper_mujoco_report_rows():
     assert len(quoted) == 4, "the README's paper-scale table should quote one row per claim"
     for ln in quoted:
         assert ln in report, f"README row not in benchmarks/results/paper-mujoco/report.md: {ln}"
+
+
+def test_results_paper_scale_table_is_the_committed_runs():
+    finals = _final_returns(["paper-mujoco"])
+    header, *rows = _doc_table("| method | seeds | final return (mean ± std) | final-phase std |")
+    assert [r[0].split(" ")[0] for r in rows] == ["ppo", "ppo-wide", "ppobr-plateau"]
+    for label, seeds, cell, *_ in rows:
+        assert (int(seeds), cell) == finals["Hopper-v5", label.split(" ")[0]], label
