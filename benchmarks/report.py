@@ -180,21 +180,29 @@ def _plot_task(ts: TaskStats, methods: list[str], fig_dir: Path) -> list[str]:
         ax.legend(fontsize=7)
     save(fig, f"{ts.task.replace('/', '_')}_curves.png")
 
-    agent_runs = [r for r in ts.ok if any(k.startswith("epsilon/") for k in r.get("epsilon", {}))]
-    if agent_runs:
-        fig, axes = plt.subplots(1, min(3, len({r["method"] for r in agent_runs})), figsize=(12, 3.6),
-                                 squeeze=False)
-        per_method = defaultdict(list)
-        for r in agent_runs:
-            per_method[r["method"]].append(r)
-        for ax, (m, runs) in zip(axes[0], sorted(per_method.items())):
-            r = sorted(runs, key=lambda r: r["seed"])[0]
-            for k, s in sorted(r["epsilon"].items()):
-                if k.startswith("epsilon/"):
-                    ax.plot([p[0] for p in s], [p[1] for p in s], label=k.split("/", 1)[1])
-            ax.set(title=f"{m} seed {r['seed']}", xlabel="env steps", ylabel="epsilon per agent")
+    # per-agent epsilon: every method whose threshold moves, each agent's mean over seeds with
+    # the seeds' min-max band (a constant clip is one flat line, so it is left out)
+    per_method = defaultdict(list)
+    for r in ts.ok:
+        agent = {k: s for k, s in r.get("epsilon", {}).items() if k.startswith("epsilon/") and s}
+        if agent and any(max(p[1] for p in s) > min(p[1] for p in s) for s in agent.values()):
+            per_method[r["method"]].append(agent)
+    if per_method:
+        shown = [m for m in methods if m in per_method] + sorted(set(per_method) - set(methods))
+        fig, axes = plt.subplots(1, len(shown), figsize=(min(4.2 * len(shown), 16), 3.6),
+                                 squeeze=False, sharey=True)
+        for ax, m in zip(axes[0], shown):
+            runs = per_method[m]
+            for k in sorted({k for r in runs for k in r}):
+                curves = [r[k] for r in runs if k in r]
+                grid = np.linspace(0, min(c[-1][0] for c in curves), 100)
+                ys = np.array([np.interp(grid, [p[0] for p in c], [p[1] for p in c]) for c in curves])
+                line, = ax.plot(grid, ys.mean(0), label=k.split("/", 1)[1])
+                ax.fill_between(grid, ys.min(0), ys.max(0), color=line.get_color(), alpha=0.15)
+            ax.set(title=f"{m} (n={len(runs)})", xlabel="env steps")
             ax.grid(alpha=0.3)
             ax.legend(fontsize=6)
+        axes[0][0].set_ylabel("epsilon per agent (mean, min-max over seeds)")
         save(fig, f"{ts.task.replace('/', '_')}_agent_epsilon.png")
 
     clip_runs = [r for r in ts.ok if r.get("clip_fraction_curve")]

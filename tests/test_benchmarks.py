@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import re
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -357,3 +358,20 @@ def test_paper_scale_arguments_reach_only_paper_scale_commands():
             cmd = spec.command("RUN")
             assert cmd.count("--update-epochs") <= 1 and "10" not in cmd, spec.run_id
     assert suites.TASKS["simple_spread"].budgets["paper"] >= 1_000_000
+
+
+def test_per_agent_epsilon_figure_draws_every_moving_threshold_and_no_constant_clip(tmp_path):
+    from benchmarks.report import build_report
+
+    src = ROOT / "benchmarks" / "results" / "marl-paper"
+    for name, methods in (("constant", ("ippo",)), ("moving", ("ippo", "ippo-ppobr-per-agent"))):
+        dst = tmp_path / name
+        (dst / "summaries").mkdir(parents=True)
+        shutil.copy(src / "suite.json", dst / "suite.json")
+        for m in methods:
+            for p in (src / "summaries").glob(f"simple_speaker_listener__{m}__seed*.json"):
+                shutil.copy(p, dst / "summaries" / p.name)
+        text = build_report(dst).read_text()
+        fig = "simple_speaker_listener_agent_epsilon.png"
+        # a constant clip is one flat line per agent: no figure for it; PPO-BR's is drawn
+        assert ((dst / "figures" / fig).is_file(), fig in text) == ((name == "moving",) * 2)
