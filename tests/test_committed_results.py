@@ -154,8 +154,9 @@ def test_readme_paper_scale_rows_are_the_paper_mujoco_report_rows():
 
 
 def test_results_paper_scale_table_is_the_committed_runs():
+    # one row per (task, method) committed in paper-mujoco, none missing, none left behind
     finals = _final_returns(["paper-mujoco"])
-    header, *rows = _doc_table("| method | seeds | final return (mean ± std) | final-phase std |")
-    assert [r[0].split(" ")[0] for r in rows] == ["ppo", "ppo-wide", "ppobr-plateau"]
-    for label, seeds, cell, *_ in rows:
-        assert (int(seeds), cell) == finals["Hopper-v5", label.split(" ")[0]], label
+    header, *rows = _doc_table("| task | method | seeds | final return (mean ± std) | final-phase std |")
+    shown = {(task, label.split(" ")[0]): (int(seeds), cell) for task, label, seeds, cell, *_ in rows}
+    assert len(shown) == len(rows), "a (task, method) appears twice in the paper-scale table"
+    assert shown == finals
