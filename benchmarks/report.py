@@ -632,6 +632,7 @@ def build_report(results: str | Path, out: str | Path | None = None) -> Path:
         f"- command: `{manifest.get('command', '')}`",
         f"- commit: `{manifest.get('commit', 'unknown')}`"
         + "".join(f", resumed at `{r['commit']}`" + (f" with `{r['command']}`" if r.get("command") else "")
+                  + (f" on {r['machine'].get('cpu_model', r['machine'])}" if r.get("machine") else "")
                   for r in manifest.get("resumed", [])),
         f"- machine: {manifest.get('machine', {})}",
         *_commit_lines(rows),

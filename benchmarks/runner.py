@@ -422,6 +422,8 @@ def _check_manifest(results: Path, suite: str, scale: str) -> None:
                  "command": _command()}
         if package_versions() != old.get("packages"):
             entry["packages"] = package_versions()  # runs from here on used these
+        if machine_info().get("cpu_model") != old.get("machine", {}).get("cpu_model"):
+            entry["machine"] = machine_info()  # another CPU: its float rounding differs
         old.setdefault("resumed", []).append(entry)
         manifest.write_text(json.dumps(old, indent=2) + "\n")
     else:

@@ -375,3 +375,18 @@ def test_per_agent_epsilon_figure_draws_every_moving_threshold_and_no_constant_c
         fig = "simple_speaker_listener_agent_epsilon.png"
         # a constant clip is one flat line per agent: no figure for it; PPO-BR's is drawn
         assert ((dst / "figures" / fig).is_file(), fig in text) == ((name == "moving",) * 2)
+
+
+def test_a_resumed_suite_records_the_machine_when_the_cpu_changes(tmp_path, monkeypatch):
+    from benchmarks import runner
+
+    (tmp_path / "suite.json").write_text(json.dumps(
+        {"suite": "paper", "scale": "smoke", "machine": {"cpu_model": "Some Other CPU"}}))
+    monkeypatch.setattr(runner, "machine_info", lambda: {"cpu_model": "This CPU", "cpus": 2})
+    runner._check_manifest(tmp_path, "paper", "smoke")
+    runner._check_manifest(tmp_path, "paper", "smoke")
+    resumed = json.loads((tmp_path / "suite.json").read_text())["resumed"]
+    assert [r.get("machine") for r in resumed] == [{"cpu_model": "This CPU", "cpus": 2}] * 2
+    monkeypatch.setattr(runner, "machine_info", lambda: {"cpu_model": "Some Other CPU"})
+    runner._check_manifest(tmp_path, "paper", "smoke")
+    assert "machine" not in json.loads((tmp_path / "suite.json").read_text())["resumed"][-1]

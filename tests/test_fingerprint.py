@@ -1,9 +1,15 @@
 """The single-agent trainer's metrics for fixed seeds, against a fingerprint (taken when single
 runs became populations of one with their own permutation generator, issue 13).
 
+Float rounding differs between CPUs (an AVX2-only AMD EPYC and an Intel Xeon give different
+last bits from the first update on), so the file holds one fingerprint per CPU model, each taken
+from the same code. On a recorded CPU the run must match its fingerprint bit for bit; on a CPU
+with no fingerprint, the first iteration must match a recorded one to float rounding.
+
 If a change is *meant* to move these numbers, re-verify learning, regenerate the file with
-``python tests/test_fingerprint.py`` and say so in the commit; otherwise this test failing means
-the refactor changed the algorithm.
+``python tests/test_fingerprint.py`` (this machine's fingerprint only) and say so in the commit;
+``python tests/test_fingerprint.py --add`` adds this machine's fingerprint to the others, for
+code that has not changed. Otherwise this test failing means the refactor changed the algorithm.
 """
 
 from __future__ import annotations
@@ -43,20 +49,49 @@ def run_case(name: str, tmp: Path) -> list[dict]:
     return [{k: v for k, v in r.items() if k not in TIME_KEYS} for r in rows]
 
 
+def cpu_model() -> str:
+    try:
+        with open("/proc/cpuinfo") as fh:
+            return next((ln.split(":", 1)[1].strip() for ln in fh if ln.startswith("model name")), "unknown")
+    except OSError:
+        return "unknown"
+
+
+def diff(name: str, i: int, g: dict, w: dict) -> str:
+    return f"{name}: iteration {i + 1} differs: " + ", ".join(
+        f"{k}: {w.get(k)!r} -> {g.get(k)!r}" for k in sorted(set(g) | set(w)) if g.get(k) != w.get(k))
+
+
 @pytest.mark.parametrize("name", list(CASES))
 def test_metrics_match_the_fingerprint(name, tmp_path):
-    want = json.loads(FINGERPRINT.read_text())[name]
+    prints = json.loads(FINGERPRINT.read_text())["fingerprints"]
     got = json.loads(json.dumps(run_case(name, tmp_path)))  # the same float -> JSON round trip
-    assert len(got) == len(want)
-    for i, (g, w) in enumerate(zip(got, want)):
-        assert g == w, f"{name}: iteration {i + 1} differs: " + ", ".join(
-            f"{k}: {w.get(k)!r} -> {g.get(k)!r}" for k in sorted(set(g) | set(w)) if g.get(k) != w.get(k))
+    if any(fp["cases"][name] == got for fp in prints):
+        return
+    mine = [fp for fp in prints if fp["cpu_model"] == cpu_model()]
+    if mine:  # this CPU has a fingerprint: bit for bit
+        want = mine[0]["cases"][name]
+        assert len(got) == len(want), f"{name}: {len(got)} iterations, the fingerprint has {len(want)}"
+        bad = next(i for i, (g, w) in enumerate(zip(got, want)) if g != w)
+        pytest.fail(diff(name, bad, got[bad], want[bad]))
+    # a CPU with no fingerprint: its rounding differs, so only the first iteration is comparable
+    assert len(got) == len(prints[0]["cases"][name])
+    g, w = got[0], prints[0]["cases"][name][0]
+    assert g.keys() == w.keys(), diff(name, 0, g, w)
+    for k in g:
+        want = pytest.approx(w[k], rel=1e-4, abs=1e-6) if isinstance(w[k], float) else w[k]
+        assert g[k] == want, diff(name, 0, g, w) + f" (CPU {cpu_model()!r} has no fingerprint)"
 
 
 if __name__ == "__main__":
     import tempfile
 
     with tempfile.TemporaryDirectory() as d:
-        data = {name: run_case(name, Path(d)) for name in CASES}
-    FINGERPRINT.write_text(json.dumps(data) + "\n")
-    print(f"wrote {FINGERPRINT} ({', '.join(f'{k}: {len(v)} rows' for k, v in data.items())})", file=sys.stderr)
+        mine = {"cpu_model": cpu_model(), "cases": {name: run_case(name, Path(d)) for name in CASES}}
+    prints = []
+    if "--add" in sys.argv[1:]:
+        prints = [fp for fp in json.loads(FINGERPRINT.read_text())["fingerprints"]
+                  if fp["cpu_model"] != mine["cpu_model"]]
+    FINGERPRINT.write_text(json.dumps({"fingerprints": prints + [mine]}) + "\n")
+    print(f"wrote {FINGERPRINT}: {len(prints) + 1} fingerprints, this machine's ({mine['cpu_model']}): "
+          + ", ".join(f"{k}: {len(v)} rows" for k, v in mine["cases"].items()), file=sys.stderr)

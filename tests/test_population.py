@@ -33,11 +33,17 @@ def strip(rows):
     return [{k: v for k, v in r.items() if k not in TIME_KEYS} for r in rows]
 
 
-def same_rows(a, b):
-    """Every metric but the timings equal, bit for bit."""
+def same_rows(a, b, rel=None):
+    """Every metric but the timings equal: bit for bit, or to ``rel`` relative tolerance."""
     assert len(a) == len(b)
     for i, (x, y) in enumerate(zip(strip(a), strip(b))):
-        assert x == y, (i, {k: (x.get(k), y.get(k)) for k in set(x) | set(y) if x.get(k) != y.get(k)})
+        if rel is None:
+            assert x == y, (i, {k: (x.get(k), y.get(k)) for k in set(x) | set(y) if x.get(k) != y.get(k)})
+        else:
+            assert x.keys() == y.keys(), i
+            for k in x:
+                want = y[k] if not isinstance(y[k], float) else pytest.approx(y[k], rel=rel, abs=1e-6)
+                assert x[k] == want, (i, k, x[k], y[k])
 
 
 def test_stacked_network_and_adam_match_the_eager_ones():
@@ -90,8 +96,13 @@ def test_a_member_matches_the_same_seed_trained_alone(tmp_path, case):
     pop = PPOPopulation([cfg(tmp_path, f"pop{k}", seed=s, **case) for k, s in enumerate(seeds)])
     rows = pop.train()
     pop.close()
+    # Discrete policies match bit for bit on every CPU we have run. The Gaussian policy's
+    # batched update rounds differently from the eager one on some CPUs (AVX2-only AMD EPYC:
+    # members after the first differ by ~1e-8 relative from the first update on; Intel Xeon:
+    # bit for bit), so the continuous case is checked to float rounding.
+    rel = 1e-5 if "env" in case else None
     for k, s in enumerate(seeds):
-        same_rows(rows[k], alone[s])
+        same_rows(rows[k], alone[s], rel=rel)
     if "target_kl" in case:  # the target_kl stop is per member: they stopped after different epochs
         assert len({r[1]["approx_kl"] for r in rows}) == 3
 
