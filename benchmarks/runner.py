@@ -56,6 +56,15 @@ def git_commit() -> str:
         return "unknown"
 
 
+def cpu_model() -> str:
+    """The CPU's model name (Linux), or "unknown": float rounding can differ between models."""
+    try:
+        with open("/proc/cpuinfo") as fh:
+            return next((ln.split(":", 1)[1].strip() for ln in fh if ln.startswith("model name")), "unknown")
+    except OSError:
+        return "unknown"
+
+
 def machine_info() -> dict[str, Any]:
     import torch
 
@@ -63,13 +72,11 @@ def machine_info() -> dict[str, Any]:
                             "processor": platform.processor() or platform.machine(),
                             "cpus": os.cpu_count(), "python": platform.python_version(),
                             "torch": torch.__version__}
-    try:  # Linux: the CPU model and the memory, so a reader can compare machines
-        with open("/proc/cpuinfo") as fh:
-            model = next((ln.split(":", 1)[1].strip() for ln in fh if ln.startswith("model name")), None)
+    if (model := cpu_model()) != "unknown":  # so a reader can compare machines
+        info["cpu_model"] = model
+    try:  # Linux: the memory
         with open("/proc/meminfo") as fh:
             kib = next((int(ln.split()[1]) for ln in fh if ln.startswith("MemTotal:")), None)
-        if model:
-            info["cpu_model"] = model
         if kib:
             info["memory_gib"] = round(kib / 2**20, 1)
     except OSError:
@@ -422,8 +429,9 @@ def _check_manifest(results: Path, suite: str, scale: str) -> None:
                  "command": _command()}
         if package_versions() != old.get("packages"):
             entry["packages"] = package_versions()  # runs from here on used these
-        if machine_info().get("cpu_model") != old.get("machine", {}).get("cpu_model"):
-            entry["machine"] = machine_info()  # another CPU: its float rounding differs
+        machine = machine_info()
+        if machine.get("cpu_model") != old.get("machine", {}).get("cpu_model"):
+            entry["machine"] = machine  # another CPU: its float rounding differs
         old.setdefault("resumed", []).append(entry)
         manifest.write_text(json.dumps(old, indent=2) + "\n")
     else:

@@ -20,6 +20,8 @@ from pathlib import Path
 
 import pytest
 
+from benchmarks.runner import cpu_model
+
 FINGERPRINT = Path(__file__).parent / "data" / "ppo_fingerprint.json"
 TIME_KEYS = ("time_s", "steps_per_second", "schedule_time_s")
 
@@ -47,14 +49,6 @@ def run_case(name: str, tmp: Path) -> list[dict]:
     finally:
         trainer.close()
     return [{k: v for k, v in r.items() if k not in TIME_KEYS} for r in rows]
-
-
-def cpu_model() -> str:
-    try:
-        with open("/proc/cpuinfo") as fh:
-            return next((ln.split(":", 1)[1].strip() for ln in fh if ln.startswith("model name")), "unknown")
-    except OSError:
-        return "unknown"
 
 
 def diff(name: str, i: int, g: dict, w: dict) -> str:
