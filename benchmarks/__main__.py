@@ -1,7 +1,7 @@
 """``python -m benchmarks run|report|list`` (also ``ppobr bench ...``).
 
     python -m benchmarks run --suite paper --scale smoke [--results DIR] [--jobs 2]
-                             [--tasks T ...] [--methods M ...] [--seeds N]
+                             [--tasks T ...] [--methods M ...] [--seeds N] [--seed-start N]
                              [--backend local|ray] [--address ray://host:10001]
     python -m benchmarks report RESULTS_DIR
     python -m benchmarks summary RESULTS_DIR [RESULTS_DIR ...]
@@ -26,6 +26,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     r.add_argument("--tasks", nargs="*", default=None)
     r.add_argument("--methods", nargs="*", default=None)
     r.add_argument("--seeds", type=int, default=None, help="override the scale's seed count")
+    r.add_argument("--seed-start", type=int, default=1,
+                   help="first seed: runs seeds N ... N + count - 1 (fresh seeds for a re-test)")
     r.add_argument("--backend", default="local", choices=["local", "ray"])
     r.add_argument("--address", default=None, help="Ray cluster address (with --backend ray)")
     r.add_argument("--timeout", type=float, default=None, help="seconds per run before it counts as crashed")
@@ -60,7 +62,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.cmd == "run":
             from benchmarks.runner import run_specs
 
-            specs = suites.expand(args.suite, args.scale, args.tasks, args.methods, args.seeds)
+            specs = suites.expand(args.suite, args.scale, args.tasks, args.methods, args.seeds,
+                                  args.seed_start)
             results = args.results or f"benchmarks/results/_work/{args.suite}-{args.scale}"
             summaries = run_specs(specs, results, jobs=args.jobs, backend=args.backend,
                                   address=args.address, timeout=args.timeout,

@@ -6,6 +6,7 @@ Layout of a results directory::
       suite.json                     which suite and scale, commit, machine, package versions
       runs/<task>/<method>/seed<k>/  the ordinary ppobr run directory (+ output.log)
       summaries/<task>__<method>__seed<k>.json   what the report reads
+      configs/<task>__<method>__seed<k>.json     the run's resolved config.json, kept with it
 
 A run whose summary says ``ok`` is skipped, so an interrupted suite resumes; a run directory
 with a checkpoint but no summary is continued with ``--resume``. A run that fails is recorded
@@ -34,7 +35,8 @@ from typing import Any
 from benchmarks.suites import RunSpec
 from ppobr.versions import package_versions
 
-__all__ = ["run_specs", "summarize_run", "summary_path", "machine_info", "ResultsMismatchError"]
+__all__ = ["run_specs", "summarize_run", "summary_path", "config_path", "keep_config", "machine_info",
+           "ResultsMismatchError"]
 
 CURVE_POINTS = 200
 
@@ -90,6 +92,23 @@ def summary_path(results: Path, spec: RunSpec) -> Path:
 
 def run_dir_of(results: Path, spec: RunSpec) -> Path:
     return results / "runs" / spec.task.name / spec.method.name / f"seed{spec.seed}"
+
+
+def config_path(results: Path, spec: RunSpec) -> Path:
+    """Where the run's resolved config is committed: ``configs/`` beside ``summaries/`` (run
+    directories are not committed, so without this copy the config would go with them)."""
+    return results / "configs" / f"{spec.task.name}__{spec.method.name}__seed{spec.seed}.json"
+
+
+def keep_config(results: Path, spec: RunSpec) -> Path | None:
+    """Copy the run directory's ``config.json`` to :func:`config_path` (None: the run wrote none)."""
+    src = run_dir_of(results, spec) / "config.json"
+    if not src.is_file():
+        return None
+    dst = config_path(results, spec)
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    shutil.copyfile(src, dst)
+    return dst
 
 
 def _downsample(points: list[list[float]], n: int = CURVE_POINTS) -> list[list[float]]:
@@ -477,6 +496,7 @@ def run_specs(specs: list[RunSpec], results: str | os.PathLike[str], *, jobs: in
         tmp = summary_path(results, spec).with_suffix(".tmp")
         tmp.write_text(json.dumps(summary) + "\n")
         os.replace(tmp, summary_path(results, spec))
+        keep_config(results, spec)
         fr = summary.get("final_return")
         shown = f"final return {fr:.2f}" if isinstance(fr, (int, float)) else summary.get("error", "")[:120]
         print(f"[{summary['status']}] {spec.run_id}  {shown}  ({summary['wall_s']:.0f}s)", flush=True)

@@ -366,8 +366,12 @@ def get_suite(name: str) -> Suite:
 
 
 def expand(suite_name: str, scale: str, tasks: list[str] | None = None,
-           methods: list[str] | None = None, seeds: int | None = None) -> list[RunSpec]:
-    """Every (task, method, seed) of a suite at a scale, optionally filtered."""
+           methods: list[str] | None = None, seeds: int | None = None,
+           seed_start: int = 1) -> list[RunSpec]:
+    """Every (task, method, seed) of a suite at a scale, optionally filtered; seeds run
+    ``seed_start`` ... ``seed_start + count - 1`` (fresh seeds for a pre-registered re-test)."""
+    if seed_start < 1:
+        raise ValueError(f"seed_start={seed_start}: seeds are numbered from 1; pass --seed-start 1 or more")
     suite = get_suite(suite_name)
     if scale not in SCALES:
         raise ValueError(f"unknown scale {scale!r}; choose one of {SCALES}")
@@ -387,6 +391,6 @@ def expand(suite_name: str, scale: str, tasks: list[str] | None = None,
         for mname in suite.methods.get(task.kind, ()):
             if methods and mname not in methods:
                 continue
-            for seed in range(1, n_seeds + 1):
+            for seed in range(seed_start, seed_start + n_seeds):
                 specs.append(RunSpec(suite_name, scale, task, METHODS[mname], seed))
     return specs
