@@ -210,6 +210,9 @@ TASKS: dict[str, Task] = {t.name: t for t in [
     _gym("HalfCheetah-v5", "HalfCheetah-v5", small=200_000, paper=1_000_000),
     _gym("Walker2d-v5", "Walker2d-v5", small=200_000, paper=1_000_000),
     _gym("Humanoid-v5", "Humanoid-v5", small=200_000, paper=1_000_000),
+    # CleanRL's published Humanoid figure (716 +- 49 at 1M, 3 seeds) is on v4: the same run on v4
+    # tells whether our v5 gap is the env version or our trainer (gymnasium 1.4 still ships v4)
+    _gym("Humanoid-v4", "Humanoid-v4", small=200_000, paper=1_000_000),
     _gym("Pong", "ALE/Pong-v5", small=1_000_000, paper=10_000_000, smoke=64, smoke_args=_SMOKE_ATARI),
     # multi-agent envs are named without their _vN: each run resolves the newest installed
     # version and records it (config.json, the summary); the manifest records package versions
@@ -295,6 +298,9 @@ SUITES: dict[str, Suite] = {s.name: s for s in [
                    "anneal", "kl-ppo")},
           "the paper's MuJoCo tasks at 1M steps (--scale paper): the headline methods with --seeds 10, "
           "the rest with --seeds 3, into one results directory"),
+    Suite("humanoid-v4", ("Humanoid-v4",), {"gym": ("ppo",)},
+          "PPO on Humanoid-v4 at 1M steps, 3 seeds (--scale paper --seeds 3): beside CleanRL's "
+          "published v4 716 +- 49, is the Humanoid-v5 gap the env version or ours?"),
     Suite("learning", ("CartPole-v1", "Hopper-v5"), {"gym": ("ppo", "ppobr-plateau")},
           "ppobr vs CleanRL's reference returns (use with --scale paper: 500k / 1M steps)"),
     Suite("marl", ("simple_spread", "multiwalker"), {"marl": tuple(MARL_METHODS)},
