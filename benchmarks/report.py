@@ -1,42 +1,73 @@
 """``python -m benchmarks report RESULTS``: the Markdown report and its figures, from the run
 summaries alone (so committed summaries regenerate every number).
 
-Definitions (the same for every method):
+Definitions (the same for every method; each report's header repeats them):
 
-* **final return** — the mean return of the last 100 training episodes at the end of training
-  (multi-agent / language-model runs: a moving average over the last 10% of iterations).
-* **final-phase std** — standard deviation of the per-iteration mean episode return over the
-  last 20% of iterations, averaged over seeds: the paper's "reward variance" (fluctuation).
+* **final return** — the run's smoothed return at its last iteration: for single-agent and
+  multi-agent runs the mean return of the last 100 training episodes (``episode_return_last100``,
+  per agent for multi-agent runs); for language-model runs, whose trainer logs no last-100 window,
+  a moving average of the per-iteration mean reward over the last 10% of iterations. The
+  summary's ``final_return_key`` says which; the report header lists it per task.
+* **std over seeds** — the sample standard deviation (ddof 1) of the runs' final returns.
+* **scale** — fixed per task by its *scale method* alone, whatever else the directory holds:
+  the family's reference (PPO, IPPO, TRL PPO: ``suites.reference``) when it has runs, otherwise
+  the first method present in the suites' declaration order. ``R_low`` is the mean initial
+  return of that method's runs, ``R_ref`` the median of their final returns. The normalised
+  score is ``(R - R_low) / |R_ref - R_low|`` (0 = where the reference starts, 1 = its median end).
 * **convergence step** — the first env step at which the smoothed return reaches
-  ``R_low + 0.9 (R_ref - R_low)`` and never falls more than 10% below it afterwards, where
-  ``R_low`` is the mean initial return of the task's runs and ``R_ref`` the median final return
-  of the task's reference method (PPO; IPPO; TRL PPO: ``suites.reference``). Runs that never get there are "not converged"
-  and shown as such (k/n converged), never dropped.
-* **normalised score** — ``(R - R_low) / (R_high - R_low)``, ``R_high`` the best final return of
-  any run of the task; aggregates (IQM, probability of improvement, profiles) use it.
+  ``R_low + 0.9 (R_ref - R_low)`` and never falls more than 10% below it afterwards. A run that
+  never gets there counts as its whole budget (censored), in the tests and in the median.
+* **variance, two ways** — over the last 20% of iterations, on the per-iteration mean episode
+  return: the *raw* final-phase std (``final_phase_std``), and the *detrended* std, the RMS
+  residual around a least-squares line in env steps (``final_phase_detrended_std``), so that a
+  run still climbing is not counted as unstable. The paper's "2.3x lower reward variance" is
+  judged on the detrended std. Summaries written before it was recorded carry only the raw std
+  and the smoothed curve; for them the report *estimates* it from the identity
+  ``raw^2 = slope^2 var(steps) + residual^2`` of a least-squares fit, taking the slope from the
+  smoothed curve over the same phase (the report says how many runs are estimated).
+* **tests** — every per-task verdict comes from a two-sided Mann-Whitney U test on per-run values
+  (final return; detrended std; convergence step with unconverged runs at the budget); pooled
+  verdicts from a paired Wilcoxon signed-rank test over (task, seed) pairs; the overhead verdict
+  from a one-sample t-test of the per-run overhead against 2%. A comparison with too few runs
+  for its test to reach p < 0.05 at all (Mann-Whitney 3 vs 3: the smallest p is 0.1; Wilcoxon
+  under 6 pairs) gets no test and is *inconclusive*.
+* **multiplicity** — a report's family is every test it runs (per task and pooled); each p is
+  shown raw and Holm-adjusted over that family, and win / partial / loss need the adjusted p
+  below 0.05. A pre-registered re-test (``RESULTS/retests.json``) is its own family.
 * **runtime overhead** — every run times the threshold rule's own code inside the run
   (``schedule_time_s`` per iteration: the schedule's ``update()``, KL-PPO's penalty step, the
   TRL trainers' per-token thresholds); with ``share`` its fraction of the run's training time,
-  the overhead is ``(share_m - share_base) / (1 - share_m)``, the extra time per iteration over
-  the baseline. The methods' iterations are otherwise the same code, so this is immune to what
-  else the machine was doing. Steps/s of runs that shared the machine at different times are
-  shown too, but are not paired; runs from before the trainers timed the rule fall back to them.
+  a run's overhead is ``(share_run - share_base) / (1 - share_run)``, ``share_base`` the
+  baseline's median, the extra time per iteration over the baseline. The methods' iterations
+  are otherwise the same code, so this is immune to what else the machine was doing. Runs from
+  before the trainers timed the rule have only unpaired steps/s: *inconclusive*.
 """
 
 from __future__ import annotations
 
 import json
+import math
 import statistics
 from collections import defaultdict
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any
 
 import numpy as np
 
 from benchmarks import stats
 from benchmarks.suites import METHODS, comparisons, reference
 
-__all__ = ["load_summaries", "build_report", "summary_table"]
+__all__ = ["load_summaries", "build_report", "summary_table", "analyse", "Analysis", "TaskStats", "Test"]
+
+ALPHA = 0.05
+RETURN, VARIANCE, CONVERGENCE, OVERHEAD = ("higher final return (Table III)", "2.3x lower reward variance",
+                                           "29.1% faster convergence", "< 2% runtime overhead")
+CLAIMS = (RETURN, VARIANCE, CONVERGENCE, OVERHEAD)
+PAPER_TABLE3 = {"CartPole": (195.0, 200.0), "LunarLander": (180.0, 230.0), "Hopper": (2200.0, 2600.0),
+                "HalfCheetah": (2500.0, 3000.0), "Walker2d": (2100.0, 2450.0), "Humanoid": (1600.0, 2100.0),
+                "Pong": (18.2, 20.1)}
+"""The PPO-BR paper's Table III (PPO, PPO-BR), by env family: its claimed gain in our seed stds."""
 
 
 def _ordered(methods) -> list[str]:
@@ -63,6 +94,12 @@ def load_summaries(results: str | Path) -> tuple[dict[str, Any], list[dict[str, 
     return manifest, rows
 
 
+def load_retests(results: str | Path) -> list[dict[str, Any]]:
+    """The pre-registered re-tests of a results directory (``retests.json``; none if absent)."""
+    p = Path(results) / "retests.json"
+    return json.loads(p.read_text())["tests"] if p.is_file() else []
+
+
 def _fmt(x: float | None, digits: int = 1) -> str:
     if x is None or (isinstance(x, float) and np.isnan(x)):
         return "–"
@@ -81,6 +118,11 @@ def _p(p: float | None) -> str:
     return "p=–" if p is None else "p<0.001" if p < 0.001 else f"p={p:.3f}"
 
 
+def _pv(p: float | None) -> str:
+    """A p-value cell: ``0.031``, ``<0.001``, or ``–`` when no test ran."""
+    return "–" if p is None else "<0.001" if p < 0.001 else f"{p:.3f}"
+
+
 def _steps(x: float | None) -> str:
     if x is None:
         return "n/c"
@@ -89,8 +131,38 @@ def _steps(x: float | None) -> str:
     return f"{x / 1e3:.0f}k" if x < 1e6 else f"{x / 1e6:.2f}M"
 
 
+def _sd(xs: list[float]) -> float | None:
+    """Sample std over seeds (ddof 1); None for fewer than two."""
+    return statistics.stdev(xs) if len(xs) > 1 else None
+
+
+def estimated_detrended_std(run: dict[str, Any]) -> float | None:
+    """The detrended final-phase std of a summary that predates it: from the least-squares
+    identity ``raw^2 = slope^2 var(steps) + residual^2`` with the slope of the smoothed curve over
+    the final phase and the steps of the raw iterations taken as evenly spaced."""
+    raw, curve = run.get("final_phase_std"), run.get("curve") or []
+    steps, iters = run.get("global_step"), run.get("iterations")
+    if raw is None or not steps or not iters or len(curve) < 3:
+        return None
+    k = max(1, iters // 5)  # the raw phase: the last fifth of the iterations
+    start = steps - (k - 1) * steps / iters
+    pts = [(s, v) for s, v in curve if s >= start]
+    if len(pts) < 3 or k < 3:
+        return raw
+    slope = float(np.polyfit([p[0] for p in pts], [p[1] for p in pts], 1)[0])
+    var_steps = (steps / iters) ** 2 * (k * k - 1) / 12
+    return math.sqrt(max(0.0, raw * raw - slope * slope * var_steps))
+
+
+def detrended_of(run: dict[str, Any]) -> tuple[float | None, bool]:
+    """(detrended final-phase std, recorded exactly?)."""
+    if run.get("final_phase_detrended_std") is not None:
+        return run["final_phase_detrended_std"], True
+    return estimated_detrended_std(run), False
+
+
 class TaskStats:
-    """Everything the tables need for one task."""
+    """Everything the tables need for one task, on the task's fixed scale."""
 
     def __init__(self, task: str, runs: list[dict[str, Any]]) -> None:
         self.task = task
@@ -100,39 +172,56 @@ class TaskStats:
         self.by_method: dict[str, list[dict]] = defaultdict(list)
         for r in self.ok:
             self.by_method[r["method"]].append(r)
-        finals = [r["final_return"] for r in self.ok]
-        inits = [r["initial_return"] for r in self.ok if r.get("initial_return") is not None]
+        ref = reference(self.kind)
+        present = _ordered(self.by_method)
+        self.scale_from = ref if ref in self.by_method else (present[0] if present else None)
+        base = self.by_method.get(self.scale_from or "", [])
+        inits = [r["initial_return"] for r in base if r.get("initial_return") is not None]
         self.r_low = statistics.fmean(inits) if inits else 0.0
-        self.r_high = max(finals) if finals else 1.0
-        base = self.by_method.get(reference(self.kind) or "", []) or self.ok
-        self.r_ref = statistics.median(r["final_return"] for r in base) if base else self.r_high
+        self.r_ref = statistics.median(r["final_return"] for r in base) if base else 1.0
+        span = abs(self.r_ref - self.r_low)
+        self.span = span if span > 0 else 1.0
         self.threshold = self.r_low + 0.9 * (self.r_ref - self.r_low)
 
     def norm(self, r: float) -> float:
-        span = self.r_high - self.r_low
-        return (r - self.r_low) / span if span > 0 else 0.0
+        return (r - self.r_low) / self.span
 
     def conv(self, run: dict) -> float | None:
         return stats.convergence_step(run["curve"], self.threshold)
 
+    def conv_or_budget(self, run: dict) -> float:
+        """The convergence step, or the run's budget if it never converged (censored)."""
+        c = self.conv(run)
+        return c if c is not None else float(run.get("global_step") or 0)
+
     def method_row(self, method: str) -> dict[str, Any]:
         runs = self.by_method.get(method, [])
         finals = [r["final_return"] for r in runs]
-        convs = [self.conv(r) for r in runs]
-        reached = [c for c in convs if c is not None]
+        convs = [self.conv_or_budget(r) for r in runs]
+        reached = sum(self.conv(r) is not None for r in runs)
+        detr = [detrended_of(r) for r in runs]
         return {
             "n": len(runs),
             "final_mean": statistics.fmean(finals) if finals else None,
-            "final_std": statistics.pstdev(finals) if len(finals) > 1 else (0.0 if finals else None),
+            "final_std": _sd(finals),
             "phase_std": statistics.fmean(r["final_phase_std"] for r in runs) if runs else None,
-            "conv_median": statistics.median(reached) if reached else None,
-            "conv_reached": len(reached),
+            "detr_std": (statistics.fmean(d for d, _ in detr) if runs and all(d is not None for d, _ in detr)
+                         else None),
+            "detrs": [d for d, _ in detr],
+            "detr_estimated": sum(not exact for _, exact in detr),
+            # median with unconverged runs at the budget; shown only when converged runs decide it
+            "conv_median": statistics.median(convs) if runs and 2 * reached > len(runs) else None,
+            "conv_censored_median": statistics.median(convs) if runs else None,
+            "convs": convs,
+            "conv_reached": reached,
             "sps": statistics.median(r["steps_per_second"] for r in runs) if runs else None,
             # share of training time in the threshold rule's own code, timed inside each run;
             # None unless every run recorded it (runs from before the trainers timed it do not)
             "share": (statistics.median(r["schedule_share"] for r in runs)
                       if runs and all(r.get("schedule_share") is not None for r in runs) else None),
+            "shares": [r.get("schedule_share") for r in runs],
             "finals": finals,
+            "seeds": [r["seed"] for r in runs],
         }
 
 
@@ -142,6 +231,269 @@ UNTIMED = "not timed in-run"
 
 def _share(x: float | None) -> str:
     return "–" if x is None else f"{x * 100:.3f}%"
+
+
+@dataclass
+class Test:
+    """One claim for one comparison: what was measured, its test, and (after Holm) its verdict."""
+
+    claim: str
+    scope: str
+    """The task, or ``pooled``."""
+    method: str
+    baseline: str
+    text: str
+    """What we measured, in words."""
+    cell: str
+    """The measurement in a few characters (the summary table's column)."""
+    p: float | None
+    """Raw p-value; None when no test ran (``why`` says why)."""
+    better: bool | None = None
+    """The method is better than the baseline on the claim's measure."""
+    full_size: bool = False
+    """The effect reaches the paper's size (2.3x, 29.1%)."""
+    why: str = ""
+    test: str = "Mann-Whitney"
+    p_adj: float | None = None
+    verdict: str = ""
+
+    def decide(self) -> None:
+        if self.p is None:
+            self.verdict = "inconclusive"
+        elif self.p_adj is None or self.p_adj >= ALPHA:
+            self.verdict = "inconclusive" if self.claim == OVERHEAD else "tie"
+        elif self.claim in (RETURN, OVERHEAD):
+            self.verdict = "win" if self.better else "loss"
+        else:
+            self.verdict = ("win" if self.full_size else "partial") if self.better else "loss"
+
+
+def _mw(x: list[float], y: list[float]) -> tuple[float | None, str]:
+    """Mann-Whitney p of two samples, or None and why no test ran."""
+    if len(x) < 1 or len(y) < 1:
+        return None, "no runs"
+    if stats.mann_whitney_min_p(len(x), len(y)) >= ALPHA:
+        return None, f"{len(x)} vs {len(y)} runs: the smallest attainable p is " \
+                     f"{stats.mann_whitney_min_p(len(x), len(y)):.3f}"
+    if len(set(x) | set(y)) == 1:
+        return None, "every value equal"
+    return stats.mann_whitney(x, y), ""
+
+
+def _run_overheads(ts: TaskStats, method: str, base: str) -> list[float] | None:
+    """Each run's overhead (%) over the baseline's median in-run share; None if any is untimed."""
+    r, b = ts.method_row(method), ts.method_row(base)
+    if r["share"] is None or b["share"] is None:
+        return None
+    return [(s - b["share"]) / max(1e-12, 1 - s) * 100 for s in r["shares"]]
+
+
+def task_tests(ts: TaskStats, m: str, b: str, dg: int) -> list[Test]:
+    """The paper's four claims for method ``m`` against ``b`` on one task (verdicts after Holm)."""
+    r, br = ts.method_row(m), ts.method_row(b)
+    out = []
+    if r["final_mean"] is not None and br["final_mean"] is not None:
+        p, why = _mw(r["finals"], br["finals"])
+        out.append(Test(RETURN, ts.task, m, b,
+                        f"{_fmt(r['final_mean'], dg)} vs {_fmt(br['final_mean'], dg)} ({b})",
+                        _pv(p), p, r["final_mean"] > br["final_mean"], why=why))
+    if r["detr_std"] is not None and br["detr_std"] is not None and r["n"] and br["n"]:
+        ratio = br["detr_std"] / r["detr_std"] if r["detr_std"] > 0 else float("inf")
+        raw = br["phase_std"] / r["phase_std"] if r["phase_std"] else float("inf")
+        how = f"{ratio:.2f}x lower" if ratio >= 1 else f"{1 / ratio:.2f}x higher"
+        raw_how = f"{raw:.2f}x lower" if raw >= 1 else f"{1 / raw:.2f}x higher"
+        p, why = _mw(r["detrs"], br["detrs"])
+        est = r["detr_estimated"] + br["detr_estimated"]
+        out.append(Test(VARIANCE, ts.task, m, b,
+                        f"detrended std {_fmt(r['detr_std'], dg)} vs {_fmt(br['detr_std'], dg)}: {how}"
+                        + (f" ({est} of {r['n'] + br['n']} runs estimated)" if est else "")
+                        + f"; raw final-phase std {_fmt(r['phase_std'], dg)} vs {_fmt(br['phase_std'], dg)}: {raw_how}",
+                        f"{how} (raw {raw_how})", p, ratio > 1, ratio >= 2.3, why=why))
+    if r["n"] and br["n"]:
+        mc, bc = r["conv_censored_median"], br["conv_censored_median"]
+        faster = (bc - mc) / bc * 100 if bc else 0.0
+        p, why = _mw(r["convs"], br["convs"])
+        if not why and r["conv_reached"] + br["conv_reached"] == 0:
+            p, why = None, "no run converged"
+        cell = (f"{_steps(r['conv_median'])} ({r['conv_reached']}/{r['n']}) vs "
+                f"{_steps(br['conv_median'])} ({br['conv_reached']}/{br['n']})")
+        out.append(Test(CONVERGENCE, ts.task, m, b, f"{cell}: {faster:+.1f}% faster (medians, unconverged = budget)",
+                        cell, p, faster > 0, faster >= 29.1, why=why))
+    ovh = _run_overheads(ts, m, b)
+    if ovh is not None:
+        mean = statistics.fmean(ovh)
+        p = stats.one_sample_t(ovh, 2.0)
+        out.append(Test(OVERHEAD, ts.task, m, b,
+                        f"{mean:+.3f}% time per iteration, slowest run {max(ovh):+.3f}% (threshold rule "
+                        f"timed inside each run: {_share(r['share'])} of training time vs {_share(br['share'])})",
+                        f"{mean:+.3f}%", p, mean < 2.0, test="t-test vs 2%",
+                        why="" if p is not None else "one run"))
+    elif r["sps"] and br["sps"]:
+        ov = (br["sps"] / r["sps"] - 1) * 100
+        # runs of one suite share the machine at different times with different neighbours, so
+        # unpaired steps/s cannot tell; benchmarks/speed.py measures the overhead paired
+        out.append(Test(OVERHEAD, ts.task, m, b, f"{ov:+.2f}% wall time per step (median steps/s over "
+                        "iterations, runs not paired; see benchmarks/speed.py)", UNTIMED, None,
+                        why="timing noise: runs not timed in-run", test="–"))
+    return out
+
+
+def _run_measures(ts: TaskStats, run: dict) -> dict[str, float | None]:
+    """One run's number for each pooled claim, on a scale comparable across tasks."""
+    budget = run.get("global_step") or 0
+    detr, _ = detrended_of(run)
+    return {
+        RETURN: ts.norm(run["final_return"]),
+        # a run that never converges counts as the whole budget: censored, so conservative
+        CONVERGENCE: min(1.0, ts.conv_or_budget(run) / budget) if budget else None,
+        VARIANCE: detr / ts.span if detr is not None else None,
+        OVERHEAD: run.get("schedule_share"),
+    }
+
+
+_POOLED_HOW = {RETURN: ("normalised final return", +1),
+               CONVERGENCE: ("convergence step / budget (not converged = 1)", -1),
+               VARIANCE: ("detrended final-phase std / |R_ref - R_low|", -1),
+               OVERHEAD: ("threshold rule's share of training time", -1)}
+
+
+@dataclass
+class PooledTest(Test):
+    tasks: int = 0
+    runs: str = ""
+    method_iqm: str = ""
+    base_iqm: str = ""
+    poi: float = float("nan")
+    n_pairs: int = 0
+
+
+def pooled_tests(task_stats: dict[str, TaskStats], method_order: list[str]) -> list[PooledTest]:
+    """The four claims pooled over every task: per method and baseline, IQM with stratified
+    bootstrap CI each side, the effect, P(method better) and the paired Wilcoxon."""
+    measures: dict[str, dict[str, dict[str, dict[int, float]]]] = defaultdict(lambda: defaultdict(dict))
+    for task, ts in task_stats.items():
+        for m, runs in ts.by_method.items():
+            for r in runs:
+                for claim, value in _run_measures(ts, r).items():
+                    if value is not None:
+                        measures[claim][m].setdefault(task, {})[r["seed"]] = value
+    present = [m for m in method_order if m in measures[RETURN]]
+    pairs = [(m, _baseline(m)) for m in present if _baseline(m) in present]
+    pairs += [(m, b) for m, b in comparisons(present) if b != _baseline(m)]
+    out = []
+    for claim in (RETURN, CONVERGENCE, VARIANCE, OVERHEAD):
+        sign = _POOLED_HOW[claim][1]
+        for m, b in pairs:
+            xs, ys = measures[claim].get(m, {}), measures[claim].get(b, {})
+            tasks = sorted(set(xs) & set(ys))
+            if not tasks:
+                continue
+            sx = {t: [sign * v for v in xs[t].values()] for t in tasks}
+            sy = {t: [sign * v for v in ys[t].values()] for t in tasks}
+            raw_x = {t: list(xs[t].values()) for t in tasks}
+            raw_y = {t: list(ys[t].values()) for t in tasks}
+            (px, lx, hx), (py, ly, hy) = stats.stratified_bootstrap_ci(raw_x), stats.stratified_bootstrap_ci(raw_y)
+            poi = stats.probability_of_improvement(sx, sy)
+            a = [xs[t][s] for t in tasks for s in sorted(set(xs[t]) & set(ys[t]))]
+            c = [ys[t][s] for t in tasks for s in sorted(set(xs[t]) & set(ys[t]))]
+            p, n = stats.paired_wilcoxon(a, c)
+            why = "" if p is not None else f"{n} pairs: too few for the paired test"
+            test = "Wilcoxon"
+            digits, unit, full = 2, "", False
+            if claim == RETURN:
+                effect, cell, better = px - py, f"{px - py:+.2f}", px > py
+            elif claim == CONVERGENCE:
+                effect = (py - px) / py * 100 if py > 0 else 0.0
+                cell, better, full = f"{effect:+.1f}% faster", effect > 0, effect >= 29.1
+            elif claim == VARIANCE:
+                effect = py / px if px > 0 else float("inf")
+                cell = f"{effect:.2f}x lower" if effect >= 1 else f"{1 / effect:.2f}x higher"
+                better, full, digits = effect > 1, effect >= 2.3, 3
+            else:
+                # each run's overhead over its task's baseline median, against the 2% bound
+                ovh = []
+                for t in tasks:
+                    base = statistics.median(ys[t].values())
+                    ovh += [(v - base) / max(1e-12, 1 - v) * 100 for v in xs[t].values()]
+                effect = statistics.fmean(ovh)
+                p, test, why = stats.one_sample_t(ovh, 2.0), "t-test vs 2%", ""
+                cell, better = f"{effect:+.3f}% (slowest run {max(ovh):+.3f}%)", effect < 2
+                px, lx, hx, py, ly, hy = (v * 100 for v in (px, lx, hx, py, ly, hy))
+                digits, unit = 3, "%"
+            out.append(PooledTest(claim, "pooled", m, b, cell, cell, p, better, full, why=why, test=test,
+                                  tasks=len(tasks),
+                                  runs=f"{sum(len(xs[t]) for t in tasks)} vs {sum(len(ys[t]) for t in tasks)}",
+                                  method_iqm=f"{px:.{digits}f}{unit} [{lx:.{digits}f}, {hx:.{digits}f}]",
+                                  base_iqm=f"{py:.{digits}f}{unit} [{ly:.{digits}f}, {hy:.{digits}f}]",
+                                  poi=poi, n_pairs=n))
+    return out
+
+
+def adjust(tests: list[Test]) -> None:
+    """Holm over the family ``tests`` (the tests that ran), then each verdict."""
+    for t, q in zip(tests, stats.holm([t.p for t in tests])):
+        t.p_adj = q
+        t.decide()
+
+
+@dataclass
+class Analysis:
+    """One results directory analysed: its tasks on their fixed scales and its family of tests."""
+
+    results: Path
+    manifest: dict[str, Any]
+    rows: list[dict[str, Any]]
+    held_out: list[dict[str, Any]]
+    """Runs of pre-registered re-tests: kept out of the main analysis, tested on their own."""
+    task_stats: dict[str, TaskStats]
+    method_order: list[str]
+    tests: list[Test]
+    """Per-task tests, then pooled ones: the report's family."""
+    retests: list[tuple[dict[str, Any], list[Test]]]
+
+    @property
+    def family(self) -> list[Test]:
+        return [t for t in self.tests if t.p is not None]
+
+
+def _held_out(row: dict[str, Any], retests: list[dict[str, Any]]) -> bool:
+    return any(row["task"] == rt["task"] and row["method"] in (rt["method"], rt["versus"])
+               and row["seed"] in rt["seeds"] for rt in retests)
+
+
+def analyse(results: str | Path) -> Analysis:
+    results = Path(results)
+    manifest, all_rows = load_summaries(results)
+    registered = load_retests(results)
+    held = [r for r in all_rows if _held_out(r, registered)]
+    rows = [r for r in all_rows if not _held_out(r, registered)]
+    by_task: dict[str, list[dict]] = defaultdict(list)
+    for r in rows:
+        by_task[r["task"]].append(r)
+    order = _ordered({r["method"] for r in rows})
+    task_stats = {t: TaskStats(t, rs) for t, rs in by_task.items()}
+    tests: list[Test] = []
+    for task, ts in task_stats.items():
+        dg = _digits(ts.r_low, ts.r_ref)
+        for m, b in comparisons([m for m in order if m in ts.by_method]):
+            tests += task_tests(ts, m, b, dg)
+    tests += pooled_tests(task_stats, order)
+    adjust(tests)
+    retests = []
+    for rt in registered:
+        # the re-test's runs, on the main analysis' fixed scale for the task (its scale method's
+        # runs are not held out unless the re-test names them)
+        ts_main = task_stats[rt["task"]]
+        runs = [r for r in held if r["task"] == rt["task"]] + [
+            r for r in ts_main.ok if r["method"] == ts_main.scale_from and r["method"] not in (rt["method"], rt["versus"])]
+        ts = TaskStats(rt["task"], runs) if runs else ts_main
+        ts.r_low, ts.r_ref, ts.span, ts.threshold = ts_main.r_low, ts_main.r_ref, ts_main.span, ts_main.threshold
+        ts.scale_from = ts_main.scale_from
+        got = [t for t in task_tests(ts, rt["method"], rt["versus"], _digits(ts.r_low, ts.r_ref))
+               if t.claim in rt["claims"]]
+        retests.append((rt, got))
+    adjust([t for _, got in retests for t in got])
+    return Analysis(results, manifest, all_rows, held, task_stats, order, tests, retests)
 
 
 def _plot_task(ts: TaskStats, methods: list[str], fig_dir: Path) -> list[str]:
@@ -165,7 +517,7 @@ def _plot_task(ts: TaskStats, methods: list[str], fig_dir: Path) -> list[str]:
             continue
         grid = np.linspace(0, min(r["global_step"] for r in runs), 100)
         ys = np.array([np.interp(grid, [c[0] for c in r["curve"]], [c[1] for c in r["curve"]]) for r in runs])
-        mean, sd = ys.mean(0), ys.std(0)
+        mean, sd = ys.mean(0), (ys.std(0, ddof=1) if len(ys) > 1 else np.zeros_like(ys[0]))
         line, = ax_r.plot(grid, mean, label=f"{m} (n={len(runs)})")
         ax_r.fill_between(grid, mean - sd, mean + sd, color=line.get_color(), alpha=0.15)
         eps = [r["epsilon"].get("epsilon") for r in runs if r.get("epsilon", {}).get("epsilon")]
@@ -173,7 +525,7 @@ def _plot_task(ts: TaskStats, methods: list[str], fig_dir: Path) -> list[str]:
             e = np.array([np.interp(grid, [p[0] for p in s], [p[1] for p in s]) for s in eps])
             ax_e.plot(grid, e.mean(0), color=line.get_color(), label=m)
     ax_r.axhline(ts.threshold, color="grey", ls=":", lw=1, label="convergence threshold")
-    ax_r.set(title=f"{ts.task}: return (mean ± 1 std over seeds)", xlabel="env steps", ylabel="return")
+    ax_r.set(title=f"{ts.task}: return (mean ± 1 sample std over seeds)", xlabel="env steps", ylabel="return")
     ax_e.set(title=f"{ts.task}: epsilon (mean over seeds)", xlabel="env steps", ylabel="epsilon")
     for ax in (ax_r, ax_e):
         ax.grid(alpha=0.3)
@@ -259,70 +611,14 @@ def _profile_figure(norm_scores: dict[str, dict[str, list[float]]], fig_dir: Pat
     return "performance_profiles.png"
 
 
-class Claim(NamedTuple):
-    name: str
-    text: str
-    """What we measured, in words (the report's column)."""
-    verdict: str
-    cell: str
-    """The measurement in a few characters (the summary table's column)."""
-
-
-def _claims(r: dict[str, Any], br: dict[str, Any], b: str, dg: int) -> list[Claim]:
-    """The paper's claims for one method row ``r`` against its baseline ``br``."""
-    out = []
-    if r["final_mean"] is not None and br["final_mean"] is not None:
-        d = r["final_mean"] - br["final_mean"]
-        p = stats.mann_whitney(r["finals"], br["finals"])
-        verdict = "win" if d > 0 and p is not None and p < 0.05 else (
-            "loss" if d < 0 and p is not None and p < 0.05 else "tie (not significant)")
-        out.append(Claim("higher final return (Table III)",
-                         f"{_fmt(r['final_mean'], dg)} vs {_fmt(br['final_mean'], dg)} ({b}), "
-                         f"Mann-Whitney {_p(p)}", verdict, _fmt(p, 2)))
-    if r["phase_std"] and br["phase_std"]:
-        ratio = br["phase_std"] / r["phase_std"]
-        how = f"{ratio:.2f}x lower" if ratio >= 1 else f"{1 / ratio:.2f}x higher"
-        out.append(Claim("2.3x lower reward variance",
-                         f"final-phase std {_fmt(r['phase_std'], dg)} vs {_fmt(br['phase_std'], dg)}: {how}",
-                         "win" if ratio >= 2.3 else ("tie" if abs(ratio - 1) < 0.005 else
-                                                    "partial" if ratio > 1 else "loss"), how))
-    if br["conv_median"] is not None or r["conv_median"] is not None:
-        if r["conv_median"] is not None and br["conv_median"] is not None:
-            faster = (br["conv_median"] - r["conv_median"]) / br["conv_median"] * 100
-            cell = f"{_steps(r['conv_median'])} vs {_steps(br['conv_median'])}"
-            text = f"{cell}: {faster:+.1f}% faster"
-            verdict = "win" if faster >= 29.1 else ("tie" if abs(faster) < 0.5 else
-                                                    "partial" if faster > 0 else "loss")
-        else:
-            text = (f"{_steps(r['conv_median'])} ({r['conv_reached']}/{r['n']}) vs "
-                    f"{_steps(br['conv_median'])} ({br['conv_reached']}/{br['n']})")
-            cell = text
-            verdict = "win" if r["conv_median"] is not None else "loss"
-        out.append(Claim("29.1% faster convergence", text, verdict, cell))
-    if r.get("share") is not None and br.get("share") is not None:
-        # the methods' iterations differ only in the threshold rule, so its in-run time is the
-        # overhead: extra time over the baseline's iteration, immune to machine load
-        ov = (r["share"] - br["share"]) / max(1e-12, 1 - r["share"]) * 100
-        out.append(Claim("< 2% runtime overhead", f"{ov:+.3f}% time per iteration (threshold rule timed "
-                         f"inside each run: {_share(r['share'])} of training time vs "
-                         f"{_share(br['share'])})", "win" if ov < 2 else "loss", f"{ov:+.3f}%"))
-    elif r["sps"] and br["sps"]:
-        ov = (br["sps"] / r["sps"] - 1) * 100
-        # runs of one suite share the machine at different times with different
-        # neighbours, so only a small difference is readable; benchmarks/speed.py
-        # measures the overhead properly (paired, interleaved, same conditions)
-        out.append(Claim("< 2% runtime overhead", f"{ov:+.2f}% wall time per step "
-                         "(median steps/s over iterations, runs not paired)",
-                         "win" if abs(ov) < 2 else "inconclusive (timing noise; see benchmarks/speed.py)",
-                         UNTIMED))
-    return out
 
 
 def _aggregate_table(task_stats: dict[str, TaskStats], norm_scores: dict[str, dict[str, list[float]]],
                      method_order: list[str]) -> list[str]:
-    """IQM with stratified-bootstrap CI, P(improvement) and paired Wilcoxon, one row per method."""
+    """IQM with stratified-bootstrap CI, P(improvement) and paired Wilcoxon, one row per method
+    (descriptive: the Wilcoxon here is the pooled return test, whose adjusted verdict is below)."""
     lines = ["| method | tasks | runs | IQM [95% stratified bootstrap CI] | P(method > baseline) | "
-             "Wilcoxon vs baseline (paired by task, seed) |", "|---|---|---|---|---|---|"]
+             "Wilcoxon vs baseline (paired by task, seed; raw p) |", "|---|---|---|---|---|---|"]
     # one row per method against its own baseline, then its further comparisons
     rows = [(m, _baseline(m), m) for m in method_order if m in norm_scores]
     rows += [(m, b, f"{m} vs {b}") for m, b in comparisons([m for m in method_order if m in norm_scores])
@@ -348,131 +644,137 @@ def _aggregate_table(task_stats: dict[str, TaskStats], norm_scores: dict[str, di
     return lines
 
 
-# the four claims pooled over tasks: what each run contributes, and which direction is better
-_POOLED = (
-    ("higher final return (Table III)", "normalised final return", +1),
-    ("29.1% faster convergence", "convergence step / budget (not converged = 1)", -1),
-    ("2.3x lower reward variance", "final-phase std / (R_high - R_low)", -1),
-    ("< 2% runtime overhead", "threshold rule's share of training time", -1),
-)
-
-
-def _run_measures(ts: TaskStats, run: dict) -> dict[str, float | None]:
-    """One run's number for each pooled claim, on a scale comparable across tasks."""
-    span = ts.r_high - ts.r_low
-    conv = ts.conv(run)
-    budget = run.get("global_step") or 0
-    return {
-        _POOLED[0][0]: ts.norm(run["final_return"]),
-        # a run that never converges counts as the whole budget: censored, so conservative
-        _POOLED[1][0]: (min(1.0, conv / budget) if conv is not None else 1.0) if budget else None,
-        _POOLED[2][0]: run["final_phase_std"] / span if span > 0 else None,
-        _POOLED[3][0]: run.get("schedule_share"),
-    }
-
-
-def _pooled_verdict(claim: str, effect: float, p: float | None) -> str:
-    """win / partial / loss only when the paired test separates the methods (p < 0.05)."""
-    if p is None:
-        return "inconclusive (too few pairs)"
-    if p >= 0.05:
-        return "tie (not significant)"
-    if claim.startswith("higher"):
-        return "win" if effect > 0 else "loss"
-    target = 2.3 if claim.startswith("2.3x") else 29.1
-    better = effect > 1 if claim.startswith("2.3x") else effect > 0
-    return "win" if effect >= target else "partial" if better else "loss"
-
-
-def _pooled_claims(task_stats: dict[str, TaskStats], method_order: list[str]) -> list[str]:
-    """The paper's four claims pooled over every task: per method and baseline, IQM with
-    stratified-bootstrap CI of each side, the effect, P(method better) and the paired Wilcoxon."""
-    measures: dict[str, dict[str, dict[str, dict[int, float]]]] = defaultdict(lambda: defaultdict(dict))
-    for task, ts in task_stats.items():
-        for m, runs in ts.by_method.items():
-            for r in runs:
-                for claim, value in _run_measures(ts, r).items():
-                    if value is not None:
-                        measures[claim][m].setdefault(task, {})[r["seed"]] = value
-    present = [m for m in method_order if m in measures[_POOLED[0][0]]]
-    pairs = [(m, _baseline(m)) for m in present if _baseline(m) in present]
-    pairs += [(m, b) for m, b in comparisons(present) if b != _baseline(m)]
-    if not pairs:
+def _pooled_lines(tests: list[Test]) -> list[str]:
+    pooled = [t for t in tests if isinstance(t, PooledTest)]
+    if not pooled:
         return []
     lines = ["## The paper's claims, pooled over tasks", "",
              "Each run gives one number per claim, on a scale that pools across tasks: "
              + "; ".join(f"*{c.split(' (')[0]}*: {how} ({'higher' if s > 0 else 'lower'} is better)"
-                         for c, how, s in _POOLED)
+                         for c, (how, s) in _POOLED_HOW.items())
              + ". IQM with a 95% stratified bootstrap CI per method; *P(better)* is the probability "
              "that a run of the method beats a run of the baseline (rliable's probability of "
-             "improvement, taken in the claim's direction); Wilcoxon pairs runs by task and seed. "
-             "A verdict other than tie needs p < 0.05; *win* also needs the paper's size (2.3x, "
-             "29.1%); overhead is judged on the slowest run.", "",
+             "improvement, taken in the claim's direction); Wilcoxon pairs runs by task and seed; the "
+             "overhead is each run's against its task's baseline median, t-tested against 2%. "
+             "p is raw and Holm-adjusted over this report's family; a verdict other than tie needs "
+             "the adjusted p < 0.05; *win* also needs the paper's size (2.3x, 29.1%).", "",
              "| claim | method vs baseline | tasks | runs | method: IQM [95% CI] | baseline: IQM [95% CI] "
-             "| effect | P(better) | Wilcoxon (paired by task, seed) | verdict |",
+             "| effect | P(better) | test | p | p (Holm) | verdict |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for t in pooled:
+        test = f"{t.test} (n={t.n_pairs})" if t.test == "Wilcoxon" else t.test
+        if t.p is None:
+            test = f"n={t.n_pairs} too small"
+        lines.append(f"| {t.claim} | {t.method} vs {t.baseline} | {t.tasks} | {t.runs} | {t.method_iqm} | "
+                     f"{t.base_iqm} | {t.cell} | {t.poi:.2f} | {test} | {_pv(t.p)} | {_pv(t.p_adj)} | {t.verdict} |")
+    return lines + [""]
+
+
+def _scale_lines(a: Analysis) -> list[str]:
+    """The header's definitions, scale per task and family of tests, from the analysis itself."""
+    keys = defaultdict(set)
+    for r in a.rows:
+        if r.get("final_return_key"):
+            keys[r["task"]].add(r["final_return_key"])
+    what = {"episode_return_last100": "mean of the last 100 training episodes",
+            "episode_return_mean": "moving average of the per-iteration mean return over the last 10% of iterations"}
+    lines = ["## Definitions, scale and tests", "",
+             "Definitions: the docstring of `benchmarks/report.py`. In short: *std* over seeds is the "
+             "sample std (ddof 1); *raw* final-phase std = std of the per-iteration mean return over "
+             "the last 20% of iterations; *detrended* = the RMS residual of the same iterations around "
+             "a least-squares line (the 2.3x claim is judged on it); convergence = first step reaching "
+             "90% of the way from R_low to R_ref and staying within 10% of it, unconverged runs at the "
+             "budget; every verdict from a test, Holm-adjusted over this report's family.", "",
+             "| task | final return is | scale method | runs | R_low (mean initial) | R_ref (median final) "
+             "| convergence threshold |", "|---|---|---|---|---|---|---|"]
+    for task, ts in a.task_stats.items():
+        dg = _digits(ts.r_low, ts.r_ref)
+        how = "; ".join(what.get(k, k) for k in sorted(keys.get(task, ()))) or "–"
+        lines.append(f"| {task} | {how} | {ts.scale_from} | {len(ts.by_method.get(ts.scale_from or '', []))} | "
+                     f"{_fmt(ts.r_low, dg)} | {_fmt(ts.r_ref, dg)} | {_fmt(ts.threshold, dg)} |")
+    est = sum(not detrended_of(r)[1] for ts in a.task_stats.values() for r in ts.ok)
+    n_ok = sum(len(ts.ok) for ts in a.task_stats.values())
+    fam = a.family
+    lines += ["", f"- detrended std: recorded in {n_ok - est} of {n_ok} summaries, estimated for {est} "
+              "(summaries from before it was recorded: from the raw std and the smoothed curve's slope "
+              "over the final phase).",
+              f"- family of tests: {len(fam)} tests ran ({sum(not isinstance(t, PooledTest) for t in fam)} per "
+              f"task, {sum(isinstance(t, PooledTest) for t in fam)} pooled); "
+              f"{sum(t.p is None for t in a.tests)} comparisons had too few runs for a test (inconclusive). "
+              f"Raw p < 0.05: {sum(t.p < ALPHA for t in fam)}; Holm-adjusted p < 0.05: "
+              f"{sum(t.p_adj < ALPHA for t in fam)}."]
+    configs = a.results / "configs"
+    kept = {p.stem for p in configs.glob("*.json")} if configs.is_dir() else set()
+    n_runs = len(a.rows)
+    have = sum(f"{r['task']}__{r['method']}__seed{r['seed']}" in kept for r in a.rows)
+    lines.append(f"- resolved configs: {have} of {n_runs} runs keep theirs in `configs/`"
+                 + ("" if have == n_runs else "; the others' run directories were not committed and are "
+                    "gone, so their summary's command line at the recorded commit is the record"))
+    if a.held_out:
+        lines.append(f"- held out of the main analysis: {len(a.held_out)} runs of the pre-registered "
+                     "re-test (`retests.json`), tested on their own below")
+    return lines + [""]
+
+
+def _paper_gain_line(ts: TaskStats, rows: dict[str, dict]) -> str | None:
+    """The paper's claimed PPO -> PPO-BR gain in our seed stds (what the tests can hope to see)."""
+    paper = PAPER_TABLE3.get(ts.task.split("-")[0])
+    if not paper or "ppo" not in rows:
+        return None
+    gain = paper[1] - paper[0]
+    sds = [(m, rows[m]["final_std"]) for m in ("ppo", "ppobr-plateau") if m in rows and rows[m]["final_std"]]
+    if not sds:
+        return None
+    dg = _digits(*paper)
+    return (f"The paper's claimed gain (Table III: {_fmt(paper[0], dg)} -> {_fmt(paper[1], dg)}, "
+            f"{gain:+.{dg}f}) is " + ", ".join(f"{gain / sd:.2f} seed stds of {m}" for m, sd in sds) + ".")
+
+
+def _retest_lines(a: Analysis) -> list[str]:
+    if not a.retests:
+        return []
+    lines = ["## Pre-registered re-tests", "",
+             "Each re-test was registered (`retests.json`) before its runs existed: fresh seeds, the "
+             "claims named there, tested on the new seeds alone, and a family of its own (Holm over the "
+             "registered tests). Its runs are held out of every table above.", "",
+             "| task | method vs baseline | seeds | registered | claim | measured | test | p | p (Holm) | verdict |",
              "|---|---|---|---|---|---|---|---|---|---|"]
-    for claim, _how, sign in _POOLED:
-        for m, b in pairs:
-            xs, ys = measures[claim].get(m, {}), measures[claim].get(b, {})
-            tasks = sorted(set(xs) & set(ys))
-            if not tasks:
-                continue
-            sx = {t: [sign * v for v in xs[t].values()] for t in tasks}
-            sy = {t: [sign * v for v in ys[t].values()] for t in tasks}
-            raw_x = {t: list(xs[t].values()) for t in tasks}
-            raw_y = {t: list(ys[t].values()) for t in tasks}
-            (px, lx, hx), (py, ly, hy) = (stats.stratified_bootstrap_ci(raw_x), stats.stratified_bootstrap_ci(raw_y))
-            poi = stats.probability_of_improvement(sx, sy)
-            a = [xs[t][s] for t in tasks for s in sorted(set(xs[t]) & set(ys[t]))]
-            c = [ys[t][s] for t in tasks for s in sorted(set(xs[t]) & set(ys[t]))]
-            p, n = stats.paired_wilcoxon(a, c)
-            wil = f"{_p(p)} (n={n})" if p is not None else f"n={n} too small"
-            digits = 2
-            if claim.startswith("higher"):
-                effect, cell = px - py, f"{px - py:+.2f}"
-            elif claim.startswith("29.1"):
-                effect = (py - px) / py * 100 if py > 0 else 0.0
-                cell = f"{effect:+.1f}% faster"
-            elif claim.startswith("2.3x"):
-                effect = py / px if px > 0 else float("inf")
-                cell = f"{effect:.2f}x lower" if effect >= 1 else f"{1 / effect:.2f}x higher"
-                digits = 3
-            else:
-                worst = max(v for t in tasks for v in xs[t].values())
-                effect = (worst - py) / max(1e-12, 1 - worst) * 100
-                cell = f"{effect:+.3f}% (slowest run)"
-                px, lx, hx, py, ly, hy = (v * 100 for v in (px, lx, hx, py, ly, hy))
-                digits = 3
-            verdict = ("win" if effect < 2 else "loss") if claim.startswith("<") else _pooled_verdict(claim, effect, p)
-            unit = "%" if claim.startswith("<") else ""
-            lines.append(f"| {claim} | {m} vs {b} | {len(tasks)} | {sum(len(xs[t]) for t in tasks)} vs "
-                         f"{sum(len(ys[t]) for t in tasks)} | {px:.{digits}f}{unit} [{lx:.{digits}f}, {hx:.{digits}f}] "
-                         f"| {py:.{digits}f}{unit} [{ly:.{digits}f}, {hy:.{digits}f}] | {cell} | {poi:.2f} | {wil} | {verdict} |")
+    for rt, got in a.retests:
+        have = {r["seed"] for r in a.held_out if r["task"] == rt["task"] and r["method"] == rt["method"]}
+        base = {r["seed"] for r in a.held_out if r["task"] == rt["task"] and r["method"] == rt["versus"]}
+        seeds = f"{min(rt['seeds'])}–{max(rt['seeds'])} ({len(have)} vs {len(base)} of {len(rt['seeds'])} in)"
+        for t in got:
+            lines.append(f"| {rt['task']} | {t.method} vs {t.baseline} | {seeds} | {rt['registered']} | {t.claim} | "
+                         f"{t.text} | {t.test} | {_pv(t.p)} | {_pv(t.p_adj)} | {t.verdict}"
+                         + (f" ({t.why})" if t.why else "") + " |")
+        if not got:
+            lines.append(f"| {rt['task']} | {rt['method']} vs {rt['versus']} | {seeds} | {rt['registered']} | "
+                         f"{', '.join(rt['claims'])} | no runs yet | – | – | – | inconclusive |")
     return lines + [""]
 
 
 def summary_table(results_dirs: list[str | Path]) -> str:
     """One Markdown table over several results directories: each method vs what it is compared
-    against (``Method.versus``).
+    against (``Method.versus``), with each directory's Holm-adjusted verdicts (as its report).
 
     ``python -m benchmarks summary DIR [DIR ...]``; the results table of docs/results.md is its output.
     """
-    head = ["| suite / scale | task | steps | seeds | method vs baseline | final return | "
-            "Mann-Whitney p | convergence (median step) | final-phase std | overhead (in-run) | "
-            "verdicts: return · variance · convergence · overhead |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+    head = ["| suite / scale | task | steps | seeds | method vs baseline | final return (mean ± std) | "
+            "Mann-Whitney p (raw / Holm) | convergence (median step) | variance: detrended (raw) | "
+            "overhead (in-run) | verdicts: return · variance · convergence · overhead |",
+            "|---|---|---|---|---|---|---|---|---|---|---|"]
     lines = []
     pooled: dict[str, TaskStats] = {}
     for d in results_dirs:
-        manifest, rows = load_summaries(d)
-        by_task: dict[str, list[dict]] = defaultdict(list)
-        for r in rows:
-            by_task[r["task"]].append(r)
-        for task, runs in by_task.items():
-            ts = TaskStats(task, runs)
+        a = analyse(d)
+        manifest = a.manifest
+        got = {(t.scope, t.method, t.baseline, t.claim): t for t in a.tests}
+        for task, ts in a.task_stats.items():
             if task in pooled:
                 raise ValueError(f"task {task!r} appears in more than one results directory")
             pooled[task] = ts
-            base_rows = {m: ts.method_row(m) for m in _ordered(ts.by_method)}
+            runs = ts.ok + ts.crashed
+            rows = {m: ts.method_row(m) for m in _ordered(ts.by_method)}
             dg = _digits(ts.r_low, ts.r_ref)
             steps = statistics.median(r.get("global_step") or 0 for r in (ts.ok or runs))
             if ts.crashed:  # never silently dropped: say how many runs have no result to compare
@@ -480,25 +782,23 @@ def summary_table(results_dirs: list[str | Path]) -> str:
                 lines.append(f"| {manifest['suite']} / {manifest['scale']} | {task} | {_steps(steps)} | "
                              f"{len(ts.crashed)} of {len(runs)} runs | without a result: {crashed} crashed, "
                              f"{len(ts.crashed) - crashed} finished no episode | – | – | – | – | – | – |")
-            for m, b in comparisons(list(base_rows)):
-                r, br = base_rows[m], base_rows[b]
-                none = Claim("", "–", "–", "–")
-                got = {c.name: c for c in _claims(r, br, b, dg)}
-                ret = got.get("higher final return (Table III)", none)
-                var = got.get("2.3x lower reward variance", none)
-                conv = got.get("29.1% faster convergence", none)
-                ovh = got.get("< 2% runtime overhead", none)
-                ovh_verdict = "inconclusive" if ovh.cell == UNTIMED else ovh.verdict
+            for m, b in comparisons(list(rows)):
+                r, br = rows[m], rows[b]
+                none = Test("", "", m, b, "–", "–", None, verdict="–")
+                ret, var, conv, ovh = (got.get((task, m, b, c), none) for c in CLAIMS)
                 lines.append(
                     f"| {manifest['suite']} / {manifest['scale']} | {task} | {_steps(steps)} | "
                     f"{r['n']} vs {br['n']} | {m} vs {b} | "
                     f"{_fmt(r['final_mean'], dg)} ± {_fmt(r['final_std'], dg)} vs "
-                    f"{_fmt(br['final_mean'], dg)} ± {_fmt(br['final_std'], dg)} | {ret.cell} | "
-                    f"{conv.cell} | {var.cell} | {ovh.cell} | "
-                    f"{ret.verdict.split(' ')[0]} · {var.verdict} · {conv.verdict} · {ovh_verdict} |")
+                    f"{_fmt(br['final_mean'], dg)} ± {_fmt(br['final_std'], dg)} | "
+                    f"{_pv(ret.p)} / {_pv(ret.p_adj)} | {conv.cell} | {var.cell} | {ovh.cell} | "
+                    f"{ret.verdict} · {var.verdict} · {conv.verdict} · {ovh.verdict} |")
     if not lines:
         raise ValueError("no method with its baseline in these results directories")
     out = head + lines
+    out += ["", "Each row's p and verdicts are its results directory's own (Holm over that report's "
+            "family, as the report shows them); *inconclusive* = too few runs for the test to reach "
+            "p < 0.05 at all, or overhead not timed in-run."]
     for kind in ("gym", "marl", "lm"):  # pooled over every directory given, per trainer family
         family = {t: ts for t, ts in pooled.items() if ts.kind == kind and ts.ok}
         if len(family) < 2:
@@ -508,7 +808,7 @@ def summary_table(results_dirs: list[str | Path]) -> str:
             for m, runs in ts.by_method.items():
                 norm[m][t] = [ts.norm(r["final_return"]) for r in runs]
         out += ["", f"Pooled over the {len(family)} {kind} tasks above (normalised score per task; "
-                "IQM, probability of improvement, Wilcoxon):", ""]
+                "IQM, probability of improvement, Wilcoxon, raw p):", ""]
         out += _aggregate_table(family, norm, _ordered(norm))
     return "\n".join(out) + "\n"
 
@@ -573,7 +873,7 @@ def _threshold_dynamics(by_task: dict[str, list[dict]], order: list[str]) -> lis
             dg = _digits(*finals) if finals else 1
             lo = statistics.median(r["epsilon_range"][0] for r in mr)
             hi = statistics.median(r["epsilon_range"][1] for r in mr)
-            std = statistics.pstdev(finals) if len(finals) > 1 else 0.0
+            std = _sd(finals)
             lines.append(f"| {m} | {len(mr)} | {_fmt(statistics.fmean(finals), dg) if finals else '–'} ± "
                          f"{_fmt(std, dg)} | {_fmt(statistics.fmean(r['final_phase_std'] for r in mr), dg)} | "
                          f"{lo:.3f}–{hi:.3f} | {statistics.fmean(r['epsilon_jump_rate'] for r in mr):.3f} |"
@@ -617,15 +917,19 @@ def _clip_binding(by_task: dict[str, list[dict]], order: list[str]) -> list[str]
     return lines
 
 
+
+
 def build_report(results: str | Path, out: str | Path | None = None) -> Path:
     results = Path(results)
-    manifest, rows = load_summaries(results)
+    a = analyse(results)
+    manifest, rows = a.manifest, a.rows
     fig_dir = results / "figures"
     fig_dir.mkdir(exist_ok=True)
     by_task: dict[str, list[dict]] = defaultdict(list)
     for r in rows:
-        by_task[r["task"]].append(r)
-    method_order = _ordered({r["method"] for r in rows})
+        if r not in a.held_out:
+            by_task[r["task"]].append(r)
+    method_order = a.method_order
     lines = [
         f"# Benchmark report: suite `{manifest['suite']}`, scale `{manifest['scale']}`",
         "",
@@ -639,62 +943,70 @@ def build_report(results: str | Path, out: str | Path | None = None) -> Path:
         *_version_lines(manifest, rows),
         f"- runs: {sum(r['status'] == 'ok' for r in rows)} finished, "
         f"{sum(r['status'] != 'ok' for r in rows)} crashed, over {len(by_task)} tasks",
-        "",
-        "Definitions: see the docstring of `benchmarks/report.py` (final return = mean of the last "
-        "100 training episodes; final-phase std = std of per-iteration returns over the last 20% of "
-        "training; convergence = first step reaching 90% of the way from the initial return to the "
-        "baseline's median final return, and staying within 10% of it).",
+        *([f"- note: {manifest['note']}"] if manifest.get("note") else []),
         "",
     ]
-    task_stats = {t: TaskStats(t, rs) for t, rs in by_task.items()}
+    lines += _scale_lines(a)
+    task_stats = a.task_stats
     norm_scores: dict[str, dict[str, list[float]]] = defaultdict(dict)
-    claims: list[tuple[str, str, str, str, str]] = []
     lines += ["## Table III, measured", ""]
     for task, ts in task_stats.items():
         methods = [m for m in method_order if m in ts.by_method]
         dg = _digits(ts.r_low, ts.r_ref)
-        lines += [f"### {task}", "",
-                  f"Convergence threshold: {_fmt(ts.threshold, dg)} (initial {_fmt(ts.r_low, dg)}, "
-                  f"baseline median final {_fmt(ts.r_ref, dg)}).", "",
-                  "| method | n | final return (mean ± std over seeds) | final-phase std | "
-                  "convergence step (median, converged/n) | steps/s | time vs baseline | "
-                  "threshold rule's share of time (in-run) |",
-                  "|---|---|---|---|---|---|---|---|"]
         base_rows = {m: ts.method_row(m) for m in methods}
+        lines += [f"### {task}", "",
+                  f"Scale ({ts.scale_from}'s runs): initial {_fmt(ts.r_low, dg)}, median final "
+                  f"{_fmt(ts.r_ref, dg)}; convergence threshold {_fmt(ts.threshold, dg)}."]
+        gain = _paper_gain_line(ts, base_rows)
+        lines += ([gain] if gain else []) + [""]
+        lines += ["| method | n | final return (mean ± std over seeds) | raw final-phase std | "
+                  "detrended final-phase std | convergence step (median, unconverged = budget; converged/n) "
+                  "| steps/s | time vs baseline | threshold rule's share of time (in-run) |",
+                  "|---|---|---|---|---|---|---|---|---|"]
         for m in methods:
             row = base_rows[m]
             base = base_rows.get(_baseline(m) or "", None)
             overhead = "–"
             if base and base["sps"] and row["sps"]:
                 overhead = f"{(base['sps'] / row['sps'] - 1) * 100:+.1f}%"
+            est = "*" if row["detr_estimated"] else ""
             lines.append(
                 f"| {m} | {row['n']} | {_fmt(row['final_mean'], dg)} ± {_fmt(row['final_std'], dg)} | "
-                f"{_fmt(row['phase_std'], dg)} | {_steps(row['conv_median'])} ({row['conv_reached']}/{row['n']}) | "
+                f"{_fmt(row['phase_std'], dg)} | {_fmt(row['detr_std'], dg)}{est} | "
+                f"{_steps(row['conv_median'])} ({row['conv_reached']}/{row['n']}) | "
                 f"{_fmt(row['sps'], 0)} | {overhead} | {_share(row['share'])} |")
             norm_scores[m][task] = [ts.norm(f) for f in row["finals"]]
         for cr in ts.crashed:
-            lines.append(f"| {cr['method']} seed {cr['seed']} | **crashed** | {cr.get('error', '')[:150]} | | | | | |")
+            lines.append(f"| {cr['method']} seed {cr['seed']} | **crashed** | {cr.get('error', '')[:150]} | | | | | | |")
+        if any(base_rows[m]["detr_estimated"] for m in methods):
+            lines += ["", "\\* estimated from the summaries (raw std and the smoothed curve's slope), "
+                      "not recorded by the run."]
         lines += [""]
         for fname in _plot_task(ts, methods, fig_dir):
             lines += [f"![{fname}](figures/{fname})", ""]
-        # the paper's claims, task by task, for each method against what it is compared with
-        for m, b in comparisons(methods):
-            claims += [(c.name, task, m, c.text, c.verdict) for c in _claims(base_rows[m], base_rows[b], b, dg)]
 
     lines += ["## The paper's claims, one row per task and comparison", "",
-              "| claim | task | method | measured | verdict |", "|---|---|---|---|---|"]
-    lines += [f"| {c} | {t} | {m} | {x} | {v} |" for c, t, m, x, v in claims]
-    lines += ["", "Verdicts: *win* = the claim holds at the paper's size; *partial* = same direction, "
-              "smaller effect; *tie* = no significant difference at this n; *loss* = the opposite; "
-              "*inconclusive* = the measurement cannot tell.", ""]
-
+              "| claim | task | method | measured | test | p | p (Holm) | verdict |",
+              "|---|---|---|---|---|---|---|---|"]
+    for t in a.tests:
+        if isinstance(t, PooledTest):
+            continue
+        lines.append(f"| {t.claim} | {t.scope} | {t.method} | {t.text} | {t.test} | {_pv(t.p)} | "
+                     f"{_pv(t.p_adj)} | {t.verdict}" + (f" ({t.why})" if t.why else "") + " |")
+    lines += ["", "Verdicts, from the Holm-adjusted p: *win* = significant and at the paper's size "
+              "(2.3x, 29.1%; for return, any significant gain; for overhead, significantly below 2%); "
+              "*partial* = significant, same direction, smaller effect; *tie* = a test ran and found no "
+              "significant difference; *loss* = significant, the opposite direction; *inconclusive* = no "
+              "test could run (too few runs for p < 0.05 to be attainable, no run converged, overhead not "
+              "timed in-run) or the overhead test did not separate from 2%.", ""]
+    lines += _retest_lines(a)
     lines += _threshold_dynamics(by_task, method_order)
     lines += _clip_binding(by_task, method_order)
     lines += ["## Aggregates over tasks (normalised scores)", ""]
     lines += _aggregate_table(task_stats, norm_scores, method_order)
     prof = _profile_figure(norm_scores, fig_dir)
     lines += ["", f"![performance profiles](figures/{prof})", ""]
-    lines += _pooled_claims(task_stats, method_order)
+    lines += _pooled_lines(a.tests)
     out_path = Path(out) if out else results / "report.md"
     out_path.write_text("\n".join(lines) + "\n")
     return out_path

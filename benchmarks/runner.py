@@ -32,6 +32,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from benchmarks import stats
 from benchmarks.suites import RunSpec
 from ppobr.versions import package_versions
 
@@ -146,13 +147,15 @@ def summarize_run(run_dir: Path) -> dict[str, Any]:
     smooth_key = "episode_return_last100" if any(r.get("episode_return_last100") is not None for r in rows) \
         else "episode_return_mean"
     curve = [[r["global_step"], r[smooth_key]] for r in rows if r.get(smooth_key) is not None]
-    raw = [r["episode_return_mean"] for r in rows if r.get("episode_return_mean") is not None]
+    raw_rows = [r for r in rows if r.get("episode_return_mean") is not None]
+    raw = [r["episode_return_mean"] for r in raw_rows]
     if smooth_key == "episode_return_mean":
         # no last-100 window: smooth with a moving average over 10% of the iterations
         w = max(1, len(curve) // 10)
         vals = [c[1] for c in curve]
         curve = [[c[0], statistics.fmean(vals[max(0, i - w + 1): i + 1])] for i, c in enumerate(curve)]
     tail = raw[-max(1, len(raw) // 5):]
+    tail_steps = [r["global_step"] for r in raw_rows[-len(tail):]]
     sched = [r["schedule_time_s"] for r in rows if r.get("schedule_time_s") is not None]
     total = rows[-1].get("time_s")
     eps_keys = sorted({k for r in rows for k in r if k == "epsilon" or k.startswith("epsilon/")})
@@ -176,6 +179,11 @@ def summarize_run(run_dir: Path) -> dict[str, Any]:
         "final_return": curve[-1][1] if curve else None,
         "final_return_key": smooth_key,
         "final_phase_std": statistics.pstdev(tail) if len(tail) > 1 else 0.0,
+        # the same iterations' fluctuation around their least-squares line in env steps: a run
+        # still climbing in its last fifth is not counted as unstable (the paper's "variance")
+        "final_phase_detrended_std": stats.detrended_std(tail_steps, tail) if len(tail) > 1 else 0.0,
+        "final_phase_start": tail_steps[0] if tail_steps else None,
+        "final_phase_points": len(tail),
         # how often the threshold moves by more than half the range it covers in the run, from
         # one iteration to the next (bang-bang switching scores high, a gradual trace near 0)
         "epsilon_range": [min(eps), max(eps)] if eps else None,

@@ -3,9 +3,10 @@ definitions: interquartile mean, stratified bootstrap confidence intervals, prob
 improvement, performance profiles; plus the paper's Wilcoxon test where n allows.
 ``tests/test_rliable.py`` checks each against rliable itself on the committed results.
 
-Scores are normalised per task before aggregating: ``(R - R_low) / (R_high - R_low)`` with
-``R_low`` the mean initial return of all runs of the task and ``R_high`` the best final return
-any run of the task reached, so 0 = where training starts and 1 = the best seen.
+Scores are normalised per task before aggregating, on a scale fixed by the task's reference
+method alone (``benchmarks/report.py``): ``(R - R_low) / |R_ref - R_low|``, ``R_low`` the mean
+initial return and ``R_ref`` the median final return of the reference's runs (PPO, IPPO, TRL
+PPO), so 0 = where PPO starts and 1 = PPO's median end, whatever else the directory holds.
 
 Scores come as ``{task: [score of each run]}`` rather than rliable's ``(num_runs, num_tasks)``
 matrix, so a task may have fewer runs than another (a crashed seed, a suite that gave one task
@@ -23,7 +24,8 @@ from collections.abc import Sequence
 import numpy as np
 
 __all__ = ["iqm", "stratified_bootstrap_ci", "probability_of_improvement", "performance_profile",
-           "convergence_step", "paired_wilcoxon", "mann_whitney"]
+           "convergence_step", "paired_wilcoxon", "mann_whitney", "mann_whitney_min_p", "holm",
+           "detrended_std", "one_sample_t"]
 
 
 def iqm(x: Sequence[float]) -> float:
@@ -111,3 +113,49 @@ def mann_whitney(x: Sequence[float], y: Sequence[float]) -> float | None:
         return None
     p = stats.mannwhitneyu(x, y, alternative="two-sided").pvalue
     return None if math.isnan(p) else float(p)
+
+
+def mann_whitney_min_p(n_x: int, n_y: int) -> float:
+    """The smallest two-sided p-value an exact Mann-Whitney test of ``n_x`` against ``n_y`` runs
+    can give (complete separation, no ties): ``2 / C(n_x + n_y, n_x)``. Where it is 0.05 or more
+    (3 against 3: 0.1) the test cannot reject at any effect, so the report runs none."""
+    if n_x < 1 or n_y < 1:
+        return 1.0
+    return min(1.0, 2.0 / math.comb(n_x + n_y, n_x))
+
+
+def holm(pvalues: Sequence[float | None]) -> list[float | None]:
+    """Holm's step-down adjustment of a family of p-values (None: no test, left out of the
+    family and returned as None). Controls the family-wise error rate under any dependence."""
+    idx = [i for i, p in enumerate(pvalues) if p is not None]
+    m = len(idx)
+    out: list[float | None] = [None] * len(pvalues)
+    running = 0.0
+    for rank, i in enumerate(sorted(idx, key=lambda i: pvalues[i])):
+        running = max(running, min(1.0, (m - rank) * pvalues[i]))
+        out[i] = running
+    return out
+
+
+def detrended_std(steps: Sequence[float], values: Sequence[float]) -> float:
+    """Root-mean-square residual of ``values`` around their least-squares line in ``steps``:
+    fluctuation with the learning trend removed (a run still climbing is not unstable for it)."""
+    x = np.asarray(steps, float)
+    y = np.asarray(values, float)
+    if len(y) < 3 or np.ptp(x) == 0:
+        return float(np.std(y)) if len(y) else float("nan")
+    slope, intercept = np.polyfit(x, y, 1)
+    return float(np.sqrt(np.mean((y - (slope * x + intercept)) ** 2)))
+
+
+def one_sample_t(x: Sequence[float], bound: float) -> float | None:
+    """Two-sided p-value of a one-sample t-test of the mean of ``x`` against ``bound`` (None with
+    fewer than 2 values). Values that are all equal give 0 (they differ from the bound) or 1."""
+    from scipy import stats
+
+    a = np.asarray(x, float)
+    if len(a) < 2:
+        return None
+    if np.ptp(a) == 0:
+        return 0.0 if a[0] != bound else 1.0
+    return float(stats.ttest_1samp(a, bound).pvalue)

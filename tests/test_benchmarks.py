@@ -165,45 +165,154 @@ def test_convergence_step_requires_staying_near_the_threshold():
     assert stats.convergence_step(curve, 200) is None
 
 
-def test_claim_verdicts_equal_is_a_tie_and_direction_counts():
-    from benchmarks.report import _claims
-
-    def row(final, phase, conv, sps=100.0):
-        return {"final_mean": float(np.mean(final)), "finals": final, "phase_std": phase,
-                "conv_median": conv, "conv_reached": 3, "n": 3, "sps": sps}
-
-    same = {c.name: c.verdict for c in _claims(row([1, 2, 3], 1.0, 5000), row([1, 2, 3], 1.0, 5000), "ppo", 1)}
-    assert same["29.1% faster convergence"] == "tie" and same["2.3x lower reward variance"] == "tie"
-    assert same["higher final return (Table III)"].startswith("tie")
-    better = {c.name: c.verdict for c in _claims(row([10, 11, 12, 13, 14], 0.4, 3000),
-                                                 row([1, 2, 3, 4, 5], 1.0, 5000), "ppo", 1)}
-    assert better == {"higher final return (Table III)": "win", "2.3x lower reward variance": "win",
-                      "29.1% faster convergence": "win", "< 2% runtime overhead": "win"}
-    worse = {c.name: c.verdict for c in _claims(row([1, 2, 3, 4, 5], 2.0, 6000),
-                                                row([10, 11, 12, 13, 14], 1.0, 5000), "ppo", 1)}
-    assert worse["higher final return (Table III)"] == "loss"
-    assert worse["2.3x lower reward variance"] == "loss" and worse["29.1% faster convergence"] == "loss"
+def _row_runs(task, method, finals, conv_at=300, phase=1.0, share=1e-5, budget=1000, start=0):
+    return [_fake_run(task, method, start + i + 1, f, conv_at, phase, share, budget) for i, f in enumerate(finals)]
 
 
-def test_overhead_claim_uses_the_in_run_timing_when_every_run_has_it():
-    from benchmarks.report import _claims
+def _tests(runs, method="ppobr-plateau", base="ppo"):
+    from benchmarks.report import TaskStats, adjust, task_tests
 
-    def row(share, sps):
-        return {"final_mean": 1.0, "finals": [1.0, 1.0], "phase_std": 1.0, "conv_median": None,
-                "conv_reached": 0, "n": 2, "sps": sps, "share": share}
+    got = task_tests(TaskStats("T", runs), method, base, 1)
+    adjust(got)
+    return {t.claim: t for t in got}
 
-    def overhead(r, b):
-        return next(c for c in _claims(r, b, "ppo", 1) if c.name == "< 2% runtime overhead")
 
-    # wildly different steps/s (the runs shared the machine with different neighbours) do not
-    # matter once the rule's own time is known: 0.1% of the time vs none is a 0.1% overhead
-    c = overhead(row(0.001, 100.0), row(0.0, 1000.0))
-    assert c.verdict == "win" and c.cell == "+0.100%"
-    c = overhead(row(0.05, 1000.0), row(0.0, 1000.0))
-    assert c.verdict == "loss" and c.cell == "+5.263%"
-    # a baseline without the timing falls back to unpaired steps/s, and says so
-    c = overhead(row(0.001, 100.0), row(None, 1000.0))
-    assert c.verdict.startswith("inconclusive") and "not paired" in c.text
+def test_every_verdict_comes_from_a_test_and_too_few_runs_is_inconclusive():
+    from benchmarks.report import CONVERGENCE, OVERHEAD, RETURN, VARIANCE
+
+    # 3 against 3 can never reach p < 0.05 (the smallest p is 0.1): no test, inconclusive
+    few = _tests(_row_runs("T", "ppo", [1, 2, 3], 800, 3.0) + _row_runs("T", "ppobr-plateau", [10, 11, 12], 300, 1.0))
+    for claim in (RETURN, VARIANCE, CONVERGENCE):
+        assert few[claim].p is None and few[claim].verdict == "inconclusive", claim
+        assert "smallest attainable p is 0.100" in few[claim].why
+    # equal runs: a test ran and found nothing, which is a tie
+    same = _tests(_row_runs("T", "ppo", [1, 2, 3, 4, 5]) + _row_runs("T", "ppobr-plateau", [1, 2, 3, 4, 5]))
+    assert same[RETURN].p is not None and same[RETURN].verdict == "tie"
+    # separated on every claim, in the method's favour and against it
+    better = _tests(_row_runs("T", "ppo", [1, 2, 3, 4, 5], 800, 3.0, share=1e-5)
+                    + [dict(r, final_phase_std=1.0 + r["seed"] / 100)
+                       for r in _row_runs("T", "ppobr-plateau", [10, 11, 12, 13, 14], 300, 1.0, share=2e-5)])
+    assert {c: t.verdict for c, t in better.items()} == {RETURN: "win", VARIANCE: "win", CONVERGENCE: "win",
+                                                        OVERHEAD: "win"}
+    assert better[RETURN].p == pytest.approx(0.00794, abs=1e-5)  # 5 vs 5, complete separation
+    small_gain = _tests(_row_runs("T", "ppo", [10] * 5, 800, 1.5)
+                        + _row_runs("T", "ppobr-plateau", [10] * 5, 700, 1.0))
+    assert small_gain[VARIANCE].verdict == small_gain[CONVERGENCE].verdict == "partial"  # 1.5x, 12.5%
+    worse = _tests(_row_runs("T", "ppo", [10, 11, 12, 13, 14], 300, 1.0)
+                   + _row_runs("T", "ppobr-plateau", [1, 2, 3, 4, 5], 800, 3.0))
+    assert worse[RETURN].verdict == worse[VARIANCE].verdict == worse[CONVERGENCE].verdict == "loss"
+
+
+def test_a_verdict_needs_the_holm_adjusted_p():
+    from benchmarks.report import RETURN, Test, adjust
+
+    family = [Test(RETURN, "T", "m", "b", "", "", p, better=False) for p in (0.03, 0.2, 0.5, 0.9)]
+    adjust(family)
+    assert [t.p_adj for t in family] == pytest.approx([0.12, 0.6, 1.0, 1.0])
+    assert [t.verdict for t in family] == ["tie"] * 4  # raw 0.03 alone would have read as a loss
+    adj = stats.holm([0.01, 0.04, None, 0.03])  # None: no test, not in the family (m = 3)
+    assert adj[2] is None and adj[0] == pytest.approx(0.03) and adj[1] == adj[3] == pytest.approx(0.06)
+    assert stats.mann_whitney_min_p(3, 3) == pytest.approx(0.1) and stats.mann_whitney_min_p(3, 4) > 0.05
+    assert stats.mann_whitney_min_p(4, 4) < 0.05
+
+
+def test_convergence_counts_unconverged_runs_at_the_budget():
+    # 3 of 5 converge early, 2 never: the median is a converged run's step; the test sees 5 values
+    from benchmarks.report import CONVERGENCE
+
+    runs = _row_runs("T", "ppo", [10] * 5, 900) + _row_runs("T", "ppobr-plateau", [10, 10, 10], 200) + [
+        dict(r, seed=s) for s, r in ((4, _fake_run("T", "ppobr-plateau", 4, 10, None, 1.0)),
+                                     (5, _fake_run("T", "ppobr-plateau", 5, 10, None, 1.0)))]
+    t = _tests(runs)[CONVERGENCE]
+    assert t.cell.startswith("200 (3/5) vs 900 (5/5)") and t.p is not None
+
+
+def test_the_scale_is_fixed_by_the_reference_whatever_else_the_directory_holds():
+    from benchmarks.report import TaskStats
+
+    ppo = _row_runs("T", "ppo", [8, 10, 12], 300)
+    alone = TaskStats("T", ppo)
+    crowded = TaskStats("T", ppo + _row_runs("T", "ppo-wide", [100, 200, 300], 300) + _row_runs("T", "kl-ppo", [-50], 300))
+    for ts in (alone, crowded):
+        assert (ts.scale_from, ts.r_low, ts.r_ref, ts.threshold) == ("ppo", 0.0, 10.0, 9.0)
+        assert ts.norm(10.0) == 1.0
+    # without the reference, the first method in declaration order sets the scale
+    assert TaskStats("T", _row_runs("T", "kl-ppo", [4, 6], 300) + _row_runs("T", "anneal", [1, 2], 300)).scale_from == "anneal"
+
+
+def test_std_over_seeds_is_the_sample_std():
+    from benchmarks.report import TaskStats
+
+    row = TaskStats("T", _row_runs("T", "ppo", [1.0, 2.0, 3.0])).method_row("ppo")
+    assert row["final_std"] == pytest.approx(1.0)  # ddof 1; the population std would be 0.816
+
+
+def test_detrended_std_removes_the_learning_trend():
+    steps = np.arange(100) * 2048.0
+    noise = np.tile([1.0, -1.0], 50)
+    assert stats.detrended_std(steps, 5.0 + 0.01 * steps + noise) == pytest.approx(1.0, rel=1e-3)
+    assert stats.detrended_std(steps, 0.01 * steps) == pytest.approx(0.0, abs=1e-9)
+    # a summary without it: the identity raw^2 = slope^2 var(steps) + residual^2, with the slope
+    # from the smoothed curve, gives the residual back
+    from benchmarks.report import detrended_of
+
+    iters, budget = 500, 500 * 2048
+    all_steps = np.arange(1, iters + 1) * 2048.0
+    raw = 0.001 * all_steps + np.tile([3.0, -3.0, -3.0, 3.0], iters // 4)  # noise uncorrelated with steps
+    tail = slice(-(iters // 5), None)
+    summary = {"final_phase_std": float(np.std(raw[tail])), "global_step": budget, "iterations": iters,
+               "curve": [[s, 0.001 * s] for s in all_steps[::5]]}
+    value, exact = detrended_of(summary)
+    assert not exact and value == pytest.approx(3.0, rel=0.02)
+    assert detrended_of({**summary, "final_phase_detrended_std": 2.5}) == (2.5, True)
+
+
+def test_seed_start_gives_fresh_seeds():
+    specs = suites.expand("marl-paper", "paper", ["simple_spread"], ["mappo"], 5, seed_start=6)
+    assert [s.seed for s in specs] == [6, 7, 8, 9, 10]
+    assert suites.expand("marl-paper", "paper", ["simple_spread"], ["mappo"], 2)[-1].seed == 2
+    with pytest.raises(ValueError, match="seed_start=0"):
+        suites.expand("marl-paper", "paper", ["simple_spread"], ["mappo"], 2, seed_start=0)
+
+
+def test_a_preregistered_retest_is_held_out_and_tested_alone(tmp_path):
+    from benchmarks.report import analyse, build_report
+
+    src = RESULTS / "small-control"
+    (tmp_path / "summaries").mkdir()
+    (tmp_path / "suite.json").write_text((src / "suite.json").read_text())
+    for m in ("ppo", "ppobr-plateau"):
+        for p in (src / "summaries").glob(f"CartPole-v1__{m}__seed*.json"):
+            (tmp_path / "summaries" / p.name).write_text(p.read_text())
+        for seed in (6, 7, 8, 9, 10):  # "fresh" seeds: copies of seed 1 with a shifted return
+            run = json.loads((src / "summaries" / f"CartPole-v1__{m}__seed1.json").read_text())
+            run.update(seed=seed, final_return=run["final_return"] + seed + (100 if m == "ppo" else 0))
+            (tmp_path / "summaries" / f"CartPole-v1__{m}__seed{seed}.json").write_text(json.dumps(run))
+    before = analyse(tmp_path)
+    (tmp_path / "retests.json").write_text(json.dumps({"tests": [
+        {"task": "CartPole-v1", "method": "ppobr-plateau", "versus": "ppo", "seeds": [6, 7, 8, 9, 10],
+         "claims": ["higher final return (Table III)"], "registered": "2026-12-18", "why": "test"}]}))
+    a = analyse(tmp_path)
+    assert len(a.held_out) == 10 and a.task_stats["CartPole-v1"].method_row("ppo")["n"] == 5
+    assert before.task_stats["CartPole-v1"].method_row("ppo")["n"] == 10
+    (rt, got), = a.retests
+    assert len(got) == 1 and got[0].p == pytest.approx(0.00794, abs=1e-5) and got[0].p_adj == got[0].p
+    assert got[0].verdict == "loss"
+    text = build_report(tmp_path).read_text()
+    assert "## Pre-registered re-tests" in text and "| CartPole-v1 | ppobr-plateau vs ppo | 6–10 (5 vs 5 of 5 in) |" in text
+
+
+def test_the_runner_keeps_each_runs_resolved_config(tmp_path):
+    from benchmarks import runner
+
+    spec = suites.expand("control", "smoke", tasks=["CartPole-v1"], methods=["ppo"])[0]
+    run_dir = runner.run_dir_of(tmp_path, spec)
+    assert runner.keep_config(tmp_path, spec) is None  # the run wrote none
+    run_dir.mkdir(parents=True)
+    (run_dir / "config.json").write_text('{"env": "CartPole-v1", "learning_rate": 0.00025}')
+    kept = runner.keep_config(tmp_path, spec)
+    assert kept == tmp_path / "configs" / "CartPole-v1__ppo__seed1.json"
+    assert json.loads(kept.read_text())["learning_rate"] == 0.00025
 
 
 def test_ray_backend_runs_a_suite_and_skips_finished_runs(tmp_path):
@@ -304,13 +413,20 @@ def _fake_run(task, method, seed, final, conv_at, phase_std, share=1e-5, budget=
     curve = [[s, 0.0 if conv_at is None else final * min(1.0, s / conv_at)] for s in steps]
     return {"task": task, "task_kind": "gym", "status": "ok", "method": method, "seed": seed,
             "final_return": final if conv_at is not None else 0.0, "initial_return": 0.0,
-            "curve": curve, "final_phase_std": phase_std, "global_step": budget,
+            "curve": curve, "final_phase_std": phase_std, "final_phase_detrended_std": phase_std,
+            "global_step": budget,
             "steps_per_second": 100.0, "schedule_share": share}
 
 
-def test_pooled_claims_pool_every_task_and_read_each_claim_in_its_direction():
-    from benchmarks.report import TaskStats, _pooled_claims
+def _pooled(runs):
+    from benchmarks.report import TaskStats, adjust, pooled_tests
 
+    got = pooled_tests({t: TaskStats(t, rs) for t, rs in runs.items()}, ["ppo", "ppobr-plateau"])
+    adjust(got)
+    return {t.claim: t for t in got}
+
+
+def test_pooled_claims_pool_every_task_and_read_each_claim_in_its_direction():
     runs = {t: [] for t in ("A", "B")}
     for t, scale in (("A", 1.0), ("B", 100.0)):
         for seed in range(1, 5):
@@ -318,34 +434,31 @@ def test_pooled_claims_pool_every_task_and_read_each_claim_in_its_direction():
             # better on every claim: higher return, converged at 300 not 800, 3x less fluctuation
             runs[t].append(_fake_run(t, "ppobr-plateau", seed, scale * (2 + seed / 100), 300, 0.1 * scale,
                                      share=2e-5))
-    rows = {ln.split(" | ")[0][2:]: ln.split(" | ") for ln in _pooled_claims(
-        {t: TaskStats(t, rs) for t, rs in runs.items()}, ["ppo", "ppobr-plateau"]) if ln.startswith("| ")
-        and "vs ppo |" in ln}
+    rows = _pooled(runs)
     assert set(rows) == {"higher final return (Table III)", "29.1% faster convergence",
                          "2.3x lower reward variance", "< 2% runtime overhead"}
-    for claim, cols in rows.items():
-        assert cols[2] == "2" and cols[3] == "8 vs 8", claim  # both tasks, every run
-        assert cols[-1].strip(" |") == "win", claim
+    for claim, t in rows.items():
+        assert (t.tasks, t.runs) == (2, "8 vs 8"), claim  # both tasks, every run
+        assert t.verdict == "win", claim
         # every method run beats every baseline run, but the rule's own time is never below none
-        assert float(cols[7]) == (0.0 if claim.startswith("<") else 1.0), claim
-    assert rows["2.3x lower reward variance"][6] == "3.00x lower"  # scale-free: each task's span
+        assert t.poi == (0.0 if claim.startswith("<") else 1.0), claim
+    assert rows["2.3x lower reward variance"].cell == "3.00x lower"  # scale-free: each task's span
     # the threshold (90% of PPO's final) is crossed on the 100-step grid at 200 vs 800 of 1000
-    assert rows["29.1% faster convergence"][6] == "+75.0% faster"
-    assert "p=0.008 (n=8)" in rows["higher final return (Table III)"][8]
+    assert rows["29.1% faster convergence"].cell == "+75.0% faster"
+    assert rows["higher final return (Table III)"].p == pytest.approx(0.0078125)
+    assert rows["higher final return (Table III)"].n_pairs == 8
 
     # a method that never converges counts as the whole budget; swapped roles read as losses
     worse = {t: [_fake_run(t, "ppo", s, 10.0, 300, 0.1) for s in range(1, 5)]
              + [_fake_run(t, "ppobr-plateau", s, 0.0, None, 0.5) for s in range(1, 5)] for t in ("A", "B")}
-    rows = {ln.split(" | ")[0][2:]: ln.split(" | ") for ln in _pooled_claims(
-        {t: TaskStats(t, rs) for t, rs in worse.items()}, ["ppo", "ppobr-plateau"]) if ln.startswith("| ")}
-    assert rows["29.1% faster convergence"][4].startswith("1.00 ")
+    rows = _pooled(worse)
+    assert rows["29.1% faster convergence"].method_iqm.startswith("1.00 ")
     for claim in ("higher final return (Table III)", "29.1% faster convergence", "2.3x lower reward variance"):
-        assert rows[claim][-1].strip(" |") == "loss", claim
+        assert rows[claim].verdict == "loss", claim
     # too few pairs for the paired test is said, not read as a tie
     few = {t: rs[:1] + rs[4:5] for t, rs in worse.items()}
-    rows = [ln for ln in _pooled_claims({t: TaskStats(t, rs) for t, rs in few.items()}, ["ppo", "ppobr-plateau"])
-            if ln.startswith("| higher")]
-    assert rows and rows[0].endswith("| n=2 too small | inconclusive (too few pairs) |")
+    t = _pooled(few)["higher final return (Table III)"]
+    assert t.p is None and t.verdict == "inconclusive" and t.n_pairs == 2
 
 
 def test_paper_scale_arguments_reach_only_paper_scale_commands():

@@ -34,6 +34,11 @@ def test_committed_report_regenerates_from_its_summaries(tmp_path, name):
     dst.mkdir()
     shutil.copy(src / "suite.json", dst / "suite.json")
     shutil.copytree(src / "summaries", dst / "summaries")
+    for extra in ("retests.json", "configs"):  # a re-test's registration; the runs' configs
+        if (src / extra).is_file():
+            shutil.copy(src / extra, dst / extra)
+        elif (src / extra).is_dir():
+            shutil.copytree(src / extra, dst / extra)
     report = build_report(dst)
     assert report.read_text() == (src / "report.md").read_text(), (
         f"benchmarks/results/{name}/report.md differs from what its summaries give; "
