@@ -313,7 +313,7 @@ def env_only(steps: int = 20_000, lean: bool = False) -> dict[str, float]:
     import numpy as np
     from ppobr.marl.envs import load_env_factory
 
-    from ppobr.marl.vecenv import _lean_aec_step
+    from ppobr.marl.vecenv import lean_aec_step
 
     envs = [load_env_factory(ENV)() for _ in range(8)]
     for i, e in enumerate(envs):
@@ -324,7 +324,7 @@ def env_only(steps: int = 20_000, lean: bool = False) -> dict[str, float]:
     while n < steps:
         for e in envs:
             acts = {a: int(rng.integers(5)) for a in e.agents}
-            _lean_aec_step(e, acts) if lean else e.step(acts)
+            lean_aec_step(e, acts) if lean else e.step(acts)
             n += 1
             if not e.agents:
                 e.reset()

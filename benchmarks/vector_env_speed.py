@@ -41,7 +41,7 @@ def _pool(label: str, env_id: str, num_envs: int, seed: int = 0):
 
         return AsyncEnvPool(env_factory(env_id), num_envs, seed,
                             num_workers=num_envs if workers == "per-env" else None)
-    from ppobr.ppo.vecenv import make_vector_env
+    from ppobr.ppo.vector import make_vector_env
 
     return make_vector_env(kind, env_id, num_envs, seed)
 

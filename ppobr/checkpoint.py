@@ -26,9 +26,16 @@ __all__ = [
     "set_rng_state",
     "numpy_rng_to_json",
     "numpy_rng_from_json",
+    "CHECKPOINT_FORMAT",
+    "upgrade_checkpoint",
 ]
 
 FORMAT_VERSION = 1
+"""The file's envelope (``save_checkpoint``); the payload's schema is :data:`CHECKPOINT_FORMAT`."""
+
+CHECKPOINT_FORMAT = 2
+"""Version of the payload schema the trainers write (:meth:`ppobr.base.BaseTrainer.state_payload`);
+:func:`upgrade_checkpoint` reads older ones."""
 
 
 class CheckpointError(RuntimeError):
@@ -107,3 +114,39 @@ def set_rng_state(state: dict[str, Any]) -> None:
     np.random.set_state(np_state)
     py = json.loads(state["python"])
     random.setstate((py[0], tuple(py[1]), py[2]))
+
+
+def upgrade_checkpoint(ck: dict[str, Any]) -> dict[str, Any]:
+    """Read a checkpoint written before the shared core (format 1) into today's schema."""
+    if ck.get("format") == CHECKPOINT_FORMAT:
+        return ck
+    if ck.get("format") is not None:
+        raise CheckpointError(f"checkpoint format {ck.get('format')} is newer than this ppobr "
+                              f"({CHECKPOINT_FORMAT}); upgrade ppobr to load it")
+    try:
+        if ck.get("kind") == "ppo":
+            loads = (lambda x: None if x is None else json.loads(x))
+            envs = ck["envs"]
+            return {
+                "kind": "ppo", "format": CHECKPOINT_FORMAT, "config": json.loads(ck["config"]),
+                "counters": dict(ck["counters"]), "model": ck["net"], "optimizer": ck["optimizer"],
+                "schedules": [json.loads(ck["schedule"])], "objective": loads(ck.get("kl_penalty")),
+                "recent_returns": ck["recent_returns"], "last_diag": json.loads(ck["last_diag"]),
+                "rng": ck["rng"], "np_rng": ck["action_rng"],
+                "extra": {"obs_norm": loads(ck.get("obs_norm")), "reward_scaler": loads(ck.get("reward_scaler")),
+                          "envs": envs},
+            }
+        if ck.get("kind") == "marl":
+            return {
+                "kind": "marl", "format": CHECKPOINT_FORMAT, "config": ck["config"],
+                "counters": {"iteration": ck["iteration"], "global_step": ck["global_step"],
+                             "episodes": 0, "time_s": ck["elapsed"]},
+                "model": ck["model"], "optimizer": ck["optimizer"], "schedules": ck["schedules"],
+                "objective": None, "recent_returns": ck["recent_returns"], "last_diag": ck["last_diag"],
+                "rng": ck["rng"], "np_rng": ck["np_rng"],
+                "extra": {"value_norm": ck["value_norm"], "envs": ck["envs"]},
+            }
+    except KeyError as exc:
+        raise CheckpointError(f"the checkpoint lacks {exc}; it is not a ppobr checkpoint") from None
+    raise CheckpointError(f"unknown checkpoint kind {ck.get('kind')!r}")
+

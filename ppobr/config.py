@@ -13,6 +13,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Annotated, Any, ClassVar, Literal, TypeVar
@@ -21,7 +22,8 @@ import tyro
 
 from ppobr.schedules import KL_SHORTCUTS, ScheduleSpec
 
-__all__ = ["TrainConfig", "cli_config", "RESUME_IGNORED", "RESUME_EXTENDABLE"]
+__all__ = ["TrainConfig", "cli_config", "auto_run_dir", "RESUME_IGNORED", "RESUME_EXTENDABLE",
+           "FLAG_ALIASES"]
 
 RESUME_IGNORED = ("resume", "progress", "tensorboard", "torch_threads", "run_dir", "check_env",
                   "extensions")
@@ -237,11 +239,67 @@ class TrainConfig:
         return cls(**data)
 
 
+FLAG_ALIASES = {"--checkpoint-interval": "--checkpoint-every"}
+"""Old flag names that still work (the multi-agent CLI's names before both CLIs shared them)."""
+
+EXCLUSIVE_FLAGS = (("--seed", "--seeds"),)
+"""A single-run flag and its population form: given together, one of them would be ignored."""
+
+
+def _flag_values(argv: Sequence[str]) -> list[tuple[str, str, tuple[str, ...]]]:
+    """(flag as typed, flag after :data:`FLAG_ALIASES`, its value tokens) for every ``--flag``."""
+    out: list[tuple[str, str, tuple[str, ...]]] = []
+    for k, a in enumerate(argv):
+        if not a.startswith("--"):
+            continue
+        flag, eq, val = a.partition("=")
+        if eq:
+            values: tuple[str, ...] = (val,)
+        else:
+            j = k + 1
+            while j < len(argv) and not argv[j].startswith("--"):
+                j += 1
+            values = tuple(argv[k + 1:j])
+        out.append((flag, FLAG_ALIASES.get(flag, flag), values))
+    return out
+
+
+def check_flags(argv: Sequence[str]) -> list[str]:
+    """Refuse flags that contradict each other, in one line: a single-run flag with its
+    population form, or one setting given twice (two spellings included) with different
+    values. Returns ``argv`` with old flag names spelled the current way."""
+    given: dict[str, tuple[str, tuple[str, ...]]] = {}
+    for typed, flag, values in _flag_values(argv):
+        if flag in given and given[flag][1] != values:
+            first = given[flag][0]
+            raise ValueError(f"{first} {' '.join(given[flag][1])} and {typed} {' '.join(values)} contradict "
+                             f"each other: {flag} takes one value, give it once")
+        given.setdefault(flag, (typed, values))
+    for a, b in EXCLUSIVE_FLAGS:
+        if a in given and b in given:
+            raise ValueError(f"{a} and {b} contradict each other: {a} trains one run, {b} a population "
+                             f"of one run per seed; give one of them")
+    out = []
+    for a in argv:
+        flag, eq, val = a.partition("=")
+        out.append(FLAG_ALIASES.get(flag, flag) + eq + val if a.startswith("--") else a)
+    return out
+
+
+def auto_run_dir(env: str, schedule: str, objective: str, seeds: str) -> str:
+    """The command lines' run directory when --run-dir is not given: CleanRL-style
+    ``runs/<env>__<schedule>__<seeds>__<time>``, so the same command twice never collides."""
+    sched = "kl" if objective == "kl" else schedule.split(":")[0].replace("/", "_")
+    return f"runs/{env.replace('/', '_')}__{sched}__{seeds}__{time.strftime('%Y%m%d-%H%M%S')}"
+
+
 def cli_config(cls: type[C], argv: Sequence[str], prog: str, description: str | None = None) -> C:
     """Parse ``argv`` into ``cls`` with tyro, then validate outside tyro so that a bad value is
-    a ``ValueError`` (ppobr's one-line ``error:``, exit 2), not tyro's error box."""
+    a ``ValueError`` (ppobr's one-line ``error:``, exit 2), not tyro's error box. Flags that
+    contradict each other are refused first (:func:`check_flags`)."""
     import tyro
 
+    argv = check_flags(argv)
     unchecked = type(cls.__name__, (cls,), {"_check_on_init": False, "__doc__": cls.__doc__,
                                             "__module__": cls.__module__})
     parsed = tyro.cli(unchecked, args=list(argv), prog=prog, description=description)

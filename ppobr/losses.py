@@ -17,6 +17,8 @@ from typing import Any
 
 import torch
 
+from ppobr.functional import clip_outside, clipped_objective, kl_estimate, masked_mean, value_error
+
 __all__ = [
     "SurrogateOutput",
     "clipped_surrogate",
@@ -27,14 +29,6 @@ __all__ = [
 ]
 
 Epsilon = float | torch.Tensor
-
-
-def masked_mean(x: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
-    """Mean of ``x`` over the elements where ``mask`` is true (all elements if None)."""
-    if mask is None:
-        return x.mean()
-    m = mask.to(x.dtype)
-    return (x * m).sum() / m.sum().clamp(min=1.0)
 
 
 @dataclass
@@ -63,7 +57,7 @@ class SurrogateOutput:
 
 def _ratio_stats(ratio: torch.Tensor, log_ratio: torch.Tensor, mask: torch.Tensor | None):
     with torch.no_grad():
-        approx_kl = masked_mean((ratio - 1.0) - log_ratio, mask)
+        approx_kl = masked_mean(kl_estimate(ratio, log_ratio), mask)
         if mask is None:
             valid = ratio
         else:
@@ -100,16 +94,9 @@ def clipped_surrogate(
     log_ratio = new_logprob - old_logprob
     ratio = log_ratio.exp()
     lo, hi = 1.0 - epsilon, 1.0 + eps_high
-    if isinstance(lo, torch.Tensor) or isinstance(hi, torch.Tensor):
-        clipped = torch.minimum(torch.maximum(ratio, torch.as_tensor(lo, dtype=ratio.dtype)),
-                                torch.as_tensor(hi, dtype=ratio.dtype))
-    else:
-        clipped = ratio.clamp(lo, hi)
-    objective = torch.minimum(ratio * advantages, clipped * advantages)
-    loss = -masked_mean(objective, mask)
+    loss = -masked_mean(clipped_objective(ratio, advantages, lo, hi), mask)
     with torch.no_grad():
-        outside = ((ratio < lo) | (ratio > hi)).to(ratio.dtype)
-        clip_fraction = masked_mean(outside, mask)
+        clip_fraction = masked_mean(clip_outside(ratio, lo, hi), mask)
     approx_kl, rmean, rmin, rmax = _ratio_stats(ratio, log_ratio, mask)
     return SurrogateOutput(loss, clip_fraction, approx_kl, rmean, rmin, rmax)
 
@@ -123,12 +110,7 @@ def value_loss(
 ) -> torch.Tensor:
     """``0.5 * E[(V - R)^2]``; with ``clip``, the pessimistic max of the clipped and unclipped
     errors, the clip taken around ``old_values`` (as in the PPO reference implementations)."""
-    err = (values - returns) ** 2
-    if clip is not None:
-        if old_values is None:
-            raise ValueError("value clipping needs old_values (the values stored in the rollout)")
-        clipped = old_values + (values - old_values).clamp(-clip, clip)
-        err = torch.maximum(err, (clipped - returns) ** 2)
+    err = value_error(values, returns, old_values, clip)
     return 0.5 * masked_mean(err, mask)
 
 
@@ -147,8 +129,7 @@ def kl_penalty_surrogate(
     """
     log_ratio = new_logprob - old_logprob
     ratio = log_ratio.exp()
-    kl = (ratio - 1.0) - log_ratio
-    loss = -masked_mean(ratio * advantages - beta * kl, mask)
+    loss = -masked_mean(ratio * advantages - beta * kl_estimate(ratio, log_ratio), mask)
     approx_kl, rmean, rmin, rmax = _ratio_stats(ratio, log_ratio, mask)
     return SurrogateOutput(loss, torch.zeros(()), approx_kl, rmean, rmin, rmax)
 

@@ -12,7 +12,7 @@ import argparse
 from collections.abc import Sequence
 from pathlib import Path
 
-from ppobr.runlog import RunDir, read_metrics
+from ppobr.runlog import RunDir, population_members, read_metrics
 
 __all__ = ["plot_runs", "main"]
 
@@ -57,7 +57,6 @@ def plot_runs(run_dirs: Sequence[str], out: str, labels: Sequence[str] | None = 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from ppobr.ppo.population import population_members
 
     fig, (ax_r, ax_e) = plt.subplots(1, 2, figsize=(11, 4))
     for i, d in enumerate(run_dirs):

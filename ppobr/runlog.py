@@ -23,13 +23,18 @@ from typing import Any
 
 from ppobr.schedules import KL_SHORTCUTS
 
-__all__ = ["RunDir", "MetricsLogger", "read_metrics", "ConfigMismatchError"]
+__all__ = ["RunDir", "MetricsLogger", "read_metrics", "ConfigMismatchError", "RunExistsError",
+           "POPULATION_FILE", "population_members"]
 
 CHART_KEYS = ("episode_return", "episode_length", "episodes", "steps_per_second", "global_step")
 
 
 class ConfigMismatchError(ValueError):
     """``--resume`` was asked for a run started with another config."""
+
+
+class RunExistsError(FileExistsError):
+    """--run-dir already holds a run and --resume was not given."""
 
 
 LEGACY_FIELDS = {"checkpoint_interval": "checkpoint_every"}
@@ -57,6 +62,10 @@ class RunDir:
     @property
     def latest_checkpoint(self) -> Path:
         return self.checkpoint_dir / "latest.pt"
+
+    def holds_run(self) -> bool:
+        """Whether a run was written here (its config, metrics or a checkpoint)."""
+        return self.config_path.exists() or self.metrics_path.exists() or self.latest_checkpoint.exists()
 
     def write_config(self, config: dict[str, Any]) -> None:
         self.path.mkdir(parents=True, exist_ok=True)
@@ -194,3 +203,19 @@ class MetricsLogger:
             self._tb.close()
         if self._bar is not None:
             self._bar.close()
+
+
+POPULATION_FILE = "population.json"
+"""Written in a population's root directory: which member directories it holds."""
+
+
+def population_members(path: str | Path) -> list[Path] | None:
+    """The member run directories of a population directory (None if ``path`` is not one)."""
+    f = Path(path) / POPULATION_FILE
+    if not f.is_file():
+        return None
+    try:
+        names = json.loads(f.read_text())["members"]
+    except (json.JSONDecodeError, KeyError, TypeError) as exc:
+        raise ValueError(f"{f} is not a ppobr population file ({exc})") from None
+    return [Path(path) / n for n in names]

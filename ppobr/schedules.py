@@ -31,10 +31,19 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Any, ClassVar, Protocol, runtime_checkable
+from typing import Any, ClassVar
 
+from ppobr.protocol import (
+    ElementwiseSchedule,
+    EpsilonSchedule,
+    ScheduleError,
+    TrainingSignals,
+    checked_update,
+    schedule_diagnostics,
+)
 from ppobr.signals import (
     NonFiniteSignalError,
+    ppobr_threshold,
     RewardTracker,
     check_finite,
     normalized_entropy,
@@ -64,100 +73,6 @@ __all__ = [
     "schedule_from_state",
     "ppobr_threshold",
 ]
-
-
-@dataclass(frozen=True)
-class TrainingSignals:
-    """What a trainer knows after collecting a rollout, before its update epochs."""
-
-    iteration: int
-    """PPO iteration index, starting at 0."""
-    progress: float
-    """Fraction of the training budget already used, in [0, 1]."""
-    entropy: float
-    """Mean policy entropy over the rollout's states (nats; per token for language models)."""
-    max_entropy: float | None = None
-    """log(number of actions) for discrete policies; None for Gaussian policies."""
-    action_dims: int = 1
-    """Action dimension of a Gaussian policy (normalises its entropy per dimension)."""
-    episode_returns: tuple[float, ...] = ()
-    """Undiscounted returns of the episodes that ended during this rollout."""
-    approx_kl: float | None = None
-    """Optional diagnostic from the previous update."""
-    clip_fraction: float | None = None
-    """Optional diagnostic from the previous update."""
-
-
-@runtime_checkable
-class EpsilonSchedule(Protocol):
-    """Turns training signals into the clipping threshold of the next PPO update.
-
-    What every trainer (``ppobr train``, ``ppobr train-marl``, the TRL and SB3 adapters) does
-    with a schedule:
-
-    * builds a registry schedule with ``eps0`` = its base clip threshold (``--clip-coef``), so a
-      registry schedule's constructor accepts ``eps0`` (ConstantSchedule reads it as its value);
-    * calls ``update`` once per PPO iteration, after the rollout and before the update epochs,
-      through :func:`checked_update`, which refuses a returned threshold that is not a finite
-      number > 0; the threshold then stays fixed for the iteration's epochs;
-    * logs ``value`` as ``train/epsilon`` and :meth:`Schedule.diagnostics` as ``epsilon_<key>``;
-    * checkpoints ``state_dict()`` (plain JSON numbers) and resumes with ``load_state_dict``.
-
-    Per-token (per-state) thresholds additionally need :class:`ElementwiseSchedule`.
-    """
-
-    @property
-    def value(self) -> float:
-        """The current threshold (the one the last ``update`` returned)."""
-        ...
-
-    def update(self, signals: TrainingSignals) -> float:
-        """Advance one PPO iteration and return the new threshold."""
-        ...
-
-    def state_dict(self) -> dict[str, Any]:
-        """JSON-able state (plain numbers, lists and strings only)."""
-        ...
-
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        """Restore what ``state_dict`` returned."""
-        ...
-
-
-@runtime_checkable
-class ElementwiseSchedule(Protocol):
-    """A schedule that can also give one threshold per element (token, state) of a tensor."""
-
-    def elementwise(self, entropy: Any, max_entropy: float | None = None, action_dims: int = 1) -> Any:
-        """Thresholds of the shape of ``entropy`` (numpy or torch), from per-element entropies."""
-        ...
-
-
-class ScheduleError(ValueError):
-    """A schedule returned a threshold that cannot be used (NaN, inf, or <= 0)."""
-
-
-def checked_update(schedule: EpsilonSchedule, signals: TrainingSignals) -> float:
-    """``schedule.update(signals)``, refusing a threshold that is not a finite number > 0.
-
-    The one call every driver makes, so a user's schedule that returns garbage stops training
-    with its name in the message instead of silently clipping at NaN.
-    """
-    eps = schedule.update(signals)
-    try:
-        value = float(eps)
-    except (TypeError, ValueError):
-        raise ScheduleError(f"{type(schedule).__name__}.update returned {eps!r}, not a number") from None
-    if not (math.isfinite(value) and value > 0):
-        raise ScheduleError(f"{type(schedule).__name__}.update returned epsilon={value}; a clipping "
-                            "threshold must be a finite number > 0")
-    return value
-
-
-def schedule_diagnostics(schedule: EpsilonSchedule) -> dict[str, float]:
-    """The schedule's own signals (PPO-BR: phi, rho), or nothing for a schedule without any."""
-    diag = getattr(schedule, "diagnostics", None)
-    return dict(diag()) if callable(diag) else {}
 
 
 def _require(cond: bool, field_name: str, value: Any, allowed: str) -> None:
@@ -231,9 +146,6 @@ class Schedule:
         return f"{type(self).__name__}({args})"
 
 
-_Schedule = Schedule  # the name before the base class was public
-
-
 class ConstantSchedule(Schedule):
     """Plain PPO: the threshold never changes."""
 
@@ -277,35 +189,6 @@ class LinearAnnealSchedule(Schedule):
         p = min(1.0, max(0.0, check_finite("progress", signals.progress)))
         self._value = self.eps0 + (self.eps_end - self.eps0) * p
         return self._value
-
-
-def ppobr_threshold(
-    phi: Any,
-    rho: Any,
-    *,
-    eps0: float,
-    lambda1: float,
-    lambda2: float,
-    eps_min: float,
-    eps_max: float,
-) -> Any:
-    """Eq. 6, element-wise: works on floats, numpy arrays and torch tensors alike."""
-    if isinstance(phi, (int, float)) and isinstance(rho, (int, float)):
-        eps = eps0 * (1.0 + lambda1 * math.tanh(phi) - lambda2 * math.tanh(rho))
-        return min(eps_max, max(eps_min, eps))
-    lead = rho if isinstance(phi, (int, float)) else phi
-    if type(lead).__module__.startswith("torch"):
-        import torch
-
-        def tanh(x: Any) -> Any:
-            return math.tanh(x) if isinstance(x, (int, float)) else torch.tanh(x)
-
-        eps = eps0 * (1.0 + lambda1 * tanh(phi) - lambda2 * tanh(rho))
-        return torch.as_tensor(eps).clamp(eps_min, eps_max)
-    import numpy as np
-
-    eps = eps0 * (1.0 + lambda1 * np.tanh(phi) - lambda2 * np.tanh(rho))
-    return np.clip(eps, eps_min, eps_max)
 
 
 class PPOBRSchedule(Schedule):
@@ -579,8 +462,13 @@ def parse_schedule(spec: str, **defaults: Any) -> EpsilonSchedule:
     return ScheduleSpec.parse(spec).build(**defaults)
 
 
-def as_schedule(epsilon: float | EpsilonSchedule) -> EpsilonSchedule:
-    """A float means a constant schedule (PPO); a schedule is returned as it is."""
+def as_schedule(epsilon: float | EpsilonSchedule | type) -> EpsilonSchedule:
+    """A float means a constant schedule (PPO); a schedule is returned as it is; a schedule
+    class is built with its defaults (``schedule=PPOBRSchedule``)."""
+    if isinstance(epsilon, type):
+        if not isinstance(epsilon, type) or not all(hasattr(epsilon, a) for a in ("update", "state_dict")):
+            raise TypeError(f"{epsilon.__name__} is not an EpsilonSchedule class")
+        epsilon = epsilon()
     if isinstance(epsilon, bool):
         raise TypeError("clip threshold must be a float or an EpsilonSchedule, got a bool")
     if isinstance(epsilon, (int, float)):

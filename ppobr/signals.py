@@ -161,3 +161,32 @@ class RewardTracker:
         self.history = deque((float(h) for h in hist), maxlen=2 * self.window)
         self.low = None if state["low"] is None else float(state["low"])
         self.high = None if state["high"] is None else float(state["high"])
+
+
+def ppobr_threshold(
+    phi: Any,
+    rho: Any,
+    *,
+    eps0: float,
+    lambda1: float,
+    lambda2: float,
+    eps_min: float,
+    eps_max: float,
+) -> Any:
+    """Eq. 6, element-wise: works on floats, numpy arrays and torch tensors alike."""
+    if isinstance(phi, (int, float)) and isinstance(rho, (int, float)):
+        eps = eps0 * (1.0 + lambda1 * math.tanh(phi) - lambda2 * math.tanh(rho))
+        return min(eps_max, max(eps_min, eps))
+    lead = rho if isinstance(phi, (int, float)) else phi
+    if type(lead).__module__.startswith("torch"):
+        import torch
+
+        def tanh(x: Any) -> Any:
+            return math.tanh(x) if isinstance(x, (int, float)) else torch.tanh(x)
+
+        eps = eps0 * (1.0 + lambda1 * tanh(phi) - lambda2 * tanh(rho))
+        return torch.as_tensor(eps).clamp(eps_min, eps_max)
+    import numpy as np
+
+    eps = eps0 * (1.0 + lambda1 * np.tanh(phi) - lambda2 * np.tanh(rho))
+    return np.clip(eps, eps_min, eps_max)

@@ -1,5 +1,6 @@
-"""The stacked MLP's update without autograd (``StackedActorCritic.loss_and_grad``, the path every
-single-agent MLP run takes) against autograd through the op-by-op reference ``evaluate``."""
+"""The fast update (:mod:`ppobr.fast`, the path every single-agent MLP run takes) against autograd
+through the reference math: ``StackedActorCritic.evaluate`` and the engine's loss terms, both
+built from :mod:`ppobr.functional`; and the reference network against the ordinary modules."""
 
 from __future__ import annotations
 
@@ -9,9 +10,10 @@ import gymnasium as gym
 import pytest
 import torch
 
-from ppobr.core import ClipObjective, KLPenaltyObjective, LossSettings, update_members
+from ppobr.engine import LossSettings, autograd_terms, update_members
+from ppobr.objectives import ClipObjective, KLPenaltyObjective
 from ppobr.ppo.networks import MLPActorCritic
-from ppobr.stacked import StackedLearner
+from ppobr.learners import StackedLearner
 
 OBS_DIM = 5
 
@@ -39,19 +41,8 @@ def _part(learner: StackedLearner, K: int, n: int, discrete: bool) -> dict[str, 
 
 
 def _autograd_loss(learner, part, adv, coef, objective, settings):
-    """The loss of :func:`update_members`'s autograd path, written out as it is there."""
-    new_logp, entropy, new_value = learner.net.evaluate(part["obs"], part["act"])
-    pg, clip_frac, approx_kl = objective.member_loss(new_logp, part["logp"], adv, coef, None)
-    d = new_value - part["ret"]
-    err = d * d
-    if settings.value_clip is not None:
-        old = part["value"]
-        dc = old + (new_value - old).clamp(-settings.value_clip, settings.value_clip) - part["ret"]
-        err = torch.maximum(err, dc * dc)
-    v_loss = 0.5 * err.mean(1)
-    ent = entropy.mean(1)
-    loss = pg - settings.ent_coef * ent + settings.vf_coef * v_loss
-    return (loss, pg, v_loss, ent, approx_kl, clip_frac)
+    """The loss of the engine's autograd path: the reference functions, through autograd."""
+    return autograd_terms(learner, part, adv, coef, objective, settings, None)[0]
 
 
 def _settings(value_clip, ent_coef, epochs=1, minibatch=64):
@@ -98,7 +89,7 @@ def test_fused_update_follows_the_autograd_update(discrete, monkeypatch):
     settings = _settings(0.2, 0.01, epochs=4)
 
     def run(learner, analytic):
-        monkeypatch.setattr(ClipObjective, "analytic_grad", analytic)
+        learner.fast = analytic
         gens = [torch.Generator().manual_seed(k) for k in range(K)]
         return update_members(part, learner, objective=ClipObjective(), coef=torch.tensor([0.2, 0.1]),
                               settings=settings, permutations=[lambda n, g=g: torch.randperm(n, generator=g)
@@ -111,3 +102,55 @@ def test_fused_update_follows_the_autograd_update(discrete, monkeypatch):
             assert f.stats[key] == pytest.approx(p.stats[key], rel=1e-4, abs=1e-6), key
     torch.testing.assert_close(a.net.flat, b.net.flat, rtol=1e-5, atol=1e-6)
     assert not torch.equal(a.net.flat, _learner(discrete, K).net.flat), "the update must have moved the weights"
+
+
+class HalfClip(ClipObjective):
+    """A user's objective: the clipped surrogate at half weight. The fast update does not know
+    its gradient, so the engine must take autograd through its reference loss."""
+
+    def member_loss(self, new_logp, old_logp, adv, coef, mask):
+        loss, clip_frac, approx_kl = super().member_loss(new_logp, old_logp, adv, coef, mask)
+        return 0.5 * loss, clip_frac, approx_kl
+
+
+def test_an_objective_the_fast_update_does_not_cover_takes_autograd(monkeypatch):
+    from ppobr import fast
+
+    assert fast.covers(ClipObjective()) and not fast.covers(HalfClip())
+    a = _learner(False, 1)
+    part = _part(a, 1, 128, False)
+    calls = []
+    monkeypatch.setattr(type(a), "loss_and_grad", lambda *args: calls.append(1) or None)
+    before = a.net.flat.detach().clone()
+    (res,) = update_members(part, a, objective=HalfClip(), coef=torch.tensor([0.2]),
+                            settings=_settings(0.2, 0.0), permutations=[torch.randperm])
+    assert not calls, "the fast path ran for an objective it does not cover"
+    assert res.nonfinite is None and res.stats["policy_loss"] is not None
+    assert not torch.equal(before, a.net.flat.detach())
+
+
+@pytest.mark.parametrize("discrete", [False, True], ids=["gaussian", "categorical"])
+def test_the_reference_network_is_the_members_own_network(discrete):
+    """StackedActorCritic.evaluate (the reference MLP forward and distributions of
+    ppobr.functional) gives each member what its own nn.Module gives, and the numpy rollout
+    policy samples with the same log-probs, values and entropies."""
+    import numpy as np
+
+    from ppobr.ppo.networks import NumpyStackedPolicy
+
+    K = 2
+    learner = _learner(discrete, K)
+    part = _part(learner, K, 32, discrete)
+    logp, ent, value = learner.net.evaluate(part["obs"], part["act"])
+    for k, net in enumerate(learner.net.nets):
+        want = net.evaluate(part["obs"][k], part["act"][k])
+        for got, exp in zip((logp[k], ent[k], value[k]), want):
+            torch.testing.assert_close(got, exp, rtol=1e-5, atol=1e-5)
+    policy = NumpyStackedPolicy(learner.net.nets)
+    outs = policy.step(part["obs"].numpy().astype(np.float64), [np.random.default_rng(k) for k in range(K)])
+    for k, (actions, lp, v, e) in enumerate(outs):
+        act = torch.as_tensor(actions, dtype=torch.int64 if discrete else torch.float32)
+        ref_logp, ref_ent, ref_value = learner.net.nets[k].evaluate(part["obs"][k], act)
+        np.testing.assert_allclose(lp, ref_logp.detach().numpy(), rtol=1e-4, atol=1e-4)
+        np.testing.assert_allclose(v, ref_value.detach().numpy(), rtol=1e-4, atol=1e-4)
+        np.testing.assert_allclose(e, ref_ent.detach().numpy(), rtol=1e-4, atol=1e-4)

@@ -68,7 +68,7 @@ def test_dead_steps_count_nowhere():
     cfg = small(env="ppobr.marl.toy", num_steps=16, total_timesteps=64,
                 env_kwargs='{"n_actions": [2, 4], "max_cycles": 8, "die_at": {"agent_1": 1}}')
     tr = MARLTrainer(cfg)
-    row = tr.iterate()
+    row = tr.iteration_step()
     assert row["agent_steps"] == 2 * 16 + 2 * 2  # agent_0 every step, agent_1 once per episode
     assert row["episodes"] == 4 and row["episode_length_mean"] == 8
     # agent_1 only ever faces uniform 4-way choices once: its entropy is of those steps alone

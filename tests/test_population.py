@@ -16,7 +16,7 @@ from gymnasium import spaces
 from ppobr.ppo import PPOConfig, PPOPopulation, PPOTrainer
 from ppobr.ppo.networks import MLPActorCritic
 from ppobr.runlog import read_metrics
-from ppobr.stacked import StackedLearner
+from ppobr.learners import StackedLearner
 
 QUIET = dict(progress=False, tensorboard=False)
 TIME_KEYS = ("time_s", "steps_per_second", "schedule_time_s")

@@ -12,12 +12,10 @@ from __future__ import annotations
 import json
 import sys
 from collections.abc import Sequence
+from dataclasses import replace
 
 __all__ = ["train_main", "parse_config"]
 
-
-ALIASES = {"--checkpoint-interval": "--checkpoint-every"}
-"""Old flag names that still work (the multi-agent CLI's names before both CLIs shared them)."""
 
 SWITCHES = {"--fresh-env-per-episode": ["--fresh-env-per-episode", "True"],
             "--no-fresh-env-per-episode": ["--fresh-env-per-episode", "False"]}
@@ -26,7 +24,7 @@ SWITCHES = {"--fresh-env-per-episode": ["--fresh-env-per-episode", "True"],
 
 
 def parse_config(argv: Sequence[str]):
-    from ppobr.config import cli_config
+    from ppobr.config import auto_run_dir, cli_config
     from ppobr.marl.config import MARLConfig
 
     args: list[str] = []
@@ -36,9 +34,11 @@ def parse_config(argv: Sequence[str]):
         if a in SWITCHES and not given:
             args.extend(SWITCHES[a])
             continue
-        flag, eq, val = a.partition("=")
-        args.append(ALIASES.get(flag, flag) + eq + val)
-    return cli_config(MARLConfig, args, prog="ppobr train-marl")
+        args.append(a)
+    cfg = cli_config(MARLConfig, args, prog="ppobr train-marl")
+    if cfg.run_dir is None:
+        cfg = replace(cfg, run_dir=auto_run_dir(cfg.env, cfg.schedule, cfg.objective, str(cfg.seed)))
+    return cfg
 
 
 def train_main(argv: Sequence[str]) -> int:
@@ -56,7 +56,7 @@ def train_main(argv: Sequence[str]) -> int:
         "global_step": trainer.global_step,
         "episode_return_mean": None if last is None else last["episode_return_mean"],
         "epsilon": {a: float(e) for a, e in zip(trainer.spec.agents, trainer.epsilons())},
-        "run_dir": cfg.run_dir,
+        "run_dir": str(trainer.run.path),
     }
     print(json.dumps(summary), file=sys.stdout)
     return 0

@@ -7,7 +7,7 @@ dimensions are left out of log-probabilities and entropies), so agents with diff
 can share parameters. Separate networks see exactly their own agent's sizes.
 
 The rollout steps the envs with :class:`NumpyActorCritic`, a frozen numpy copy of the networks
-(as the single-agent trainer's ``NumpyMLPPolicy``): one step's forward on a handful of rows costs
+(as the single-agent trainer's ``NumpyStackedPolicy``): one step's forward on a handful of rows costs
 torch's eager dispatch more than the maths, and numpy does it in a fraction of the time.
 
 The action distributions are written out by hand instead of through ``torch.distributions``:
@@ -23,12 +23,12 @@ import numpy as np
 import torch
 from torch import nn
 
+from ppobr.functional import LOG_2PI, categorical_log_prob_entropy, gaussian_entropy, gaussian_log_prob
 from ppobr.marl.envs import EnvSpec
 from ppobr.normalize import RunningMeanStd
 
 __all__ = ["MultiAgentMLP", "ActorCritic", "NumpyActorCritic", "ValueNorm"]
 
-_LOG_2PI = math.log(2.0 * math.pi)
 _MASKED_LOGIT = -1e8
 
 
@@ -122,16 +122,10 @@ class ActorCritic(nn.Module):
 
     def _log_prob_entropy(self, out: torch.Tensor, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         if self.discrete:
-            logp_all = torch.log_softmax(out, dim=-1)
-            logp = logp_all.gather(-1, actions.long().unsqueeze(-1)).squeeze(-1)
-            ent = -(logp_all.exp() * logp_all).sum(-1)
-            return logp, ent
-        mask = self.action_valid.to(out.dtype)
+            return categorical_log_prob_entropy(out, actions)
+        mask = self.action_valid.to(out.dtype)  # padding of agents with fewer action dims
         log_std = self.log_std.expand_as(out)
-        z = (actions - out) * torch.exp(-log_std)
-        logp = ((-0.5 * z * z - log_std - 0.5 * _LOG_2PI) * mask).sum(-1)
-        ent = ((0.5 + 0.5 * _LOG_2PI + log_std) * mask).sum(-1)
-        return logp, ent
+        return gaussian_log_prob(out, log_std, actions, mask), gaussian_entropy(log_std, mask)
 
     # ------------------------------------------------------------------ public
     def act(self, obs: torch.Tensor, deterministic: bool = False) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -253,8 +247,8 @@ class NumpyActorCritic:
         noise = rng.standard_normal(out.shape, np.float32)
         action = (out + np.exp(self.log_std) * noise) * mask
         z = (action - out) * np.exp(-self.log_std)
-        logp = ((-0.5 * z * z - self.log_std - 0.5 * _LOG_2PI) * mask).sum(-1)
-        ent = np.broadcast_to(((0.5 + 0.5 * _LOG_2PI + self.log_std) * mask).sum(-1), logp.shape)
+        logp = ((-0.5 * z * z - self.log_std - 0.5 * LOG_2PI) * mask).sum(-1)
+        ent = np.broadcast_to(((0.5 + 0.5 * LOG_2PI + self.log_std) * mask).sum(-1), logp.shape)
         return action, logp, ent
 
 

@@ -1,7 +1,8 @@
 """Multi-agent PPO (IPPO / MAPPO) over a PettingZoo Parallel env, one clipping threshold per agent.
 
-One iteration, as in :meth:`MARLTrainer.iteration_step` (the epochs, the threshold step, the
-loop and checkpoints are the shared core, :mod:`ppobr.core`):
+One iteration, as :meth:`MARLTrainer.prepare`, :meth:`~MARLTrainer.update` and
+:meth:`~MARLTrainer.finish` (the skeleton, the threshold step, the loop, the run lifecycle and
+checkpoints are the shared base trainer, :mod:`ppobr.base`; the epochs are :mod:`ppobr.engine`):
 
 1. **collect** ``num_steps`` lock-step env steps from ``num_envs`` copies; every array has the
    agent axis in ``possible_agents`` order and an ``alive`` mask;
@@ -20,29 +21,21 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from typing import Any, Union
 
 import numpy as np
 import torch
 
-from ppobr.checkpoint import CheckpointError
-from ppobr.config import RESUME_EXTENDABLE
-from ppobr.core import (
-    BaseTrainer,
-    LossSettings,
-    batch_kl,
-    explained_variance,
-    extend_if_asked,
-    make_objective,
-    update_epochs,
-)
+from ppobr.base import BaseTrainer
+from ppobr.engine import LossSettings, explained_variance, update_epochs
 from ppobr.gae import compute_gae
 from ppobr.marl.config import RESUME_IGNORED, MARLConfig
 from ppobr.marl.envs import (EnvSpec, check_parallel_api, describe_env, load_env_factory,
                              resolve_env_path, same_env_family)
 from ppobr.marl.networks import ActorCritic, NumpyActorCritic, ValueNorm
 from ppobr.marl.vecenv import MultiAgentVecEnv, VecStep
+from ppobr.objectives import make_objective
 from ppobr.runlog import RunDir
 from ppobr.schedules import EpsilonSchedule, TrainingSignals, as_schedule
 
@@ -59,6 +52,50 @@ KEPT_ON_RESUME = ("fresh_env_per_episode",)
 TIMING_KEYS = ("time_s", "steps_per_second", "schedule_time_s")
 
 
+@dataclass
+class Rollout:
+    """One iteration's rollout: ``[T, E, A, ...]`` tensors in ``possible_agents`` order."""
+
+    obs: torch.Tensor
+    state: torch.Tensor | None
+    act: torch.Tensor
+    logp: torch.Tensor
+    ent: torch.Tensor
+    value_norm: torch.Tensor
+    """V(obs) in the critic's normalised units."""
+    rew: torch.Tensor
+    alive: torch.Tensor
+    term: torch.Tensor
+    trunc: torch.Tensor
+    reset: torch.Tensor
+    """[T, E]: the copy's episode ended at this step."""
+    boot_all: torch.Tensor
+    """V(final obs) of every agent where a copy truncated (return units)."""
+    boot: torch.Tensor
+    """The same, of the truncated agents alone."""
+    last_value: torch.Tensor
+    episodes: list[Any]
+
+
+@dataclass
+class Work:
+    """One iteration between its rollout and its update."""
+
+    t_start: float
+    batch: dict[str, torch.Tensor]
+    eps: torch.Tensor
+    sched_s: float
+    ent_buf: torch.Tensor
+    alive_f: torch.Tensor
+    agent_steps: torch.Tensor
+    ent_agent: torch.Tensor
+    returns_by_agent: dict[str, list[float]]
+    episodes: list[Any]
+    ret: torch.Tensor
+    values: torch.Tensor
+    value_rows: torch.Tensor
+
+
 class MARLTrainer(BaseTrainer):
     """Owns the env copies, the networks, the optimiser and the schedules of one run.
 
@@ -69,10 +106,13 @@ class MARLTrainer(BaseTrainer):
     """
 
     kind = "marl"
+    resume_ignored = RESUME_IGNORED
 
     def __init__(self, config: MARLConfig, make_env: Callable[[], Any] | None = None,
                  schedule: SchedulesArg = None) -> None:
-        self.cfg = cfg = self._resumed_defaults(replace(config, env=self._resolved_env(config))).resolved()
+        self.cfg = self._resumed_defaults(replace(config, env=self._resolved_env(config))).resolved()
+        self.open_run()
+        cfg = self.cfg
         torch.set_num_threads(cfg.torch_threads)
         self.make_env = make_env or load_env_factory(cfg.env, cfg.env_kwargs_dict())
         probe = self.make_env()
@@ -98,19 +138,9 @@ class MARLTrainer(BaseTrainer):
         self.schedules: list[EpsilonSchedule] = self._build_schedules(schedule)
         self.schedules_from_config = schedule is None
         self._init_counters()
-        self.run = RunDir(cfg.run_dir) if cfg.run_dir else None
-        if cfg.resume:
-            assert self.run is not None
-            if not self.run.latest_checkpoint.is_file():
-                raise CheckpointError(f"cannot resume: {self.run.latest_checkpoint} does not exist")
-            self.cfg = cfg = extend_if_asked(self.run, cfg)
-            self.run.check_resume_config(self.config_record(), ignore=RESUME_IGNORED + RESUME_EXTENDABLE)
-            self.load_for_resume(self.run.latest_checkpoint)
-            self.run.write_config(self.config_record())
-        else:
+        if not cfg.resume:  # a resumed run's envs are restored from its checkpoint instead
             self.current = self.vec.reset()
-            if self.run is not None:
-                self.run.write_config(self.config_record())
+        self.start_run()
 
     def _build_schedules(self, schedule: SchedulesArg) -> list[EpsilonSchedule]:
         cfg, agents = self.cfg, self.spec.agents
@@ -119,6 +149,13 @@ class MARLTrainer(BaseTrainer):
             return [cfg.build_schedule() for _ in range(n)]
         if isinstance(schedule, (int, float)) and not isinstance(schedule, bool):
             return [as_schedule(float(schedule)) for _ in range(n)]
+        if isinstance(schedule, type) or (callable(schedule) and not isinstance(schedule, EpsilonSchedule)):
+            # a factory: a schedule class (which the runtime protocol check would take for an
+            # instance) or any zero-argument callable, called once per threshold
+            made = [schedule() for _ in range(n)]
+            if len({id(s) for s in made}) != n:
+                raise ValueError("the schedule factory returned the same object twice; it must build a new one per call")
+            return [as_schedule(s) for s in made]
         if isinstance(schedule, EpsilonSchedule):
             if n != 1:
                 raise ValueError("one schedule object cannot follow every agent's own signals: with "
@@ -131,11 +168,6 @@ class MARLTrainer(BaseTrainer):
                 raise ValueError(f"a schedule mapping needs per_agent=True and one entry per agent "
                                  f"of {list(agents)} (missing {missing})")
             return [as_schedule(schedule[a]) for a in agents]
-        if callable(schedule):
-            made = [schedule() for _ in range(n)]
-            if len({id(s) for s in made}) != n:
-                raise ValueError("the schedule factory returned the same object twice; it must build a new one per call")
-            return [as_schedule(s) for s in made]
         items = list(schedule)
         if len(items) != n:
             raise ValueError(f"got {len(items)} schedules for {n} threshold(s) "
@@ -180,13 +212,11 @@ class MARLTrainer(BaseTrainer):
         return self.agent.critic_input(obs, state)
 
     # ------------------------------------------------------------------ one iteration
-    def iteration_step(self) -> dict[str, Any]:
+    def collect(self) -> Rollout:
+        """``num_steps`` lock-step steps of every env copy with the numpy rollout policy
+        (numpy throughout: the per-step work is small, torch's dispatch is not)."""
         cfg, spec, agent = self.cfg, self.spec, self.agent
         T, E, A = cfg.num_steps, cfg.num_envs, spec.num_agents
-        t_start = time.perf_counter()
-        self.anneal_learning_rate()
-
-        # ---- 1. collect (numpy throughout: the per-step work is small, torch's dispatch is not)
         policy = NumpyActorCritic(agent)
         rng = self.np_rng
         obs_buf = np.zeros((T, E, A, spec.max_obs_dim), np.float32)
@@ -230,6 +260,20 @@ class MARLTrainer(BaseTrainer):
         boot_all = torch.where(torch.from_numpy(any_trunc)[:, None, None],
                                self.value_norm.denormalize(torch.from_numpy(boot_norm)), 0.0)
         boot_buf = boot_all * trunc_buf
+
+        return Rollout(obs_buf, state_buf, act_buf, logp_buf, ent_buf, vnorm_buf, rew_buf, alive_buf,
+                       term_buf, trunc_buf, reset_buf, boot_all, boot_buf, last_v, episodes)
+
+    def prepare(self) -> Work:
+        """The rollout, each schedule's step from its own agent's signals (or the team's), the
+        advantages and the update's batch (a sample is one env-time step, all its agents)."""
+        cfg, spec = self.cfg, self.spec
+        T, E, A = cfg.num_steps, cfg.num_envs, spec.num_agents
+        t_start = time.perf_counter()
+        self.anneal_learning_rate()
+        ro = self.collect()
+        (obs_buf, state_buf, act_buf, logp_buf, ent_buf, vnorm_buf, rew_buf, alive_buf, term_buf,
+         trunc_buf, reset_buf, boot_all, boot_buf, last_v, episodes) = vars(ro).values()
 
         # ---- 2. schedules: each agent's own entropy and returns
         alive_f = alive_buf.float()
@@ -280,7 +324,6 @@ class MARLTrainer(BaseTrainer):
         self.value_norm.update(ret, value_rows)
         ret_norm = self.value_norm.normalize(ret)
 
-        # ---- 4. epochs x minibatches (the shared core; a sample is one env-time step, all its agents)
         B = T * E
         batch = {
             "obs": obs_buf.reshape(B, A, -1),
@@ -297,21 +340,36 @@ class MARLTrainer(BaseTrainer):
         if state_buf is not None:
             batch["state"] = state_buf.reshape(B, -1)
 
+        return Work(t_start, batch, eps, sched_s, ent_buf, alive_f, agent_steps, ent_agent, returns_by_agent,
+                    episodes, ret, values, value_rows)
+
+    def update(self, work: Work) -> dict[str, Any]:
+        """The epochs (:func:`ppobr.engine.update_epochs`); a loss that stops being finite
+        raises :class:`~ppobr.errors.TrainingDivergedError`."""
+        cfg, agent, batch, eps = self.cfg, self.agent, work.batch, work.eps
+        B = cfg.num_steps * cfg.num_envs
+
         def forward(mb: dict[str, torch.Tensor]):
             new_logp, new_ent = agent.evaluate_actions(mb["obs"], mb["act"])
             return new_logp, new_ent, agent.value(self._critic_in(mb["obs"], mb.get("state")))
 
-        stats = update_epochs(
+        return update_epochs(
             batch, forward, objective=self.objective, epsilon=eps, optimizer=self.optimizer,
             settings=LossSettings.from_config(cfg, B // cfg.num_minibatches),
             permutation=lambda n: torch.from_numpy(self.np_rng.permutation(n)),
             on_nonfinite=self.loss_diverged)
-        if self.objective.needs_kl_after_update:
-            t_kl = time.perf_counter()
-            with torch.no_grad():
-                new_logp, _ = agent.evaluate_actions(batch["obs"], batch["act"])
-            stats.update(self.objective.after_update(batch_kl(new_logp, batch["logp"], batch.get("mask"))))
-            sched_s += time.perf_counter() - t_kl  # KL-PPO's extra forward pass and beta update
+
+    def finish(self, work: Work, stats: dict[str, Any], update_s: float) -> dict[str, Any]:
+        """KL-PPO's step, the counters and the metrics row."""
+        cfg, spec, agent, batch, eps = self.cfg, self.spec, self.agent, work.batch, work.eps
+        T, E = cfg.num_steps, cfg.num_envs
+        episodes, ent_buf, alive_f = work.episodes, work.ent_buf, work.alive_f
+        agent_steps, ent_agent, returns_by_agent = work.agent_steps, work.ent_agent, work.returns_by_agent
+        ret, values, value_rows, t_start = work.ret, work.values, work.value_rows, work.t_start
+        kl_diag, kl_s = self.kl_step(lambda: agent.evaluate_actions(batch["obs"], batch["act"])[0],
+                                     batch["logp"], batch.get("mask"))
+        stats.update(kl_diag)
+        sched_s = work.sched_s + kl_s  # KL-PPO's extra forward pass and beta update count as the method's
         self.iteration += 1
         self.total_episodes += len(episodes)
         self.last_diag = {"approx_kl": stats["approx_kl"], "clip_fraction": stats["clip_fraction"]}
@@ -340,19 +398,13 @@ class MARLTrainer(BaseTrainer):
             "explained_variance": explained,
             **self.schedule_metrics(spec.agents if cfg.per_agent else None),
         }
-        if self.kl_penalty is not None:
-            row["kl_beta"] = self.kl_penalty.beta
+        row.update(self.objective_metrics())
         for i, a in enumerate(spec.agents):
             row[f"epsilon/{a}"] = float(eps[i]) if self.objective.uses_epsilon else None
             row[f"entropy/{a}"] = float(ent_agent[i]) if agent_steps[i] > 0 else None
             row[f"episode_return_mean/{a}"] = _mean(returns_by_agent[a])
             row[f"clip_fraction/{a}"] = clip_per_agent[i] if clip_per_agent is not None else None
         return row
-
-    @property
-    def kl_penalty(self):
-        """KL-PPO's adaptive penalty (None unless ``--objective kl``)."""
-        return getattr(self.objective, "penalty", None)
 
     def close(self) -> None:
         self.vec.close()

@@ -37,7 +37,7 @@ from pettingzoo.utils.wrappers import (
 from ppobr.checkpoint import CheckpointError, numpy_rng_from_json, numpy_rng_to_json
 from ppobr.marl.envs import EnvSpec
 
-__all__ = ["MultiAgentVecEnv", "VecStep", "EpisodeRecord", "AgentNameError"]
+__all__ = ["MultiAgentVecEnv", "VecStep", "EpisodeRecord", "AgentNameError", "lean_aec_step"]
 
 
 # PettingZoo wrappers that only check (or, for in-bounds actions, leave unchanged) what passes
@@ -47,7 +47,7 @@ __all__ = ["MultiAgentVecEnv", "VecStep", "EpisodeRecord", "AgentNameError"]
 CHECK_ONLY_WRAPPERS = (OrderEnforcingWrapper, AssertOutOfBoundsWrapper, ClipOutOfBoundsWrapper)
 
 
-def _lean_aec_step(par: Any, actions: dict[str, Any]) -> tuple[dict, dict, dict, dict, dict]:
+def lean_aec_step(par: Any, actions: dict[str, Any]) -> tuple[dict, dict, dict, dict, dict]:
     """What PettingZoo's ``aec_to_parallel_wrapper.step`` returns, without its per-agent
     ``last()``, which computes every agent's observation a second time and is discarded, and
     past the checking wrappers of :data:`CHECK_ONLY_WRAPPERS` (each attribute read through them
@@ -340,7 +340,7 @@ class MultiAgentVecEnv:
 
     def _step_env(self, env: Any, actions: dict[str, Any]):
         if self.lean_aec_step and type(env) is aec_to_parallel_wrapper:
-            return _lean_aec_step(env, actions)
+            return lean_aec_step(env, actions)
         return env.step(actions)
 
     def close(self) -> None:

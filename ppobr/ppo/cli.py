@@ -4,7 +4,9 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
-from ppobr.config import cli_config
+from dataclasses import replace
+
+from ppobr.config import auto_run_dir, cli_config
 from ppobr.ppo.config import PPOConfig
 
 
@@ -13,6 +15,8 @@ def train_main(argv: Sequence[str]) -> int:
                         description="Train PPO / PPO-BR on a Gymnasium environment.")
     if config.seeds:
         return _train_population(config)
+    if config.run_dir is None:
+        config = replace(config, run_dir=auto_run_dir(config.env, config.schedule, config.objective, str(config.seed)))
     from ppobr.ppo.trainer import PPOTrainer
 
     trainer = PPOTrainer(config)
@@ -31,7 +35,8 @@ def _train_population(config: PPOConfig) -> int:
     import json
     from pathlib import Path
 
-    from ppobr.ppo.population import POPULATION_FILE, PPOPopulation, member_configs
+    from ppobr.ppo.population import PPOPopulation, member_configs
+    from ppobr.runlog import POPULATION_FILE
 
     configs = member_configs(config)
     root = Path(configs[0].run_dir).parent

@@ -21,7 +21,7 @@ from ppobr.presets import FAMILIES, PRESETS, env_rules
 __all__ = ["PPOConfig", "PRESETS", "FAMILIES", "VECTOR_ENVS"]
 
 VECTOR_ENVS = ("sync", "async", "envpool")
-"""The ``--vector-env`` backends (``ppobr.ppo.vecenv.make_vector_env`` builds them)."""
+"""The ``--vector-env`` backends (``ppobr.ppo.vector.make_vector_env`` builds them)."""
 
 
 @dataclass
@@ -35,8 +35,8 @@ class PPOConfig(TrainConfig):
     total_timesteps: int | None = None
     """Environment steps to train for (preset: 500k classic, 1M box2d/mujoco, 10M atari)."""
     run_dir: str | None = None
-    """Where config.json, metrics.jsonl, TensorBoard events and checkpoints go
-    (default runs/<env>__<schedule>__<seed>__<time>)."""
+    """Where config.json, metrics.jsonl, TensorBoard events and checkpoints go. ppobr train's
+    default: runs/<env>__<schedule>__<seed>__<time>; from Python, None is a run without files."""
     num_envs: int | None = None
     """Parallel env copies."""
     vector_env: Literal["sync", "async", "envpool"] = "sync"
@@ -77,6 +77,10 @@ class PPOConfig(TrainConfig):
     sticky_actions: bool = False
     """Atari only: ALE v5's sticky actions (repeat_action_probability 0.25); off matches the
     CleanRL setting behind its Pong figure."""
+    fast_update: bool = True
+    """MLP policies: the update's gradient written out by hand (ppobr.fast), about a third
+    cheaper than autograd; off: autograd through the reference math (the same results up to
+    float rounding)."""
     seeds: tuple[int, ...] = ()
     """Train one run per seed in one process (a population, stacked parameters and batched
     updates): RUN_DIR/seed-<N>/ is each seed's own run. Empty: one run with --seed."""
@@ -101,13 +105,6 @@ class PPOConfig(TrainConfig):
             for rule in env_rules(values["env"]):
                 rules.update(rule.schedule_defaults)
             values["schedule_defaults"] = rules
-        if values["run_dir"] is None:
-            if values["resume"]:
-                raise ValueError("--resume needs --run-dir (the run directory to continue)")
-            # CleanRL-style unique name, so running the same command twice never collides
-            sched = "kl" if values["objective"] == "kl" else values["schedule"].split(":")[0].replace("/", "_")
-            stamp = time.strftime("%Y%m%d-%H%M%S")
-            values["run_dir"] = f"runs/{values['env'].replace('/', '_')}__{sched}__{values['seed']}__{stamp}"
         out = PPOConfig(**values)
         out.validate()
         return out

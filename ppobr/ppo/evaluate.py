@@ -11,7 +11,7 @@ import torch
 from gymnasium import spaces
 
 from ppobr.checkpoint import CheckpointError, load_checkpoint
-from ppobr.core import upgrade_checkpoint
+from ppobr.checkpoint import upgrade_checkpoint
 from ppobr.normalize import ObsNormalizer
 from ppobr.ppo.config import PPOConfig
 from ppobr.ppo.envs import is_atari, make_env

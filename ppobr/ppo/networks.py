@@ -5,13 +5,12 @@
   Discrete actions, a Gaussian with a state-independent log-std for Box actions.
 * :class:`NatureCNNActorCritic` — the Nature DQN trunk shared by actor and critic, for Atari.
 
-Log-probabilities and entropies are written out by hand rather than through
-``torch.distributions``: the formulas are short and skipping the distribution objects' argument
-checks roughly halves the cost of a minibatch step on these small networks.
+Log-probabilities and entropies are the reference functions of :mod:`ppobr.functional`.
 
-:meth:`MLPActorCritic.rollout_actor` returns a numpy copy of the current weights for the
-rollout: stepping one env at a time, a numpy forward pass costs a fraction of torch's eager
-per-call overhead, and the sampled actions, log-probs and values are the same computation.
+:class:`NumpyStackedPolicy` is a numpy copy of the current weights for the rollout: stepping a
+few envs at a time, a numpy forward pass costs a fraction of torch's eager per-call overhead.
+It is a fast path of the same computation, tested against the reference
+(``tests/test_fused_update.py``).
 """
 
 from __future__ import annotations
@@ -24,10 +23,9 @@ import torch
 from gymnasium import spaces
 from torch import nn
 
-__all__ = ["MLPActorCritic", "NatureCNNActorCritic", "build_actor_critic", "NumpyMLPPolicy",
-           "NumpyStackedPolicy"]
+from ppobr.functional import LOG_2PI, categorical_log_prob_entropy, gaussian_entropy, gaussian_log_prob
 
-LOG_2PI = math.log(2 * math.pi)
+__all__ = ["MLPActorCritic", "NatureCNNActorCritic", "build_actor_critic", "NumpyStackedPolicy"]
 
 
 def _layer(inp: int, out: int, gain: float) -> nn.Linear:
@@ -54,16 +52,10 @@ class _Heads:
 
     def _dist_terms(self, head: torch.Tensor, actions: torch.Tensor):
         if self.discrete:
-            logp_all = torch.log_softmax(head, dim=-1)
-            logp = logp_all.gather(-1, actions.long().unsqueeze(-1)).squeeze(-1)
-            entropy = -(logp_all.exp() * logp_all).sum(-1)
-            return logp, entropy
+            return categorical_log_prob_entropy(head, actions)
         assert self.logstd is not None
         logstd = self.logstd.expand_as(head)
-        z = (actions - head) * torch.exp(-logstd)
-        logp = (-0.5 * z * z - logstd - 0.5 * LOG_2PI).sum(-1)
-        entropy = (logstd + 0.5 * (1.0 + LOG_2PI)).sum(-1)
-        return logp, entropy
+        return gaussian_log_prob(head, logstd, actions), gaussian_entropy(logstd)
 
     def _sample(self, head: torch.Tensor, deterministic: bool) -> torch.Tensor:
         if self.discrete:
@@ -96,59 +88,11 @@ class MLPActorCritic(nn.Module, _Heads):
     def entropy(self, obs: torch.Tensor) -> torch.Tensor:
         head = self.actor(obs)
         if self.discrete:
-            logp_all = torch.log_softmax(head, -1)
-            return -(logp_all.exp() * logp_all).sum(-1)
+            return self._dist_terms(head, head.argmax(-1))[1]
         return self._dist_terms(head, head)[1]
 
     def act(self, obs: torch.Tensor, deterministic: bool = False) -> torch.Tensor:
         return self._sample(self.actor(obs), deterministic)
-
-    def rollout_actor(self) -> NumpyMLPPolicy:
-        return NumpyMLPPolicy(self)
-
-
-class NumpyMLPPolicy:
-    """A frozen numpy copy of an :class:`MLPActorCritic` for stepping the envs."""
-
-    def __init__(self, net: MLPActorCritic) -> None:
-        def weights(seq: nn.Sequential) -> list[tuple[np.ndarray, np.ndarray]]:
-            return [(m.weight.detach().numpy().T.astype(np.float64), m.bias.detach().numpy().astype(np.float64))
-                    for m in seq if isinstance(m, nn.Linear)]
-
-        self.actor = weights(net.actor)
-        self.critic = weights(net.critic)
-        self.discrete = net.discrete
-        self.logstd = None if net.logstd is None else net.logstd.detach().numpy().astype(np.float64)
-
-    @staticmethod
-    def _forward(layers: list[tuple[np.ndarray, np.ndarray]], x: np.ndarray) -> np.ndarray:
-        for w, b in layers[:-1]:
-            x = np.tanh(x @ w + b)
-        w, b = layers[-1]
-        return x @ w + b
-
-    def value(self, obs: np.ndarray) -> np.ndarray:
-        return self._forward(self.critic, obs)[..., 0]
-
-    def step(self, obs: np.ndarray, rng: np.random.Generator):
-        """Sample actions for a batch of observations: (actions, log-probs, values, entropies)."""
-        head = self._forward(self.actor, obs)
-        if self.discrete:
-            z = head - head.max(-1, keepdims=True)
-            logp_all = z - np.log(np.exp(z).sum(-1, keepdims=True))
-            # Gumbel-max: one uniform draw per logit, no Python loop over envs
-            g = -np.log(-np.log(rng.random(head.shape)))
-            actions = np.argmax(logp_all + g, axis=-1)
-            logp = np.take_along_axis(logp_all, actions[:, None], -1)[:, 0]
-            entropy = -(np.exp(logp_all) * logp_all).sum(-1)
-        else:
-            assert self.logstd is not None
-            std = np.exp(self.logstd)
-            noise = rng.standard_normal(head.shape)
-            actions = head + noise * std
-            logp = (-0.5 * noise * noise - self.logstd - 0.5 * LOG_2PI).sum(-1)
-            entropy = np.full(head.shape[0], (self.logstd + 0.5 * (1.0 + LOG_2PI)).sum())
-        return actions, logp, self.value(obs), entropy
 
 
 class NumpyStackedPolicy:
@@ -249,8 +193,8 @@ class NatureCNNActorCritic(nn.Module, _Heads):
         return logp, ent, self.critic(f).squeeze(-1)
 
     def entropy(self, obs: torch.Tensor) -> torch.Tensor:
-        logp_all = torch.log_softmax(self.actor(self._features(obs)), -1)
-        return -(logp_all.exp() * logp_all).sum(-1)
+        head = self.actor(self._features(obs))
+        return self._dist_terms(head, head.argmax(-1))[1]
 
     def act(self, obs: torch.Tensor, deterministic: bool = False) -> torch.Tensor:
         return self._sample(self.actor(self._features(obs)), deterministic)
@@ -258,10 +202,9 @@ class NatureCNNActorCritic(nn.Module, _Heads):
     def act_value(self, obs: torch.Tensor):
         """(actions, log-probs, values, entropies) in one trunk pass, for the rollout."""
         f = self._features(obs)
-        logp_all = torch.log_softmax(self.actor(f), -1)
-        actions = torch.multinomial(logp_all.exp(), 1).squeeze(-1)
-        logp = logp_all.gather(-1, actions.unsqueeze(-1)).squeeze(-1)
-        entropy = -(logp_all.exp() * logp_all).sum(-1)
+        head = self.actor(f)
+        actions = torch.multinomial(torch.log_softmax(head, -1).exp(), 1).squeeze(-1)
+        logp, entropy = self._dist_terms(head, actions)
         return actions, logp, self.critic(f).squeeze(-1), entropy
 
 

@@ -6,7 +6,7 @@
 or ``ppobr train --env Hopper-v5 --seeds 1 2 3 --run-dir runs/h``. Each member is a full run of
 its own (``RUN_DIR/seed-<N>/``: config.json, metrics.jsonl, TensorBoard, checkpoints) with its own
 envs, RNG streams, normalisation statistics, schedule and counters; what the members share is
-one stacked network and one batched Adam (:mod:`ppobr.stacked`), so an update of K members
+one stacked network and one batched Adam (:mod:`ppobr.learners`), so an update of K members
 costs little more than an update of one. Members may differ in seed, schedule, learning rate
 and budget; everything that sets a tensor shape or the update's settings is shared.
 
@@ -16,7 +16,6 @@ the others go on; :attr:`PPOPopulation.failed` says which and why.
 
 from __future__ import annotations
 
-import json
 import time
 from collections.abc import Sequence
 from dataclasses import replace
@@ -26,18 +25,17 @@ from typing import Any
 import numpy as np
 import torch
 
-from ppobr.core import update_members
+from ppobr.config import auto_run_dir
+from ppobr.engine import update_members
 from ppobr.errors import TrainingDivergedError
 from ppobr.ppo.config import PPOConfig
 from ppobr.ppo.networks import MLPActorCritic, NumpyStackedPolicy
 from ppobr.ppo.trainer import PPOTrainer
 from ppobr.schedules import EpsilonSchedule
-from ppobr.stacked import StackedLearner
+from ppobr.learners import StackedLearner
 
-__all__ = ["PPOPopulation", "member_configs", "POPULATION_FILE", "population_members"]
+__all__ = ["PPOPopulation", "member_configs"]
 
-POPULATION_FILE = "population.json"
-"""Written in a population's root directory: which member directories it holds."""
 
 # what members may differ in; everything else must be equal
 MEMBER_FIELDS = ("seed", "seeds", "schedule", "run_dir", "learning_rate", "total_timesteps",
@@ -52,23 +50,9 @@ def member_configs(cfg: PPOConfig) -> list[PPOConfig]:
     if root is None:
         if cfg.resume:
             raise ValueError("--resume needs --run-dir (the population directory to continue)")
-        sched = "kl" if cfg.objective == "kl" else cfg.schedule.split(":")[0].replace("/", "_")
-        root = (f"runs/{cfg.env.replace('/', '_')}__{sched}__seeds-{'-'.join(map(str, cfg.seeds))}"
-                f"__{time.strftime('%Y%m%d-%H%M%S')}")
+        root = auto_run_dir(cfg.env, cfg.schedule, cfg.objective, "seeds-" + "-".join(map(str, cfg.seeds)))
     return [replace(cfg, seed=s, seeds=(), run_dir=str(Path(root) / f"seed-{s}"), progress=False)
             for s in cfg.seeds]
-
-
-def population_members(path: str | Path) -> list[Path] | None:
-    """The member run directories of a population directory (None if ``path`` is not one)."""
-    f = Path(path) / POPULATION_FILE
-    if not f.is_file():
-        return None
-    try:
-        names = json.loads(f.read_text())["members"]
-    except (json.JSONDecodeError, KeyError, TypeError) as exc:
-        raise ValueError(f"{f} is not a ppobr population file ({exc})") from None
-    return [Path(path) / n for n in names]
 
 
 class PPOPopulation:
@@ -89,12 +73,12 @@ class PPOPopulation:
             for cfg, sched in zip(configs, schedules):
                 self.members.append(PPOTrainer(cfg, sched, _learner="deferred"))
             self._check_shared()
-            self.learner = StackedLearner([m.net for m in self.members], self.members[0].cfg.learning_rate)
+            first = self.members[0].cfg
+            self.learner = StackedLearner([m.net for m in self.members], first.learning_rate, fast=first.fast_update)
             for k, m in enumerate(self.members):
                 m.attach(self.learner, k)
             for m in self.members:
-                if m.cfg.resume:
-                    m.load_for_resume(m.run.latest_checkpoint)
+                m.start_run()
         except BaseException:
             self.close()
             raise

@@ -20,41 +20,22 @@ import numpy as np
 import torch
 from gymnasium import spaces
 
-from ppobr.checkpoint import CheckpointError
-from ppobr.config import RESUME_EXTENDABLE
+from ppobr.base import BaseTrainer
 from ppobr.config import RESUME_IGNORED as _SHARED_IGNORED
-from ppobr.core import (
-    BaseTrainer,
-    LossSettings,
-    MemberUpdate,
-    batch_kl,
-    clip_grad_norm,
-    explained_variance,
-    extend_if_asked,
-    make_objective,
-    update_members,
-)
+from ppobr.engine import LossSettings, MemberUpdate, explained_variance, update_members
 from ppobr.errors import TrainingDivergedError
 from ppobr.gae import compute_gae
+from ppobr.learners import EagerLearner, StackedLearner
 from ppobr.normalize import ObsNormalizer, RewardScaler
+from ppobr.objectives import make_objective
 from ppobr.ppo.config import PPOConfig
 from ppobr.ppo.envs import check_env_id, check_spaces, env_family, is_atari, make_env
 from ppobr.ppo.networks import MLPActorCritic, NumpyStackedPolicy, build_actor_critic
-from ppobr.ppo.vecenv import make_vector_env
-from ppobr.runlog import RunDir
+from ppobr.ppo.vector import make_vector_env
+from ppobr.runlog import RunExistsError
 from ppobr.schedules import EpsilonSchedule, TrainingSignals, as_schedule
-from ppobr.stacked import EagerLearner, StackedLearner
 
 __all__ = ["PPOTrainer", "TrainingDivergedError", "RunExistsError"]
-
-# config fields that may differ between a run and its resumption: vector_env too (sync and async
-# step the same envs and resume exactly on each other; envpool starts fresh episodes, with a warning)
-RESUME_IGNORED = _SHARED_IGNORED + ("vector_env",)
-__all__ += ["clip_grad_norm"]  # re-exported: it lives in ppobr.core now
-
-
-class RunExistsError(FileExistsError):
-    """--run-dir already holds a run and --resume was not given."""
 
 
 @dataclass
@@ -99,26 +80,24 @@ def resolve_config(config: PPOConfig) -> PPOConfig:
     return config.resolved(family)
 
 
-def build_schedule(cfg: PPOConfig) -> EpsilonSchedule:
-    """The config's schedule, with eps0 and the env's preset rules (LunarLander: lambda1 0.7)."""
-    return cfg.build_schedule()
-
-
 class PPOTrainer(BaseTrainer):
     """PPO with a clip threshold given as ``float | EpsilonSchedule`` (or by ``config.schedule``)."""
 
     kind = "ppo"
+    # sync and async step the same envs and resume exactly on each other; envpool starts fresh
+    # episodes, with a warning; the fast update and autograd agree to float rounding
+    resume_ignored = _SHARED_IGNORED + ("vector_env", "fast_update")
 
     def __init__(self, config: PPOConfig, schedule: float | EpsilonSchedule | None = None, *,
                  _learner: str = "own") -> None:
         if config.seeds:
             raise ValueError("seeds is for a population: train it with ppobr.ppo.PPOPopulation "
                              "(or ppobr train --seeds ...); one PPOTrainer trains one seed")
-        self.cfg = cfg = resolve_config(config)
+        self.cfg = resolve_config(config)
+        self.open_run()
+        cfg = self.cfg
         torch.set_num_threads(cfg.torch_threads)
-        self.run = RunDir(cfg.run_dir)
-        self._prepare_run_dir()
-        self.schedules = [build_schedule(cfg) if schedule is None else as_schedule(schedule)]
+        self.schedules = [cfg.build_schedule() if schedule is None else as_schedule(schedule)]
         self.schedules_from_config = schedule is None
         self.objective = make_objective(cfg.objective, kl_target=cfg.kl_target, kl_beta=cfg.kl_beta)
 
@@ -149,16 +128,16 @@ class PPOTrainer(BaseTrainer):
         self.next_obs = self._prep_obs(self.pool.reset(), update=True)
         self.learner: StackedLearner | EagerLearner | None = None
         self.member = 0
-        if learner == "own":  # a population attaches its members to one shared learner instead
+        if learner == "own":  # a population attaches its members to one shared learner, then starts them
             self.attach()
-            if cfg.resume:
-                self.load_for_resume(self.run.latest_checkpoint)
+            self.start_run()
 
     def attach(self, learner: StackedLearner | None = None, member: int = 0) -> None:
         """Give this run its learner: an MLP run is member ``member`` of a stacked ``learner``
         (a population of one when None); the Atari CNN trains eagerly with ``torch.optim.Adam``."""
         if isinstance(self.net, MLPActorCritic):
-            self.learner = StackedLearner([self.net], self.cfg.learning_rate) if learner is None else learner
+            self.learner = StackedLearner([self.net], self.cfg.learning_rate, fast=self.cfg.fast_update) \
+                if learner is None else learner
             self.member = member
             self.optimizer = self.learner.optimizers[member]
             self.optimizer.param_groups[0]["lr"] = self.cfg.learning_rate
@@ -180,30 +159,8 @@ class PPOTrainer(BaseTrainer):
         return self.schedules[0]
 
     @property
-    def kl_penalty(self):
-        """KL-PPO's adaptive penalty (None unless ``--objective kl``)."""
-        return getattr(self.objective, "penalty", None)
-
-    @property
     def rng(self) -> np.random.Generator:
         return self.np_rng
-
-    # ---- run directory ---------------------------------------------------------------
-    def _prepare_run_dir(self) -> None:
-        cfg = self.cfg
-        if cfg.resume:
-            if not self.run.latest_checkpoint.is_file():
-                raise CheckpointError(f"cannot resume: {self.run.latest_checkpoint} does not exist")
-            self.cfg = cfg = extend_if_asked(self.run, cfg)
-            self.run.check_resume_config(cfg.to_dict(), ignore=RESUME_IGNORED + RESUME_EXTENDABLE)
-            self.run.write_config(cfg.to_dict())
-        else:
-            if self.run.config_path.exists() or self.run.latest_checkpoint.exists():
-                raise RunExistsError(
-                    f"{self.run.path} already holds a run; pass --resume to continue it, or a new "
-                    "--run-dir (or delete the directory) to start over"
-                )
-            self.run.write_config(cfg.to_dict())
 
     # ---- observations ----------------------------------------------------------------
     def _prep_obs(self, obs: np.ndarray, update: bool = False) -> np.ndarray:
@@ -299,19 +256,18 @@ class PPOTrainer(BaseTrainer):
             return self.net.value(torch.from_numpy(obs)).numpy()
 
     # ---- one PPO iteration -----------------------------------------------------------
-    def iteration_step(self) -> dict[str, Any]:
-        work = self.prepare()
-        t = time.perf_counter()
+    def update(self, work: IterationWork) -> MemberUpdate:
+        """The epochs of a single run: a population of one."""
         (res,) = update_members({k: v.unsqueeze(0) for k, v in work.batch.items()}, self.learner,
                                 objective=self.objective, settings=self.loss_settings(),
                                 coef=torch.tensor([self.objective.coefficient(work.epsilon)]),
                                 permutations=[self.permutation])
-        return self.finish(work, res, time.perf_counter() - t)
+        return res
 
     def loss_settings(self) -> LossSettings:
         return LossSettings.from_config(self.cfg, self.cfg.minibatch_size)
 
-    def prepare(self, rollout: tuple[Rollout, list[tuple[float, int]]] | None = None,
+    def prepare(self, rollout: tuple[Rollout, list[tuple[float, int]]] | None = None,  # type: ignore[override]
                 rollout_s: float = 0.0) -> IterationWork:
         """Everything of one iteration before the epochs: the rollout (collected here unless
         given, with the seconds it took), the threshold step from its signals (Algorithm 1)
@@ -355,13 +311,10 @@ class PPOTrainer(BaseTrainer):
         t_finish = time.perf_counter()
         cfg = self.cfg
         diag = dict(res.stats)
-        method_s = work.method_s
-        if self.objective.needs_kl_after_update:
-            t_kl = time.perf_counter()
-            with torch.no_grad():
-                newlogp, _, _ = self.net.evaluate(work.batch["obs"], work.batch["act"])
-            diag.update(self.objective.after_update(batch_kl(newlogp, work.batch["logp"])))
-            method_s += time.perf_counter() - t_kl  # KL-PPO's extra forward pass and beta update
+        kl_diag, kl_s = self.kl_step(lambda: self.net.evaluate(work.batch["obs"], work.batch["act"])[0],
+                                     work.batch["logp"])
+        diag.update(kl_diag)
+        method_s = work.method_s + kl_s  # KL-PPO's extra forward pass and beta update count as the method's
         episodes = work.episodes
         returns = [r for r, _ in episodes]
         self.global_step += cfg.batch_size
@@ -387,9 +340,8 @@ class PPOTrainer(BaseTrainer):
             "learning_rate": self.optimizer.param_groups[0]["lr"],
             **diag,
             **self.schedule_metrics(),
+            **self.objective_metrics(),
         }
-        if self.kl_penalty is not None:
-            row["kl_beta"] = self.kl_penalty.beta
         self.last_diag = diag
         return row
 
