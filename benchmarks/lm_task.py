@@ -21,7 +21,12 @@ TRL's default: no reference model; PPO keeps its KL penalty of 0.02).
 Writes an ordinary run directory: ``config.json`` (kind ``lm``) and ``metrics.jsonl`` with one
 row per iteration (``episode_return_mean`` is the mean reward of the iteration's completions,
 ``global_step`` the number of completions so far), plus the final greedy accuracy in
-``result.json``.
+``result.json``. The clip fraction of an iteration is the mean over all its optimizer steps
+(``clip_fraction``, TRL PPO's definition), and apart: ``clip_fraction_on_policy`` (the first
+step, on the parameters that generated the batch: ratio 1, nothing can clip) and
+``clip_fraction_off_policy`` (the later steps, where the clip can act). GRPO-family runs also
+write ``optimizer_steps.jsonl``, one row per optimizer step. (Until issue 28, GRPO's
+``clip_fraction`` was read from the batch's first step only, so it was 0 by construction.)
 """
 
 from __future__ import annotations
@@ -53,9 +58,47 @@ GRPO_SETTINGS: dict[str, dict[str, Any]] = {
 BATCH = 16
 
 
+def _get(h: dict[str, Any], k: str) -> Any:
+    return h.get(k, h.get(f"train/{k}"))
+
+
+def _mean(xs: list[Any]) -> float | None:
+    xs = [float(x) for x in xs if x is not None and math.isfinite(float(x))]
+    return sum(xs) / len(xs) if xs else None
+
+
+def optimizer_steps(logs: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """GRPO's clip fraction at every optimizer step (``logging_steps=1``), by generation batch.
+
+    A step's log carries the batch's ``reward`` only at the batch's first optimizer step (TRL
+    logs generation metrics once); the steps after it, up to the next such log, reuse the batch.
+    GRPOBRTrainer files each step's clip fraction as ``clip_fraction/on_policy`` (the policy
+    that generated the batch, ratio 1: nothing can clip) or ``clip_fraction/off_policy``.
+    """
+    out: list[dict[str, Any]] = []
+    iteration = within = 0
+    for h in logs:
+        if _get(h, "clip_ratio/region_mean") is None and _get(h, "reward") is None:
+            continue  # the end-of-training summary
+        if _get(h, "reward") is not None:
+            iteration += 1
+            within = 0
+        else:
+            within += 1
+        on, off = _get(h, "clip_fraction/on_policy"), _get(h, "clip_fraction/off_policy")
+        out.append({"iteration": iteration, "step": len(out) + 1, "step_in_batch": within,
+                    "on_policy": on is not None and off is None,
+                    "clip_fraction": _get(h, "clip_ratio/region_mean"),
+                    "clip_fraction_low": _get(h, "clip_ratio/low_mean"),
+                    "clip_fraction_high": _get(h, "clip_ratio/high_mean"),
+                    "clip_fraction_on_policy": on, "clip_fraction_off_policy": off})
+    return out
+
+
 def _rows_from_logs(logs: list[dict[str, Any]], grpo: bool, t0: float) -> list[dict[str, Any]]:
     rows = []
-    get = (lambda h, k: h.get(k, h.get(f"train/{k}")))
+    get = _get
+    steps = optimizer_steps(logs) if grpo else []
     for h in logs:
         score = get(h, "reward") if grpo else get(h, "objective/scores")
         if score is None:
@@ -75,7 +118,14 @@ def _rows_from_logs(logs: list[dict[str, Any]], grpo: bool, t0: float) -> list[d
             "episode_return_mean": score,
             "episodes": BATCH,
             "approx_kl": get(h, "kl") if grpo else get(h, "policy/approxkl_avg"),
-            "clip_fraction": get(h, "clip_ratio/region_mean") if grpo else get(h, "policy/clipfrac_avg"),
+            # every optimizer step of the iteration, as TRL's PPO averages policy/clipfrac_avg
+            # (GRPO's own log row holds only the batch's first, on-policy step)
+            "clip_fraction": (_mean([s["clip_fraction"] for s in steps if s["iteration"] == i])
+                              if grpo else get(h, "policy/clipfrac_avg")),
+            "clip_fraction_on_policy": (_mean([s["clip_fraction_on_policy"] for s in steps if s["iteration"] == i])
+                                        if grpo else get(h, "clip_fraction/on_policy")),
+            "clip_fraction_off_policy": (_mean([s["clip_fraction_off_policy"] for s in steps if s["iteration"] == i])
+                                         if grpo else get(h, "clip_fraction/off_policy")),
             "policy_loss": get(h, "loss") if grpo else get(h, "loss/policy_avg"),
             "value_loss": None if grpo else get(h, "loss/value_avg"),
             "explained_variance": None,
@@ -123,8 +173,16 @@ def run(method: str, iterations: int, seed: int, run_dir: str, warmup_steps: int
 
     from ppobr.schedules import PPOBRSchedule
     from ppobr_trl import RewardFunctionModel, grpo_reward
-    from ppobr_trl.toy import (addition_reward, char_tokenizer, prompt_dataset, score, sum_reward,
-                               tiny_gpt2, tiny_value_model, warm_up)
+    from ppobr_trl.toy import (
+        addition_reward,
+        char_tokenizer,
+        prompt_dataset,
+        score,
+        sum_reward,
+        tiny_gpt2,
+        tiny_value_model,
+        warm_up,
+    )
 
     torch.set_num_threads(1)
     transformers.logging.set_verbosity_error()
@@ -180,7 +238,8 @@ def run(method: str, iterations: int, seed: int, run_dir: str, warmup_steps: int
             train = prompt_dataset(tok, 256, seed=seed, task=task).remove_columns(["prompt"])
             cfg = PPOConfig(output_dir=tmp, per_device_train_batch_size=BATCH, num_mini_batches=2,
                             num_ppo_epochs=4, total_episodes=BATCH * iterations, response_length=3,
-                            stop_token="eos" if task == "add1" else None, learning_rate=3e-4, kl_coef=0.02, report_to="none",
+                            stop_token="eos" if task == "add1" else None, learning_rate=3e-4,
+                            kl_coef=0.02, report_to="none",
                             num_sample_generations=0, save_strategy="no", logging_steps=1, bf16=False,
                             seed=seed, disable_tqdm=True, **sampling)
             trainer = PPOBRTrainer(args=cfg, processing_class=tok, model=policy,
@@ -209,6 +268,10 @@ def run(method: str, iterations: int, seed: int, run_dir: str, warmup_steps: int
         for r in rows:
             fh.write(json.dumps({k: (None if isinstance(v, float) and not math.isfinite(v) else v)
                                  for k, v in r.items()}) + "\n")
+    if grpo:
+        with open(out / "optimizer_steps.jsonl", "w") as fh:
+            for r in optimizer_steps(logs):
+                fh.write(json.dumps(r) + "\n")
     result = {"method": method, "seed": seed, "task": task, "accuracy_before": before,
               "accuracy_after": after, "greedy_score_before": before_score, "greedy_score_after": after_score,
               "wall_s": wall, "ppobr_seconds": own, "iterations": len(rows)}

@@ -10,8 +10,8 @@ import warnings
 
 import numpy as np
 import pytest
-from conftest import ScalarOnlySchedule
 import torch
+from conftest import ScalarOnlySchedule
 
 pytest.importorskip("trl")
 
@@ -34,7 +34,8 @@ def parts():
     return tok, base, ds
 
 
-def make(cls, parts, out, *, num_iterations=2, max_steps=6, save_steps=None, epsilon_high=None, **kw):
+def make(cls, parts, out, *, num_iterations=2, max_steps=6, save_steps=None, epsilon_high=None,
+         disable_dropout=False, **kw):
     tok, base, ds = parts
     np.random.seed(0)
     random.seed(0)
@@ -43,7 +44,7 @@ def make(cls, parts, out, *, num_iterations=2, max_steps=6, save_steps=None, eps
         output_dir=str(out), per_device_train_batch_size=8, num_generations=4,
         max_completion_length=4, num_iterations=num_iterations, max_steps=max_steps,
         report_to="none", logging_steps=1, bf16=False, disable_tqdm=True, learning_rate=3e-3,
-        seed=0, beta=0.0, epsilon_high=epsilon_high,
+        seed=0, beta=0.0, epsilon_high=epsilon_high, disable_dropout=disable_dropout,
         save_strategy="no" if save_steps is None else "steps", save_steps=save_steps or 500)
     return cls(model=copy.deepcopy(base), reward_funcs=[grpo_reward(addition_reward)], args=cfg,
                train_dataset=ds, processing_class=tok, **kw)
@@ -285,3 +286,28 @@ def test_a_schedule_far_from_the_configs_scale_warns(parts, tmp_path):
     with pytest.warns(UserWarning, match=r"PPOBRSchedule\(eps0=0.0003\)"):
         GRPOBRTrainer(model=copy.deepcopy(base), reward_funcs=[grpo_reward(addition_reward)], args=cfg,
                       train_dataset=ds, processing_class=tok, epsilon=PPOBRSchedule())
+
+
+def test_clip_fraction_is_logged_apart_for_on_and_off_policy_steps(parts, tmp_path):
+    """Each optimizer step's clip fraction is filed by whether the clip could act: the batch's
+    first step runs on the generating policy (ratio 1 without dropout: exactly 0), the second on
+    the updated one. TRL's own log row of a batch holds only the first (issue 28)."""
+    from benchmarks.lm_task import optimizer_steps
+
+    t = make(GRPOBRTrainer, parts, tmp_path, num_iterations=2, max_steps=6, disable_dropout=True,
+             epsilon=PPOBRSchedule())
+    t.train()
+    logs = [h for h in t.state.log_history if "clip_ratio/region_mean" in h]
+    assert len(logs) == 6
+    for i, h in enumerate(logs):
+        on_policy = i % 2 == 0
+        assert ("clip_fraction/on_policy" in h) == on_policy
+        assert ("clip_fraction/off_policy" in h) == (not on_policy)
+        assert ("reward" in h) == on_policy  # generation metrics come with the batch's first step
+        assert h[f"clip_fraction/{'on' if on_policy else 'off'}_policy"] == h["clip_ratio/region_mean"]
+        if on_policy:
+            assert h["clip_fraction/on_policy"] == 0.0
+    steps = optimizer_steps(t.state.log_history)
+    assert [(s["iteration"], s["step_in_batch"], s["on_policy"]) for s in steps] == [
+        (1, 0, True), (1, 1, False), (2, 0, True), (2, 1, False), (3, 0, True), (3, 1, False)]
+    assert all(s["clip_fraction_on_policy"] == 0.0 for s in steps if s["on_policy"])

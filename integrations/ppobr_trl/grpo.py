@@ -43,7 +43,11 @@ Normaliser: phi is the mean token entropy relative to the first generation batch
 Token mode: ``epsilon_low``/``epsilon_high`` become ``[batch, completion]`` tensors for the
 duration of each loss call (GRPO's clamp and clip-ratio metrics broadcast them); scalars
 outside it. Metrics: ``epsilon`` (scalar) or ``epsilon_mean|min|max`` (token), reported as
-``train/epsilon...`` by TRL's loggers. Schedule state lives in each checkpoint as
+``train/epsilon...`` by TRL's loggers; and TRL's ``clip_ratio/region_mean`` split by where it
+was measured: ``clip_fraction/on_policy`` (optimizer steps taken before any update since the
+batch was generated, where the ratio is 1 without dropout, so nothing can clip) and
+``clip_fraction/off_policy`` (every later step: the only ones where the clip can act). TRL's
+own ``clip_ratio/*`` average the two together over the logging window. Schedule state lives in each checkpoint as
 ``ppobr_schedule.json`` and is restored by ``train(resume_from_checkpoint=...)``.
 """
 
@@ -63,8 +67,8 @@ from ppobr_trl._common import (  # noqa: F401  (SCHEDULE_FILE, token_entropy re-
     TokenEntropyNormaliser,
     check_threshold,
     restore_schedule,
-    token_entropy,
     save_schedule_with_checkpoint,
+    token_entropy,
     write_schedule,
 )
 from ppobr_trl._compat import load_grpo
@@ -162,6 +166,9 @@ class GRPOBRTrainer(GRPOTrainer):  # type: ignore[misc,valid-type]
         self._old_entropy: torch.Tensor | None = None
         self._pending_update = False
         self._rewards: torch.Tensor | None = None
+        self._generated_at_step = -1
+        """``state.global_step`` when the current batch was generated: a loss call at the same
+        step runs on the generating policy's parameters (on-policy)."""
         super().__init__(*args, **kwargs)
         self._set_scalar(self.schedule.value)
 
@@ -212,6 +219,8 @@ class GRPOBRTrainer(GRPOTrainer):  # type: ignore[misc,valid-type]
         # first forward here is the reference model's (beta != 0), whose entropy is not the signal.
         self._collect_old_entropy = training and not clip_never_acts(self.args)
         self._old_entropy = None
+        if training:
+            self._generated_at_step = int(self.state.global_step)
         try:
             output = super()._generate_and_score_completions(inputs)
         finally:
@@ -281,6 +290,8 @@ class GRPOBRTrainer(GRPOTrainer):  # type: ignore[misc,valid-type]
             # Off-policy: thresholds from the generating policy's entropy, fixed for the batch.
             self._token_source = inputs["ppobr_entropy"]
             self._install_token_eps(self._token_source, inputs["completion_mask"])
+        region = self._metrics["train" if training else "eval"].get("clip_ratio/region_mean")
+        seen = len(region) if region is not None else 0
         try:
             loss = super()._compute_loss(model, inputs)
         finally:
@@ -290,6 +301,11 @@ class GRPOBRTrainer(GRPOTrainer):  # type: ignore[misc,valid-type]
                 self._set_scalar(self.schedule.value)
         if training and not self.token_level:
             self._metrics["train"]["epsilon"].append(float(self.epsilon_low))
+        region = self._metrics["train"].get("clip_ratio/region_mean") if training else None
+        if region is not None and len(region) > seen:
+            # The same number TRL just logged, filed by whether the clip could act on it.
+            where = "on_policy" if int(self.state.global_step) == self._generated_at_step else "off_policy"
+            self._metrics["train"][f"clip_fraction/{where}"].append(float(region[-1]))
         return loss
 
     # ------------------------------------------------------------------------------ checkpoints

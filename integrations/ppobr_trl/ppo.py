@@ -21,8 +21,10 @@ and the logged metrics after training against the parent, same seed). Metrics TR
 (``objective/*``, ``policy/*``, ``loss/*``, ``val/*``) are defined as TRL defines them (so
 ``policy/entropy_avg`` and ``val/ratio`` average over every response position, padding
 included); PPO-BR's own are ``epsilon`` (scalar mode) or ``epsilon_mean|min|max`` (token mode)
-and ``rollout_entropy`` (mean entropy of the sampling distribution over real response tokens,
-the schedule's input). TRL's reporting integrations (TensorBoard, W&B) prefix training logs
+``rollout_entropy`` (mean entropy of the sampling distribution over real response tokens,
+the schedule's input), and ``clip_fraction/on_policy`` / ``clip_fraction/off_policy``
+(``policy/clipfrac_avg`` split: the iteration's first optimizer step, where the ratio is 1,
+and every later one, where the clip can act). TRL's reporting integrations (TensorBoard, W&B) prefix training logs
 with ``train/``, so dashboards show ``train/epsilon``.
 
 Checkpoints hold what TRL's hold (policy, optimizer, LR schedule, the torch / numpy / python
@@ -49,8 +51,8 @@ from ppobr_trl._common import (
     SCHEDULE_FILE,
     TokenEntropyNormaliser,
     restore_schedule,
-    token_entropy,
     save_schedule_with_checkpoint,
+    token_entropy,
 )
 from ppobr_trl._compat import load_ppo
 from ppobr_trl.reward_model import check_reward_tokenizer
@@ -59,6 +61,7 @@ PPOTrainer, PPOConfig = load_ppo()
 
 # TRL's helpers: the parent's own building blocks, imported rather than re-implemented so that
 # generation, padding and reward reading stay exactly TRL's.
+from transformers import GenerationConfig  # noqa: E402
 from trl.experimental.ppo.ppo_trainer import (  # noqa: E402
     INVALID_LOGPROB,
     batch_generation,
@@ -69,7 +72,6 @@ from trl.experimental.ppo.ppo_trainer import (  # noqa: E402
 from trl.experimental.utils import first_true_indices, get_reward  # noqa: E402
 from trl.models.utils import unwrap_model_for_generation  # noqa: E402
 from trl.trainer.utils import selective_log_softmax  # noqa: E402
-from transformers import GenerationConfig  # noqa: E402
 
 __all__ = ["PPOBRTrainer", "SCHEDULE_FILE", "VALUE_MODEL_FILE", "DATA_ORDER_FILE", "token_entropy",
            "restore_schedule"]
@@ -404,6 +406,7 @@ class PPOBRTrainer(PPOTrainer):  # type: ignore[misc,valid-type]
             return acc.gather_for_metrics(x).mean().item()
 
         valid = ~r.padding_mask
+        shape_ga = stats["pg_clipfrac"].shape[-1]
         m: dict[str, float] = {
             "eps": int(self.state.episode / (time.time() - self._start_time)),
             "objective/kl": avg(kl.sum(1).mean()),
@@ -413,6 +416,12 @@ class PPOBRTrainer(PPOTrainer):  # type: ignore[misc,valid-type]
             "objective/scores": avg(r.scores.mean()),
             "policy/approxkl_avg": avg(stats["approxkl"]),
             "policy/clipfrac_avg": avg(stats["pg_clipfrac"]),
+            # TRL's average split by where it was measured: the first minibatch of the first
+            # epoch runs on the rollout policy's parameters (ratio 1: nothing can clip), every
+            # later one after an update (where the clip acts)
+            "clip_fraction/on_policy": avg(stats["pg_clipfrac"][0, 0]),
+            "clip_fraction/off_policy": (avg(stats["pg_clipfrac"].reshape(-1, shape_ga)[1:])
+                                         if stats["pg_clipfrac"][..., 0].numel() > 1 else math.nan),
             "loss/policy_avg": avg(stats["pg_loss"]),
             "loss/value_avg": avg(stats["vf_loss"]),
             "val/clipfrac_avg": avg(stats["vf_clipfrac"]),
