@@ -1,4 +1,5 @@
-"""simple_spread (the newest installed version; the committed run used v3; N=3, 25 steps): ppobr's IPPO/MAPPO x {constant, shared PPO-BR, per-agent
+"""simple_spread (the newest installed version; the committed run used v3; N=3, 25 steps):
+ppobr's IPPO/MAPPO x {constant, shared PPO-BR, per-agent
 PPO-BR} next to a random policy and Stable-Baselines3 PPO with parameter sharing via SuperSuit.
 
     python -m benchmarks.marl_spread grid  --steps 150000 --seeds 1 2 3   # learning runs (2 at once)
@@ -52,6 +53,7 @@ SB3 = {
 def evaluate(act_fn, episodes: int = EVAL_EPISODES, seed: int = EVAL_SEED) -> dict[str, Any]:
     """Mean per-agent return of ``act_fn(obs_dict) -> action_dict`` on fixed env seeds."""
     import numpy as np
+
     from ppobr.marl.envs import load_env_factory
 
     env = load_env_factory(ENV)()
@@ -92,7 +94,8 @@ def run_ours(name: str, seed: int, steps: int, out_dir: Path | None = None) -> d
     last = [r["episode_return_mean"] for r in rows[-10:] if r["episode_return_mean"] is not None]
     eps_final = {k: rows[-1][k] for k in rows[-1] if k.startswith("epsilon/")}
     return {"name": name, "seed": seed, "env_steps": tr.global_step, "wall_s": wall,
-            "env_steps_per_s": tr.global_step / wall, "env_steps_per_cpu_s": tr.global_step / cpu, "train_return_last10": float(np.mean(last)),
+            "env_steps_per_s": tr.global_step / wall, "env_steps_per_cpu_s": tr.global_step / cpu,
+            "train_return_last10": float(np.mean(last)),
             "epsilon_final": eps_final, **ev}
 
 
@@ -100,9 +103,10 @@ def run_sb3(name: str, seed: int, steps: int, threads: int | None = 1) -> dict[s
     import numpy as np
     import supersuit as ss
     import torch
-    from ppobr.marl.envs import load_env_factory
     from stable_baselines3 import PPO
     from stable_baselines3.common.utils import set_random_seed
+
+    from ppobr.marl.envs import load_env_factory
 
     if threads is not None:
         # the grid runs two processes on two cores: one torch thread each, as ours uses
@@ -136,6 +140,7 @@ def run_sb3(name: str, seed: int, steps: int, threads: int | None = 1) -> dict[s
 
 def run_random(seed: int) -> dict[str, Any]:
     import numpy as np
+
     from ppobr.marl.envs import load_env_factory
 
     env = load_env_factory(ENV)()
@@ -311,8 +316,8 @@ def env_only(steps: int = 20_000, lean: bool = False) -> dict[str, float]:
     python -c "from benchmarks.marl_spread import env_only; print(env_only())"
     """
     import numpy as np
-    from ppobr.marl.envs import load_env_factory
 
+    from ppobr.marl.envs import load_env_factory
     from ppobr.marl.vecenv import lean_aec_step
 
     envs = [load_env_factory(ENV)() for _ in range(8)]

@@ -199,7 +199,7 @@ def table(raw: dict[str, dict[str, list[float]]]) -> str:
     for env_id, by_kind in raw.items():
         med = {k: statistics.median(v) for k, v in by_kind.items() if v}
 
-        def row(what: str, value: str, runs: str = "", goal: str = "") -> None:
+        def row(what: str, value: str, runs: str = "", goal: str = "", env_id: str = env_id) -> None:
             lines.append(f"| {env_id} | {what} | {value} | {runs} | {goal} |")
 
         for k, unit in (("env", "steps/s"), ("ppobr", "steps/s"), ("constant", "steps/s"), ("sb3", "steps/s"),

@@ -5,8 +5,8 @@ agent's clipping threshold.
 """
 
 from ppobr.marl import MARLConfig, load_policy, train
-from ppobr.marl.evaluate import evaluate_policy
 from ppobr.marl.envs import load_env_factory
+from ppobr.marl.evaluate import evaluate_policy
 
 config = MARLConfig(
     env="mpe2.simple_spread",

@@ -125,7 +125,9 @@ def upgrade_checkpoint(ck: dict[str, Any]) -> dict[str, Any]:
                               f"({CHECKPOINT_FORMAT}); upgrade ppobr to load it")
     try:
         if ck.get("kind") == "ppo":
-            loads = (lambda x: None if x is None else json.loads(x))
+            def loads(x: Any) -> Any:
+                return None if x is None else json.loads(x)
+
             envs = ck["envs"]
             return {
                 "kind": "ppo", "format": CHECKPOINT_FORMAT, "config": json.loads(ck["config"]),

@@ -27,7 +27,7 @@ COMMANDS: dict[str, str] = {
     "train-marl": "ppobr.marl.cli:train_main",
     "evaluate": "ppobr.cli:evaluate_main",
     "plot": "ppobr.plot:main",
-    "bench": "benchmarks.__main__:main",
+    "bench": "ppobr.cli:bench_main",
 }
 
 # run kind (config.json "kind") -> "module:function(run_dir, episodes, video, seed) -> dict"
@@ -39,6 +39,18 @@ EVALUATORS: dict[str, str] = {
 
 class UsageError(ValueError):
     """Bad command-line input."""
+
+
+def bench_main(argv: Sequence[str]) -> int:
+    """``ppobr bench ...``: ``python -m benchmarks ...`` in a ppobr checkout. The benchmark
+    suite is a tool of the repository, not part of the installed package, so it runs as a
+    separate process from the checkout's root (the library never imports it)."""
+    import subprocess
+
+    if not (Path.cwd() / "benchmarks" / "__main__.py").is_file():
+        raise UsageError("ppobr bench runs the benchmark suite of a ppobr checkout, which the package "
+                         "does not install: run it from the repository's root (or python -m benchmarks there)")
+    return subprocess.call([sys.executable, "-m", "benchmarks", *argv])
 
 
 def _resolve(target: str) -> Callable:

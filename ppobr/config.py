@@ -20,6 +20,7 @@ from typing import Annotated, Any, ClassVar, Literal, TypeVar
 
 import tyro
 
+from ppobr.runlog import upgrade_config
 from ppobr.schedules import KL_SHORTCUTS, ScheduleSpec
 
 __all__ = ["TrainConfig", "cli_config", "auto_run_dir", "RESUME_IGNORED", "RESUME_EXTENDABLE",
@@ -228,7 +229,7 @@ class TrainConfig:
     def from_dict(cls: type[C], data: dict[str, Any]) -> C:
         """Rebuild a saved config; a field this version does not know is refused by name."""
         names = {f.name for f in dataclasses.fields(cls)}
-        data = {k: v for k, v in data.items() if k != "kind"}
+        data = {k: v for k, v in upgrade_config(data).items() if k != "kind"}
         unknown = sorted(set(data) - names)
         if unknown:
             raise ValueError(f"unknown config field(s) {unknown} in a saved {cls.__name__}; it was "

@@ -23,7 +23,7 @@ from typing import Any
 
 from ppobr.schedules import KL_SHORTCUTS
 
-__all__ = ["RunDir", "MetricsLogger", "read_metrics", "ConfigMismatchError", "RunExistsError",
+__all__ = ["RunDir", "MetricsLogger", "read_metrics", "ConfigMismatchError", "RunExistsError", "upgrade_config",
            "POPULATION_FILE", "population_members"]
 
 CHART_KEYS = ("episode_return", "episode_length", "episodes", "steps_per_second", "global_step")
@@ -39,6 +39,18 @@ class RunExistsError(FileExistsError):
 
 LEGACY_FIELDS = {"checkpoint_interval": "checkpoint_every"}
 """Config fields renamed since runs were written: a saved config's old name reads as the new one."""
+
+
+def upgrade_config(saved: dict[str, Any]) -> dict[str, Any]:
+    """A saved ``config.json`` as today's fields read it: the one place old names live (renamed
+    fields, the ``--schedule kl`` shortcut as a config stores it)."""
+    out = dict(saved)
+    for before, now in LEGACY_FIELDS.items():
+        if before in out and now not in out:
+            out[now] = out.pop(before)
+    if str(out.get("schedule", "")).strip().lower() in KL_SHORTCUTS:
+        out.update(schedule="constant", objective="kl")
+    return out
 
 
 class RunDir:
@@ -83,12 +95,7 @@ class RunDir:
 
     def check_resume_config(self, config: dict[str, Any], ignore: tuple[str, ...] = ()) -> None:
         """Raise :class:`ConfigMismatchError` naming the fields that differ."""
-        old = self.read_config()
-        for before, now in LEGACY_FIELDS.items():
-            if before in old and now not in old:
-                old[now] = old.pop(before)
-        if str(old.get("schedule", "")).strip().lower() in KL_SHORTCUTS:
-            old = {**old, "schedule": "constant", "objective": "kl"}  # the shortcut, as configs read it
+        old = upgrade_config(self.read_config())
         # a field the saved config lacks was added to ppobr after the run started: the run used
         # what is now its default, so it is not a change
         keys = (set(old) & set(config)) | (set(old) - set(config))

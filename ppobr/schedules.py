@@ -43,10 +43,10 @@ from ppobr.protocol import (
 )
 from ppobr.signals import (
     NonFiniteSignalError,
-    ppobr_threshold,
     RewardTracker,
     check_finite,
     normalized_entropy,
+    ppobr_threshold,
     reward_progress,
 )
 

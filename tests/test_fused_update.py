@@ -11,9 +11,9 @@ import pytest
 import torch
 
 from ppobr.engine import LossSettings, autograd_terms, update_members
+from ppobr.learners import StackedLearner
 from ppobr.objectives import ClipObjective, KLPenaltyObjective
 from ppobr.ppo.networks import MLPActorCritic
-from ppobr.learners import StackedLearner
 
 OBS_DIM = 5
 

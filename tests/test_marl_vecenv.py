@@ -21,7 +21,7 @@ def test_agent_that_dies_is_masked_from_the_next_step_on():
     assert first.alive.all()
     alive, term, trunc, rew = [], [], [], []
     cur = first
-    for t in range(5):
+    for _ in range(5):
         alive.append(cur.alive.copy())
         # agent_0 always plays its cue (reward 1), agent_1 always plays 0
         act = np.zeros((2, 2), np.int64)
@@ -121,7 +121,7 @@ def test_restore_refuses_a_snapshot_that_does_not_replay():
     ("pettingzoo.sisl.multiwalker", {"max_cycles": 60}),
     ("pettingzoo.butterfly.knights_archers_zombies", {"max_cycles": 150}),
 ])
-def test_lean_aec_step_gives_the_wrappers_transitions(path, kwargs):
+def testlean_aec_step_gives_the_wrappers_transitions(path, kwargs):
     """The lean step must reproduce PettingZoo's aec_to_parallel wrapper exactly."""
     make = load_env_factory(path, kwargs)
     spec = describe_env(make())

@@ -6,17 +6,16 @@ import copy
 import json
 import subprocess
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 from gymnasium import spaces
 
+from ppobr.learners import StackedLearner
 from ppobr.ppo import PPOConfig, PPOPopulation, PPOTrainer
 from ppobr.ppo.networks import MLPActorCritic
 from ppobr.runlog import read_metrics
-from ppobr.learners import StackedLearner
 
 QUIET = dict(progress=False, tensorboard=False)
 TIME_KEYS = ("time_s", "steps_per_second", "schedule_time_s")

@@ -11,13 +11,13 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from ppobr.schedules import (
+    SCHEDULES,
     ConstantSchedule,
     EntropyOnlySchedule,
     LinearAnnealSchedule,
     NonFiniteSignalError,
     PPOBRSchedule,
     RewardOnlySchedule,
-    SCHEDULES,
     TrainingSignals,
     as_schedule,
     make_schedule,
@@ -26,8 +26,10 @@ from ppobr.schedules import (
     schedule_from_state,
 )
 
+LOG2 = math.log(2)
 
-def sig(i=0, h=0.5, hmax=math.log(2), rets=(), dims=1):
+
+def sig(i=0, h=0.5, hmax=LOG2, rets=(), dims=1):
     return TrainingSignals(iteration=i, progress=i / 100, entropy=h, max_entropy=hmax,
                            action_dims=dims, episode_returns=tuple(rets))
 

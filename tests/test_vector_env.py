@@ -19,8 +19,8 @@ import pytest
 from ppobr.ppo import PPOConfig, PPOTrainer
 from ppobr.ppo.envs import UnknownEnvError, env_factory
 from ppobr.ppo.vecenv import EnvPool
-from ppobr.ppo.vector import make_vector_env
 from ppobr.ppo.vecenv_async import AsyncEnvPool, EnvWorkerError
+from ppobr.ppo.vector import make_vector_env
 from ppobr.runlog import read_metrics
 
 QUIET = dict(progress=False, tensorboard=False)

@@ -106,7 +106,5 @@ class MARLConfig(TrainConfig):
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> MARLConfig:
         data = dict(data)
-        if "checkpoint_interval" in data:  # the field's name before both trainers shared it
-            data["checkpoint_every"] = data.pop("checkpoint_interval")
         data.pop("agents", None)  # recorded next to the config, not a setting
         return super().from_dict(data)

@@ -14,8 +14,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from ppobr.checkpoint import CheckpointError, load_checkpoint
-from ppobr.checkpoint import upgrade_checkpoint
+from ppobr.checkpoint import CheckpointError, load_checkpoint, upgrade_checkpoint
 from ppobr.marl.config import MARLConfig
 from ppobr.marl.envs import describe_env, load_env_factory
 from ppobr.marl.networks import ActorCritic

@@ -22,7 +22,8 @@ __all__ = ["CueEnv", "parallel_env"]
 class CueEnv(ParallelEnv):
     metadata = {"name": "cue_v0", "render_modes": [], "is_parallelizable": True}
 
-    def __init__(self, n_actions: tuple[int, ...] | list[int] = (2, 5), obs_dims: tuple[int, ...] | list[int] | None = None,
+    def __init__(self, n_actions: tuple[int, ...] | list[int] = (2, 5),
+                 obs_dims: tuple[int, ...] | list[int] | None = None,
                  max_cycles: int = 10, die_at: dict[str, int] | None = None,
                  rename_on_reset: bool = False, dict_obs: bool = False, has_state: bool = True,
                  render_mode: str | None = None) -> None:

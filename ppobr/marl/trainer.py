@@ -22,7 +22,7 @@ import math
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, replace
-from typing import Any, Union
+from typing import Any
 
 import numpy as np
 import torch
@@ -31,16 +31,22 @@ from ppobr.base import BaseTrainer
 from ppobr.engine import LossSettings, explained_variance, update_epochs
 from ppobr.gae import compute_gae
 from ppobr.marl.config import RESUME_IGNORED, MARLConfig
-from ppobr.marl.envs import (EnvSpec, check_parallel_api, describe_env, load_env_factory,
-                             resolve_env_path, same_env_family)
+from ppobr.marl.envs import (
+    EnvSpec,
+    check_parallel_api,
+    describe_env,
+    load_env_factory,
+    resolve_env_path,
+    same_env_family,
+)
 from ppobr.marl.networks import ActorCritic, NumpyActorCritic, ValueNorm
 from ppobr.marl.vecenv import MultiAgentVecEnv, VecStep
 from ppobr.objectives import make_objective
 from ppobr.runlog import RunDir
 from ppobr.schedules import EpsilonSchedule, TrainingSignals, as_schedule
 
-SchedulesArg = Union[float, EpsilonSchedule, Sequence[EpsilonSchedule], Mapping[str, EpsilonSchedule],
-                     Callable[[], EpsilonSchedule], None]
+SchedulesArg = (float | EpsilonSchedule | Sequence[EpsilonSchedule] | Mapping[str, EpsilonSchedule]
+                | Callable[[], EpsilonSchedule] | None)
 
 __all__ = ["MARLTrainer", "train"]
 
@@ -154,7 +160,8 @@ class MARLTrainer(BaseTrainer):
             # instance) or any zero-argument callable, called once per threshold
             made = [schedule() for _ in range(n)]
             if len({id(s) for s in made}) != n:
-                raise ValueError("the schedule factory returned the same object twice; it must build a new one per call")
+                raise ValueError("the schedule factory returned the same object twice; it must build a "
+                                 "new one per call")
             return [as_schedule(s) for s in made]
         if isinstance(schedule, EpsilonSchedule):
             if n != 1:

@@ -9,7 +9,6 @@ overridable.
 from __future__ import annotations
 
 import dataclasses
-import time
 from dataclasses import dataclass
 from typing import Annotated, Any, ClassVar, Literal
 

@@ -10,8 +10,7 @@ import numpy as np
 import torch
 from gymnasium import spaces
 
-from ppobr.checkpoint import CheckpointError, load_checkpoint
-from ppobr.checkpoint import upgrade_checkpoint
+from ppobr.checkpoint import CheckpointError, load_checkpoint, upgrade_checkpoint
 from ppobr.normalize import ObsNormalizer
 from ppobr.ppo.config import PPOConfig
 from ppobr.ppo.envs import is_atari, make_env

@@ -28,11 +28,11 @@ import torch
 from ppobr.config import auto_run_dir
 from ppobr.engine import update_members
 from ppobr.errors import TrainingDivergedError
+from ppobr.learners import StackedLearner
 from ppobr.ppo.config import PPOConfig
 from ppobr.ppo.networks import MLPActorCritic, NumpyStackedPolicy
 from ppobr.ppo.trainer import PPOTrainer
 from ppobr.schedules import EpsilonSchedule
-from ppobr.learners import StackedLearner
 
 __all__ = ["PPOPopulation", "member_configs"]
 

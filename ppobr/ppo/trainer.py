@@ -331,7 +331,7 @@ class PPOTrainer(BaseTrainer):
             "epsilon": float(work.epsilon) if self.objective.uses_epsilon else None,
             "entropy": work.mean_entropy,
             "episode_return_mean": float(np.mean(returns)) if returns else None,
-            "episode_length_mean": float(np.mean([l for _, l in episodes])) if episodes else None,
+            "episode_length_mean": float(np.mean([n for _, n in episodes])) if episodes else None,
             "episode_return_last100": float(np.mean(self.recent_returns)) if self.recent_returns else None,
             "episodes": len(episodes),
             "explained_variance": explained_variance(work.ret, work.buf.values),

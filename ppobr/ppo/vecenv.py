@@ -30,7 +30,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-__all__ = ["EnvPool", "StepResult", "VectorEnv", "make_vector_env", "warn_fresh_episodes"]
+__all__ = ["EnvPool", "StepResult", "VectorEnv", "warn_fresh_episodes"]
 
 
 @dataclass

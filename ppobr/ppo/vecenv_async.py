@@ -69,7 +69,7 @@ def _worker(conn: Any, make_env: Callable[[], gym.Env], first: int, count: int, 
 
     try:
         try:
-            for current in range(first, first + count):
+            for _ in range(count):
                 slots.append(_Slot(make_env()))
         except Exception as exc:
             fail(exc)
