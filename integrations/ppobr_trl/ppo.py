@@ -27,9 +27,12 @@ the schedule's input), and ``clip_fraction/on_policy`` / ``clip_fraction/off_pol
 and every later one, where the clip can act). TRL's reporting integrations (TensorBoard, W&B) prefix training logs
 with ``train/``, so dashboards show ``train/epsilon``.
 
-Checkpoints hold what TRL's hold (policy, optimizer, LR schedule, the torch / numpy / python
-RNG states) plus the schedule (``ppobr_schedule.json``), the critic and the data order; a run
-resumed with ``train(resume_from_checkpoint=...)`` equals the uninterrupted one (tested).
+Reproducible: TRL's PPO draws each epoch's minibatch order from numpy's global generator and
+never seeds it, so one seed gave a different run in every process; the constructor seeds numpy
+with the process's seed (``args.seed``, as TRL seeds torch). Checkpoints hold what TRL's hold
+(policy, optimizer, LR schedule, the torch / numpy / python RNG states) plus the schedule
+(``ppobr_schedule.json``), the critic and the data order; a run resumed with
+``train(resume_from_checkpoint=...)`` equals the uninterrupted one (tested).
 """
 
 from __future__ import annotations
@@ -144,6 +147,10 @@ class PPOBRTrainer(PPOTrainer):  # type: ignore[misc,valid-type]
         self._epoch_rng: torch.Tensor | None = None
         self._epoch_offset = 0
         super().__init__(*args, **kwargs)
+        # TRL's PPO seeds torch (``args.seed`` per process) but draws each epoch's minibatch
+        # order from numpy's global generator, which it never seeds: the same seed then gave a
+        # different run in every process (issue 28). Seed numpy as TRL seeds torch.
+        np.random.seed(int(self.local_seed) % 2**32)
 
     # ------------------------------------------------------------------------------ training
     def train(self, resume_from_checkpoint: str | None = None) -> None:  # noqa: C901
