@@ -9,8 +9,8 @@ import random
 
 import numpy as np
 import pytest
-from conftest import ScalarOnlySchedule
 import torch
+from conftest import ScalarOnlySchedule
 
 trl = pytest.importorskip("trl")
 try:
@@ -232,3 +232,21 @@ def test_bad_rewards_stop_training_instead_of_zeroing(parts, tmp_path, bad, err)
     trainer = make(PPOBRTrainer, parts, tmp_path / "x", reward_fn=bad)
     with pytest.raises(ValueError, match=err):
         trainer.train()
+
+
+def test_construction_seeds_numpy_so_minibatch_order_is_the_seeds(parts, tmp_path):
+    """TRL's PPO shuffles minibatches with numpy's global generator and never seeds it; the
+    same seed must give the same run whatever state numpy was left in (issue 28)."""
+    tok, base, ds = parts
+    perms = []
+    for disturb in (3, 4):
+        cfg = PPOConfig(output_dir=str(tmp_path / f"c{disturb}"), per_device_train_batch_size=4,
+                        num_mini_batches=2, num_ppo_epochs=1, total_episodes=4, response_length=2,
+                        report_to="none", num_sample_generations=0, seed=5, bf16=False)
+        np.random.seed(disturb)  # what another process, or earlier code, left behind
+        PPOBRTrainer(args=cfg, processing_class=tok, model=copy.deepcopy(base),
+                     ref_model=copy.deepcopy(base),
+                     reward_model=RewardFunctionModel(addition_reward, tok, prompts=ds["input_ids"]),
+                     value_model=tiny_value_model(base), train_dataset=ds, epsilon=0.2)
+        perms.append(np.random.permutation(16).tolist())
+    assert perms[0] == perms[1]
