@@ -54,8 +54,13 @@ def build_pipeline(tok: Any, cache: str | os.PathLike[str] | None = None) -> tup
     """(the SFT policy, the trained reward model, their numbers), from the cache when present."""
     import torch
 
-    from ppobr_trl.rlhf_toy import (pairwise_accuracy, preference_pairs, reward_model_from,
-                                    sft_warm_up, train_reward_model)
+    from ppobr_trl.rlhf_toy import (
+        pairwise_accuracy,
+        preference_pairs,
+        reward_model_from,
+        sft_warm_up,
+        train_reward_model,
+    )
     from ppobr_trl.toy import tiny_gpt2
 
     settings = {"sft_steps": SFT_STEPS, "rm_pairs": RM_PAIRS, "rm_epochs": RM_EPOCHS, "rm_lr": RM_LR,
@@ -100,7 +105,7 @@ def run(method: str, iterations: int, seed: int, run_dir: str, probe_every: int 
     import torch
     import transformers
 
-    from benchmarks.lm_task import BATCH, _rows_from_logs
+    from benchmarks.lm_task import BATCH, _rows_from_logs, optimizer_steps
     from ppobr.schedules import PPOBRSchedule
     from ppobr_trl.rlhf_toy import RLHFProbe, evaluate
     from ppobr_trl.toy import char_tokenizer, prompt_dataset, sum_prompts, tiny_value_model
@@ -182,6 +187,10 @@ def run(method: str, iterations: int, seed: int, run_dir: str, probe_every: int 
         for r in rows:
             fh.write(json.dumps({k: (None if isinstance(v, float) and not math.isfinite(v) else v)
                                  for k, v in r.items()}) + "\n")
+    if grpo:  # the clip fraction of every optimizer step, on- and off-policy apart
+        with open(out / "optimizer_steps.jsonl", "w") as fh:
+            for r in optimizer_steps(trainer.state.log_history):
+                fh.write(json.dumps(r) + "\n")
     result = {"method": method, "seed": seed, "task": "rlhf", "rm_accuracy": info["rm_accuracy"],
               "proxy_before": before["proxy"], "gold_before": before["gold"],
               "proxy_after": after["proxy"], "gold_after": after["gold"], "kl_ref_after": after["kl_ref"],
