@@ -6,9 +6,11 @@ are imported from their own modules (``ppobr.ppo``, ``ppobr.marl``).
 
 from ppobr.schedules import (
     SCHEDULES,
+    ClipHigherSchedule,
     ConstantSchedule,
     EntropyOnlySchedule,
     EpsilonSchedule,
+    KLTargetSchedule,
     LinearAnnealSchedule,
     PPOBRSchedule,
     RewardOnlySchedule,
@@ -23,9 +25,11 @@ __version__ = "0.1.0"
 
 __all__ = [
     "SCHEDULES",
+    "ClipHigherSchedule",
     "ConstantSchedule",
     "EntropyOnlySchedule",
     "EpsilonSchedule",
+    "KLTargetSchedule",
     "LinearAnnealSchedule",
     "PPOBRSchedule",
     "RewardOnlySchedule",

@@ -47,9 +47,10 @@ class TrainConfig:
     """Clip-threshold schedule: ppobr|constant|entropy|reward|anneal, optionally with parameters
     (ppobr:lambda1=0.7,contraction=progress), or a number for a constant threshold; 'kl' is a
     shortcut for --objective kl."""
-    objective: Literal["clip", "kl"] = "clip"
-    """Policy loss: clip (PPO's clipped surrogate, the threshold from --schedule) or kl (KL-PPO:
-    the adaptive KL penalty of the PPO paper, no clipping)."""
+    objective: Literal["clip", "kl", "dual-clip"] = "clip"
+    """Policy loss: clip (PPO's clipped surrogate, the threshold from --schedule), kl (KL-PPO:
+    the adaptive KL penalty of the PPO paper, no clipping) or dual-clip (the clipped surrogate
+    bounded below by c * A for negative advantages, Ye et al. 2020; with any schedule)."""
     clip_coef: float | None = 0.2
     """eps0: the base clip threshold handed to the schedule (also the value-clipping range)."""
     total_timesteps: int | None = None
@@ -86,6 +87,8 @@ class TrainConfig:
     """--objective kl only: the target KL of the adaptive penalty."""
     kl_beta: float = 1.0
     """--objective kl only: initial penalty coefficient."""
+    dual_clip_c: float = 3.0
+    """--objective dual-clip only: the bound c (> 1) on negative advantages' objective, c * A."""
     seed: int = 1
     """Seed of torch, numpy and the environments."""
     run_dir: str | None = None
@@ -132,8 +135,11 @@ class TrainConfig:
         if not isinstance(self.env, str) or not self.env.strip():
             raise self._bad("env", "name an environment")
         self.env_kwargs_dict()
-        if self.objective not in ("clip", "kl"):
-            raise self._bad("objective", "choose clip or kl")
+        if self.objective not in ("clip", "kl", "dual-clip"):
+            raise self._bad("objective", "choose clip, kl or dual-clip")
+        if not (isinstance(self.dual_clip_c, (int, float)) and math.isfinite(self.dual_clip_c)
+                and self.dual_clip_c > 1):
+            raise self._bad("dual_clip_c", "use a finite number > 1 (3 is verl's default)")
         for name in self._int_fields():
             if present(name):
                 v = getattr(self, name)
@@ -158,7 +164,7 @@ class TrainConfig:
             raise self._bad("resume", "--resume needs --run-dir pointing at the run to continue")
         if all(getattr(self, n) is not None for n in ("num_envs", "num_steps", "num_minibatches")):
             self._check_batch()
-        if self.objective == "clip":
+        if self.objective != "kl":
             self.schedule_spec()  # a bad --schedule fails here, not mid-run
             if self.clip_coef is not None:
                 self.build_schedule()

@@ -102,12 +102,12 @@ _STATS = ("policy_loss", "value_loss", "entropy_loss", "approx_kl", "clip_fracti
 
 
 def autograd_terms(learner: Learner, part: dict[str, torch.Tensor], adv: torch.Tensor,
-                    coef: torch.Tensor, objective: Objective, settings: LossSettings,
-                    mask: torch.Tensor | None):
+                   coef: torch.Tensor, objective: Objective, settings: LossSettings,
+                   mask: torch.Tensor | None, coef_high: torch.Tensor | None = None):
     """One minibatch's loss terms through autograd and the reference math: (loss, policy loss,
     value loss, entropy, approx KL, clip fraction) per member, and the new log-probs."""
     new_logp, entropy, new_value = learner.forward(part)
-    pg, clip_frac, approx_kl = objective.member_loss(new_logp, part["logp"], adv, coef, mask)
+    pg, clip_frac, approx_kl = objective.member_loss(new_logp, part["logp"], adv, coef, mask, coef_high)
     err = value_error(new_value, part["ret"], part.get("value"), settings.value_clip)
     v_loss = 0.5 * member_mean(err, part.get("value_mask", mask))
     ent = member_mean(entropy, mask)
@@ -142,9 +142,9 @@ class _Tally:
 
     @torch.no_grad()
     def add_per_entry(self, new_logp: torch.Tensor, old_logp: torch.Tensor, coef: torch.Tensor,
-                      mask: torch.Tensor | None, w: torch.Tensor | None) -> None:
+                      coef_high: torch.Tensor, mask: torch.Tensor | None, w: torch.Tensor | None) -> None:
         ratio = (new_logp.detach() - old_logp).exp()
-        outside = clip_outside(ratio, 1.0 - coef, 1.0 + coef)
+        outside = clip_outside(ratio, 1.0 - coef, 1.0 + coef_high)
         m = torch.ones_like(outside) if mask is None else mask.to(outside.dtype)
         if w is not None:
             m = m * w.view(-1, *([1] * (m.dim() - 1)))
@@ -180,6 +180,7 @@ def update_members(
     settings: LossSettings,
     permutations: Sequence[Callable[[int], torch.Tensor]],
     active: torch.Tensor | None = None,
+    coef_high: torch.Tensor | None = None,
 ) -> list[MemberUpdate]:
     """PPO's epochs x minibatches over one rollout of each of K members, as one batched update.
 
@@ -188,7 +189,8 @@ def update_members(
     samples count; a member's minibatch without any is skipped for that member), optional
     ``value_mask`` (which samples the value loss counts, when it differs from ``mask``) and
     whatever ``learner.forward`` reads. ``coef [K, ...]`` is each member's clip threshold (or
-    KL-PPO beta; trailing axes broadcast against one sample, e.g. one threshold per agent).
+    KL-PPO beta; trailing axes broadcast against one sample, e.g. one threshold per agent);
+    ``coef_high`` (same shape) is the upper threshold of an asymmetric clip (None: symmetric).
     Each epoch, member k draws ``permutations[k](n)`` and walks it in contiguous minibatches.
     Everything is per member: advantage normalisation, the loss, the grad-norm clip, the
     ``target_kl`` stop (a member that stops skips its remaining minibatches) and the finiteness
@@ -205,6 +207,8 @@ def update_members(
     live = torch.ones(K, dtype=torch.bool) if active is None else active.clone()
     failed: list[MemberUpdate | None] = [None] * K
     coef = coef.to(batch["logp"].dtype).unsqueeze(1)  # [K, 1, ...] broadcasts over samples
+    if coef_high is not None:
+        coef_high = coef_high.to(batch["logp"].dtype).unsqueeze(1)
     has_mask = "mask" in batch
     rows = torch.arange(K).unsqueeze(1)
     per_entry = batch["logp"].dim() > 2 and objective.uses_epsilon
@@ -231,10 +235,10 @@ def update_members(
                     continue  # nobody alive in these samples: nothing to learn from
             adv = normalize_advantages(part["adv"], mask) if settings.norm_adv else part["adv"]
             if use_fast:
-                terms, grad = learner.loss_and_grad(part, adv, coef, objective, settings)
+                terms, grad = learner.loss_and_grad(part, adv, coef, objective, settings, coef_high)
                 new_logp = None
             else:
-                terms, new_logp = autograd_terms(learner, part, adv, coef, objective, settings, mask)
+                terms, new_logp = autograd_terms(learner, part, adv, coef, objective, settings, mask, coef_high)
             loss, pg, v_loss, ent, approx_kl, clip_frac = terms
             total_loss = (loss if all_step else torch.where(step, loss, 0.0)).sum()
             if not bool(torch.isfinite(total_loss)):  # one check for all members; then who
@@ -257,7 +261,7 @@ def update_members(
             w = None if all_step else step.to(loss.dtype)
             tally.add(torch.stack([pg.detach(), v_loss.detach(), ent.detach(), approx_kl, clip_frac]), approx_kl, w)
             if per_entry:
-                tally.add_per_entry(new_logp, part["logp"], coef, mask, w)
+                tally.add_per_entry(new_logp, part["logp"], coef, coef if coef_high is None else coef_high, mask, w)
         live = tally.end_epoch(live, settings.target_kl)
         live_all = bool(live.all())
     return tally.results(failed)
@@ -273,6 +277,7 @@ def update_epochs(
     settings: LossSettings,
     permutation: Callable[[int], torch.Tensor],
     on_nonfinite: Callable[[float, float, float], TrainingDivergedError],
+    epsilon_high: float | torch.Tensor | None = None,
 ) -> dict[str, Any]:
     """:func:`update_members` for one ordinary network and its ``torch.optim`` optimizer.
 
@@ -282,8 +287,9 @@ def update_epochs(
     """
     learner = EagerLearner(forward, optimizer)
     coef = torch.as_tensor(objective.coefficient(epsilon), dtype=torch.float32).unsqueeze(0)
+    high = None if epsilon_high is None else torch.as_tensor(epsilon_high, dtype=torch.float32).unsqueeze(0)
     (res,) = update_members({k: t.unsqueeze(0) for k, t in batch.items()}, learner, objective=objective,
-                            coef=coef, settings=settings, permutations=[permutation])
+                            coef=coef, settings=settings, permutations=[permutation], coef_high=high)
     if res.nonfinite is not None:
         raise on_nonfinite(*res.nonfinite)
     if res.clip_fraction_per is not None:

@@ -3,7 +3,8 @@
 Pure functions of tensors, elementwise or over the last axis, with no reduction over samples
 (the callers reduce: one run's mean, a mask's mean, or one mean per population member):
 
-* the clipped surrogate: :func:`clipped_objective`, :func:`clip_outside`, :func:`kl_estimate`;
+* the clipped surrogate: :func:`clipped_objective` (and :func:`dual_clipped_objective`),
+  :func:`clip_outside`, :func:`kl_estimate`;
 * the value loss: :func:`value_error` (squared error, optionally clipped around the rollout's
   prediction);
 * the action distributions: :func:`gaussian_log_prob`, :func:`gaussian_entropy`,
@@ -23,7 +24,8 @@ from collections.abc import Sequence
 import torch
 
 __all__ = [
-    "LOG_2PI", "masked_mean", "member_mean", "clipped_objective", "clip_outside", "kl_estimate",
+    "LOG_2PI", "masked_mean", "member_mean", "clipped_objective", "dual_clipped_objective", "clip_outside",
+    "kl_estimate",
     "value_error", "gaussian_log_prob", "gaussian_log_prob_z", "gaussian_entropy",
     "categorical_log_prob_entropy", "stacked_mlp",
 ]
@@ -62,6 +64,13 @@ def clipped_objective(ratio: torch.Tensor, adv: torch.Tensor, low: Bound, high: 
     else:
         clipped = ratio.clamp(low, high)
     return torch.minimum(ratio * adv, clipped * adv)
+
+
+def dual_clipped_objective(ratio: torch.Tensor, adv: torch.Tensor, low: Bound, high: Bound, c: float) -> torch.Tensor:
+    """Dual-clip PPO (Ye et al. 2020): :func:`clipped_objective`, and for negative advantages at
+    least ``c * A`` (c > 1), so that a ratio far above the clip cannot drive the loss without bound."""
+    obj = clipped_objective(ratio, adv, low, high)
+    return torch.where(adv < 0, torch.maximum(obj, c * adv), obj)
 
 
 def clip_outside(ratio: torch.Tensor, low: Bound, high: Bound) -> torch.Tensor:

@@ -257,8 +257,8 @@ class StackedLearner:
     def forward(self, part: dict[str, torch.Tensor]):
         return self.net.evaluate(part["obs"], part["act"])
 
-    def loss_and_grad(self, part, adv, coef, objective, settings):
-        return fast.loss_and_grad(self.net, part, adv, coef, objective, settings)
+    def loss_and_grad(self, part, adv, coef, objective, settings, coef_high=None):
+        return fast.loss_and_grad(self.net, part, adv, coef, objective, settings, coef_high)
 
     def set_grad(self, grad: torch.Tensor) -> None:
         self.net.flat.grad = grad

@@ -2,6 +2,8 @@
 
 * :class:`ClipObjective` (``clip``) — PPO's clipped surrogate; its threshold comes from the
   schedule (PPO, PPO-BR and every other threshold rule).
+* :class:`DualClipObjective` (``dual-clip``) — the clipped surrogate bounded below by ``c * A``
+  for negative advantages (Ye et al. 2020);
 * :class:`KLPenaltyObjective` (``kl``) — KL-PPO: no clipping, the PPO paper's adaptive KL
   penalty (section 4), stepped once per iteration from the batch KL after the epochs.
 
@@ -19,10 +21,18 @@ from typing import Any, ClassVar
 import torch
 
 from ppobr.checkpoint import CheckpointError
-from ppobr.functional import clip_outside, clipped_objective, kl_estimate, masked_mean, member_mean
+from ppobr.functional import (
+    clip_outside,
+    clipped_objective,
+    dual_clipped_objective,
+    kl_estimate,
+    masked_mean,
+    member_mean,
+)
 from ppobr.losses import AdaptiveKLPenalty
 
-__all__ = ["Objective", "ClipObjective", "KLPenaltyObjective", "OBJECTIVES", "make_objective", "batch_kl"]
+__all__ = ["Objective", "ClipObjective", "DualClipObjective", "KLPenaltyObjective", "OBJECTIVES", "make_objective",
+           "batch_kl"]
 
 
 class Objective:
@@ -40,9 +50,10 @@ class Objective:
         return epsilon
 
     def member_loss(self, new_logp: torch.Tensor, old_logp: torch.Tensor, adv: torch.Tensor,
-                    coef: torch.Tensor, mask: torch.Tensor | None
+                    coef: torch.Tensor, mask: torch.Tensor | None, coef_high: torch.Tensor | None = None
                     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """The loss of each member of ``[K, mb, ...]`` tensors, ``coef [K, 1, ...]``:
+        """The loss of each member of ``[K, mb, ...]`` tensors, ``coef [K, 1, ...]`` (and, for an
+        asymmetric clip, the upper threshold ``coef_high`` of the same shape; None: ``coef``):
         (loss [K], clip fraction [K], approx KL [K])."""
         raise NotImplementedError
 
@@ -62,15 +73,35 @@ class ClipObjective(Objective):
 
     name = "clip"
 
-    def member_loss(self, new_logp, old_logp, adv, coef, mask):
+    def surrogate(self, ratio: torch.Tensor, adv: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor) -> torch.Tensor:
+        """The elementwise objective to maximise."""
+        return clipped_objective(ratio, adv, lo, hi)
+
+    def member_loss(self, new_logp, old_logp, adv, coef, mask, coef_high=None):
         log_ratio = new_logp - old_logp
         ratio = log_ratio.exp()
-        lo, hi = 1.0 - coef, 1.0 + coef
-        objective = clipped_objective(ratio, adv, lo, hi)
+        lo, hi = 1.0 - coef, 1.0 + (coef if coef_high is None else coef_high)
+        objective = self.surrogate(ratio, adv, lo, hi)
         with torch.no_grad():
             clip_frac = member_mean(clip_outside(ratio, lo, hi), mask)
             approx_kl = member_mean(kl_estimate(ratio, log_ratio), mask)
         return -member_mean(objective, mask), clip_frac, approx_kl
+
+
+class DualClipObjective(ClipObjective):
+    """Dual-clip PPO (Ye et al. 2020): for negative advantages the objective is bounded below by
+    ``c * A``, so a sample whose ratio has grown far past the clip cannot push the loss without
+    bound. ``c = 3`` is verl's default (``clip_ratio_c``). Composes with any schedule."""
+
+    name = "dual-clip"
+
+    def __init__(self, c: float = 3.0) -> None:
+        if not (isinstance(c, (int, float)) and c > 1):
+            raise ValueError(f"dual_clip_c={c!r} is invalid: use a number > 1 (3 is verl's default)")
+        self.c = float(c)
+
+    def surrogate(self, ratio, adv, lo, hi):
+        return dual_clipped_objective(ratio, adv, lo, hi, self.c)
 
 
 class KLPenaltyObjective(Objective):
@@ -86,7 +117,7 @@ class KLPenaltyObjective(Objective):
     def coefficient(self, epsilon: float | torch.Tensor) -> float:
         return self.penalty.beta
 
-    def member_loss(self, new_logp, old_logp, adv, coef, mask):
+    def member_loss(self, new_logp, old_logp, adv, coef, mask, coef_high=None):
         log_ratio = new_logp - old_logp
         ratio = log_ratio.exp()
         kl = kl_estimate(ratio, log_ratio)
@@ -112,14 +143,17 @@ class KLPenaltyObjective(Objective):
         self.penalty.load_state_dict(state)
 
 
-OBJECTIVES: dict[str, type[Objective]] = {"clip": ClipObjective, "kl": KLPenaltyObjective}
+OBJECTIVES: dict[str, type[Objective]] = {"clip": ClipObjective, "kl": KLPenaltyObjective,
+                                          "dual-clip": DualClipObjective}
 
 
-def make_objective(name: str, *, kl_target: float = 0.01, kl_beta: float = 1.0) -> Objective:
+def make_objective(name: str, *, kl_target: float = 0.01, kl_beta: float = 1.0, dual_clip_c: float = 3.0) -> Objective:
     if name not in OBJECTIVES:
         raise ValueError(f"objective={name!r} is invalid: choose one of {sorted(OBJECTIVES)}")
     if name == "kl":
         return KLPenaltyObjective(kl_target, kl_beta)
+    if name == "dual-clip":
+        return DualClipObjective(dual_clip_c)
     return OBJECTIVES[name]()
 
 

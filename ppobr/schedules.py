@@ -36,10 +36,13 @@ from typing import Any, ClassVar
 from ppobr.protocol import (
     ElementwiseSchedule,
     EpsilonSchedule,
+    Schedule,
     ScheduleError,
     TrainingSignals,
     checked_update,
+    require,
     schedule_diagnostics,
+    thresholds,
 )
 from ppobr.signals import (
     NonFiniteSignalError,
@@ -49,6 +52,7 @@ from ppobr.signals import (
     ppobr_threshold,
     reward_progress,
 )
+from ppobr.trust_region import ClipHigherSchedule, KLTargetSchedule
 
 __all__ = [
     "TrainingSignals",
@@ -65,6 +69,9 @@ __all__ = [
     "EntropyOnlySchedule",
     "RewardOnlySchedule",
     "LinearAnnealSchedule",
+    "KLTargetSchedule",
+    "ClipHigherSchedule",
+    "thresholds",
     "NonFiniteSignalError",
     "SCHEDULES",
     "make_schedule",
@@ -73,77 +80,6 @@ __all__ = [
     "schedule_from_state",
     "ppobr_threshold",
 ]
-
-
-def _require(cond: bool, field_name: str, value: Any, allowed: str) -> None:
-    if not cond:
-        raise ValueError(f"{field_name}={value!r} is invalid: {field_name} must be {allowed}")
-
-
-class Schedule:
-    """Base class of ppobr's schedules: a registry name, params, state, and the current value.
-
-    A new schedule is a subclass that sets ``name``, takes ``eps0`` (and its own parameters) in
-    ``__init__``, and implements ``params()`` (what rebuilds it) and ``update()``; dynamic state
-    goes through ``_dynamic_state`` / ``_load_dynamic_state``. Register it in :data:`SCHEDULES`
-    (or with :func:`register_schedule`) and ``--schedule <name>:key=value`` builds it.
-    ``update`` must validate its signals before changing any state, so a bad signal leaves the
-    schedule as it was.
-    """
-
-    name: ClassVar[str] = ""
-
-    def __init__(self) -> None:
-        self._value = 0.0
-
-    @property
-    def value(self) -> float:
-        return self._value
-
-    def update(self, signals: TrainingSignals) -> float:
-        raise NotImplementedError
-
-    def diagnostics(self) -> dict[str, float]:
-        """Named internal signals to log next to the threshold (none by default)."""
-        return {}
-
-    def elementwise(self, entropy: Any, max_entropy: float | None = None, action_dims: int = 1) -> Any:
-        """One threshold per element; a schedule that ignores entropy gives its value everywhere."""
-        return entropy * 0.0 + self._value
-
-    def params(self) -> dict[str, Any]:
-        raise NotImplementedError
-
-    def _dynamic_state(self) -> dict[str, Any]:
-        return {}
-
-    def _load_dynamic_state(self, state: dict[str, Any]) -> None:
-        pass
-
-    def state_dict(self) -> dict[str, Any]:
-        return {
-            "type": self.name,
-            "params": self.params(),
-            "value": self._value,
-            **self._dynamic_state(),
-        }
-
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        if state.get("type") != self.name:
-            raise ValueError(
-                f"cannot load a {state.get('type')!r} schedule state into a {self.name!r} schedule"
-            )
-        if state.get("params") != self.params():
-            raise ValueError(
-                f"schedule state was saved with params {state.get('params')} but this "
-                f"{self.name!r} schedule has {self.params()}"
-            )
-        self._value = float(state["value"])
-        self._load_dynamic_state(state)
-
-    def __repr__(self) -> str:
-        args = ", ".join(f"{k}={v!r}" for k, v in self.params().items())
-        return f"{type(self).__name__}({args})"
 
 
 class ConstantSchedule(Schedule):
@@ -155,7 +91,7 @@ class ConstantSchedule(Schedule):
         """``epsilon`` is the threshold; left out, it is the trainer's ``eps0``."""
         super().__init__()
         epsilon = eps0 if epsilon is None else epsilon
-        _require(math.isfinite(epsilon) and epsilon > 0, "epsilon", epsilon, "a finite number > 0")
+        require(math.isfinite(epsilon) and epsilon > 0, "epsilon", epsilon, "a finite number > 0")
         self.epsilon = float(epsilon)
         self._value = self.epsilon
 
@@ -176,8 +112,8 @@ class LinearAnnealSchedule(Schedule):
 
     def __init__(self, eps0: float = 0.2, eps_end: float = 0.0) -> None:
         super().__init__()
-        _require(math.isfinite(eps0) and eps0 > 0, "eps0", eps0, "a finite number > 0")
-        _require(0 <= eps_end <= eps0, "eps_end", eps_end, f"in [0, eps0={eps0}]")
+        require(math.isfinite(eps0) and eps0 > 0, "eps0", eps0, "a finite number > 0")
+        require(0 <= eps_end <= eps0, "eps_end", eps_end, f"in [0, eps0={eps0}]")
         self.eps0 = float(eps0)
         self.eps_end = float(eps_end)
         self._value = self.eps0
@@ -228,22 +164,22 @@ class PPOBRSchedule(Schedule):
         return_scale_floor: float = 1e-8,
     ) -> None:
         super().__init__()
-        _require(math.isfinite(eps0) and eps0 > 0, "eps0", eps0, "a finite number > 0")
-        _require(math.isfinite(lambda1) and lambda1 >= 0, "lambda1", lambda1, "a finite number >= 0")
-        _require(math.isfinite(lambda2) and 0 <= lambda2 < 1, "lambda2", lambda2,
+        require(math.isfinite(eps0) and eps0 > 0, "eps0", eps0, "a finite number > 0")
+        require(math.isfinite(lambda1) and lambda1 >= 0, "lambda1", lambda1, "a finite number >= 0")
+        require(math.isfinite(lambda2) and 0 <= lambda2 < 1, "lambda2", lambda2,
                  "in [0, 1) (lambda2 >= 1 lets the threshold reach 0)")
-        _require(isinstance(window, int) and not isinstance(window, bool) and window >= 1,
+        require(isinstance(window, int) and not isinstance(window, bool) and window >= 1,
                  "window", window, "an integer >= 1")
-        _require(contraction in self.contraction_modes, "contraction", contraction,
+        require(contraction in self.contraction_modes, "contraction", contraction,
                  f"one of {self.contraction_modes}")
-        _require(math.isfinite(temperature) and temperature > 0, "temperature", temperature,
+        require(math.isfinite(temperature) and temperature > 0, "temperature", temperature,
                  "a finite number > 0")
-        _require(math.isfinite(return_scale_floor) and return_scale_floor > 0,
+        require(math.isfinite(return_scale_floor) and return_scale_floor > 0,
                  "return_scale_floor", return_scale_floor, "a finite number > 0")
         lo = eps0 * (1 - lambda2) if eps_min is None else eps_min
         hi = eps0 * (1 + lambda1) if eps_max is None else eps_max
-        _require(math.isfinite(lo) and lo > 0, "eps_min", eps_min, "a finite number > 0")
-        _require(math.isfinite(hi) and hi >= lo, "eps_max", eps_max,
+        require(math.isfinite(lo) and lo > 0, "eps_min", eps_min, "a finite number > 0")
+        require(math.isfinite(hi) and hi >= lo, "eps_max", eps_max,
                  f"a finite number >= eps_min={lo}")
         self.eps0 = float(eps0)
         self.lambda1 = float(lambda1)
@@ -371,6 +307,8 @@ SCHEDULES: dict[str, type[Schedule]] = {
     "entropy": EntropyOnlySchedule,
     "reward": RewardOnlySchedule,
     "anneal": LinearAnnealSchedule,
+    "kl-target": KLTargetSchedule,
+    "clip-higher": ClipHigherSchedule,
 }
 
 
@@ -383,7 +321,7 @@ def register_schedule(cls: type[Schedule]) -> type[Schedule]:
 
 
 def make_schedule(name: str, **params: Any) -> EpsilonSchedule:
-    """Build a schedule by registry name (``ppobr|constant|entropy|reward|anneal``)."""
+    """Build a schedule by registry name (``ppobr|constant|entropy|reward|anneal|kl-target|clip-higher``)."""
     if name not in SCHEDULES:
         raise ValueError(f"unknown schedule {name!r}; choose one of {sorted(SCHEDULES)}")
     cls = SCHEDULES[name]

@@ -12,7 +12,7 @@ import torch
 
 from ppobr.engine import LossSettings, autograd_terms, update_members
 from ppobr.learners import StackedLearner
-from ppobr.objectives import ClipObjective, KLPenaltyObjective
+from ppobr.objectives import ClipObjective, DualClipObjective, KLPenaltyObjective
 from ppobr.ppo.networks import MLPActorCritic
 
 OBS_DIM = 5
@@ -40,11 +40,6 @@ def _part(learner: StackedLearner, K: int, n: int, discrete: bool) -> dict[str, 
             "adv": torch.randn(K, n, generator=g), "ret": torch.randn(K, n, generator=g)}
 
 
-def _autograd_loss(learner, part, adv, coef, objective, settings):
-    """The loss of the engine's autograd path: the reference functions, through autograd."""
-    return autograd_terms(learner, part, adv, coef, objective, settings, None)[0]
-
-
 def _settings(value_clip, ent_coef, epochs=1, minibatch=64):
     return LossSettings(update_epochs=epochs, minibatch_size=minibatch, norm_adv=True, ent_coef=ent_coef,
                         vf_coef=0.5, max_grad_norm=0.5, value_clip=value_clip, target_kl=None)
@@ -53,16 +48,19 @@ def _settings(value_clip, ent_coef, epochs=1, minibatch=64):
 @pytest.mark.parametrize("discrete", [False, True], ids=["gaussian", "categorical"])
 @pytest.mark.parametrize("K", [1, 3])
 @pytest.mark.parametrize("value_clip,ent_coef", [(None, 0.0), (0.2, 0.01)])
-@pytest.mark.parametrize("objective", [ClipObjective(), KLPenaltyObjective(kl_beta=0.7)], ids=["clip", "kl"])
-def test_loss_and_grad_match_autograd(discrete, K, value_clip, ent_coef, objective):
+@pytest.mark.parametrize("objective, high", [(ClipObjective(), None), (KLPenaltyObjective(kl_beta=0.7), None),
+                                             (DualClipObjective(1.5), None), (ClipObjective(), 0.35)],
+                         ids=["clip", "kl", "dual-clip", "clip-higher"])
+def test_loss_and_grad_match_autograd(discrete, K, value_clip, ent_coef, objective, high):
     learner = _learner(discrete, K)
     part = _part(learner, K, 64, discrete)
     adv = part["adv"]
     coef = torch.tensor([0.1, 0.2, 0.3][:K]).unsqueeze(1)  # each member its own threshold
     settings = _settings(value_clip, ent_coef)
 
-    terms, grad = learner.loss_and_grad(part, adv, coef, objective, settings)
-    ref = _autograd_loss(learner, part, adv, coef, objective, settings)
+    coef_high = None if high is None else torch.full_like(coef, high)
+    terms, grad = learner.loss_and_grad(part, adv, coef, objective, settings, coef_high)
+    ref = autograd_terms(learner, part, adv, coef, objective, settings, None, coef_high)[0]
     learner.net.flat.grad = None
     ref[0].sum().backward()
     want = learner.net.flat.grad
@@ -108,8 +106,8 @@ class HalfClip(ClipObjective):
     """A user's objective: the clipped surrogate at half weight. The fast update does not know
     its gradient, so the engine must take autograd through its reference loss."""
 
-    def member_loss(self, new_logp, old_logp, adv, coef, mask):
-        loss, clip_frac, approx_kl = super().member_loss(new_logp, old_logp, adv, coef, mask)
+    def member_loss(self, new_logp, old_logp, adv, coef, mask, coef_high=None):
+        loss, clip_frac, approx_kl = super().member_loss(new_logp, old_logp, adv, coef, mask, coef_high)
         return 0.5 * loss, clip_frac, approx_kl
 
 

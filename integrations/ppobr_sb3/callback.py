@@ -35,6 +35,7 @@ from ppobr.schedules import (
     checked_update,
     schedule_diagnostics,
     schedule_from_state,
+    thresholds,
 )
 
 try:  # SB3 >= 2.4 ships a picklable constant schedule class; older ones only had a closure.
@@ -54,6 +55,12 @@ class _FixedClipRange:
 
     def __call__(self, _progress_remaining: float) -> float:
         return self.val
+
+
+def _logged(model: Any, key: str) -> float | None:
+    """A value the last ``train()`` recorded, if the logger still holds it."""
+    value = getattr(model.logger, "name_to_value", {}).get(key)
+    return None if value is None else float(value)
 
 
 def max_entropy_of(action_space: spaces.Space) -> tuple[float | None, int]:
@@ -130,6 +137,10 @@ class PPOBRCallback(BaseCallback):
                  verbose: int = 0) -> None:
         super().__init__(verbose)
         self.schedule: EpsilonSchedule = as_schedule(schedule)
+        if thresholds(self.schedule)[1] is not None:
+            raise ValueError(f"{type(self.schedule).__name__} clips asymmetrically (an upper threshold of its "
+                             "own), but SB3's PPO has one symmetric clip_range; use a symmetric schedule here, "
+                             "or ppobr train for clip-higher")
         if not (isinstance(entropy_batch_size, int) and entropy_batch_size >= 1):
             raise ValueError(f"entropy_batch_size={entropy_batch_size!r} must be an integer >= 1")
         self.entropy_batch_size = entropy_batch_size
@@ -169,6 +180,9 @@ class PPOBRCallback(BaseCallback):
             max_entropy=self._max_entropy,
             action_dims=self._action_dims,
             episode_returns=tuple(self._new_episode_returns()),
+            # the last train()'s diagnostics, still in the logger (SB3 dumps after the rollout)
+            approx_kl=_logged(model, "train/approx_kl"),
+            clip_fraction=_logged(model, "train/clip_fraction"),
         )
         eps = checked_update(self.schedule, signals)
         self._install(eps)

@@ -8,34 +8,41 @@ from typing import Any
 import torch
 
 from ppobr.functional import clip_outside, gaussian_entropy, gaussian_log_prob_z, kl_estimate
-from ppobr.objectives import ClipObjective, KLPenaltyObjective, Objective
+from ppobr.objectives import ClipObjective, DualClipObjective, KLPenaltyObjective, Objective
 
 __all__ = ["GRADIENTS", "covers", "loss_and_grad"]
 
 _ONE = torch.ones(())
 _MINUS_ONE = -torch.ones(())
 
-ObjectiveGrad = Callable[[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor],
+ObjectiveGrad = Callable[[Any, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None],
                          tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]]
-"""(new log-probs, old log-probs, advantages, coef) of ``[K, mb]`` -> (loss [K], d loss / d new
-log-probs [K, mb], clip fraction [K], approx KL [K]), without a mask."""
+"""(objective, new log-probs, old log-probs, advantages, coef, coef_high) of ``[K, mb]`` -> (loss
+[K], d loss / d new log-probs [K, mb], clip fraction [K], approx KL [K]), without a mask."""
 
 
-def _clip_grad(new_logp, old_logp, adv, coef):
+def _clip_grad(objective, new_logp, old_logp, adv, coef, coef_high=None):
     log_ratio = new_logp - old_logp
     ratio = log_ratio.exp()
-    lo, hi = 1.0 - coef, 1.0 + coef
+    lo, hi = 1.0 - coef, 1.0 + (coef if coef_high is None else coef_high)
     # functional.clipped_objective, keeping the unclipped term its gradient needs
     unclipped = ratio * adv
-    objective = torch.minimum(unclipped, torch.minimum(torch.maximum(ratio, lo), hi) * adv)
+    obj = torch.minimum(unclipped, torch.minimum(torch.maximum(ratio, lo), hi) * adv)
     n = new_logp.shape[1]
     # d min(r A, clip(r) A) / d log r = r A where the unclipped term is the one taken (inside
     # the range both terms are equal, and so are their gradients), 0 where the clip binds
-    g = torch.where(unclipped <= objective, unclipped, 0.0) * (-1.0 / n)
-    return -objective.mean(1), g, clip_outside(ratio, lo, hi).mean(1), kl_estimate(ratio, log_ratio).mean(1)
+    taken = unclipped <= obj
+    if isinstance(objective, DualClipObjective):
+        # functional.dual_clipped_objective: where c A is the larger, the objective is constant
+        floor = objective.c * adv
+        binds = (adv < 0) & (floor > obj)
+        obj = torch.where(binds, floor, obj)
+        taken = taken & ~binds
+    g = torch.where(taken, unclipped, 0.0) * (-1.0 / n)
+    return -obj.mean(1), g, clip_outside(ratio, lo, hi).mean(1), kl_estimate(ratio, log_ratio).mean(1)
 
 
-def _kl_grad(new_logp, old_logp, adv, coef):
+def _kl_grad(objective, new_logp, old_logp, adv, coef, coef_high=None):
     log_ratio = new_logp - old_logp
     ratio = log_ratio.exp()
     kl = kl_estimate(ratio, log_ratio)
@@ -46,7 +53,8 @@ def _kl_grad(new_logp, old_logp, adv, coef):
     return -(ratio * adv - coef * kl).mean(1), g, torch.zeros_like(approx_kl), approx_kl
 
 
-GRADIENTS: dict[type[Objective], ObjectiveGrad] = {ClipObjective: _clip_grad, KLPenaltyObjective: _kl_grad}
+GRADIENTS: dict[type[Objective], ObjectiveGrad] = {ClipObjective: _clip_grad, DualClipObjective: _clip_grad,
+                                                   KLPenaltyObjective: _kl_grad}
 """The objectives whose gradient with respect to the new log-probs is written out. A subclass
 is not covered (it may change the loss), so it takes autograd."""
 
@@ -147,7 +155,7 @@ def _grad(net: Any, pieces, saved, g_logp, g_entropy, g_value) -> torch.Tensor:
 
 @torch.no_grad()
 def loss_and_grad(net: Any, part: dict[str, torch.Tensor], adv: torch.Tensor, coef: torch.Tensor,
-                  objective: Objective, settings: Any):
+                  objective: Objective, settings: Any, coef_high: torch.Tensor | None = None):
     """One minibatch's PPO loss of a :class:`~ppobr.learners.StackedActorCritic` ``net`` and its
     gradient: the forward, the objective's own gradient with respect to the new log-probs
     (:data:`GRADIENTS`), the value and entropy terms, then the backward through the MLPs.
@@ -156,7 +164,8 @@ def loss_and_grad(net: Any, part: dict[str, torch.Tensor], adv: torch.Tensor, co
     to float rounding (tested)."""
     pieces, saved, logp, entropy, value = _forward_keep(net, part["obs"], part["act"])
     n = logp.shape[1]
-    pg, g_logp, clip_frac, approx_kl = GRADIENTS[type(objective)](logp, part["logp"], adv, coef)
+    pg, g_logp, clip_frac, approx_kl = GRADIENTS[type(objective)](objective, logp, part["logp"], adv, coef,
+                                                                  coef_high)
     # functional.value_error, written out once more to keep the pieces its gradient needs
     d = value - part["ret"]
     err = d * d

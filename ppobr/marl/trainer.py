@@ -43,7 +43,7 @@ from ppobr.marl.networks import ActorCritic, NumpyActorCritic, ValueNorm
 from ppobr.marl.vecenv import MultiAgentVecEnv, VecStep
 from ppobr.objectives import make_objective
 from ppobr.runlog import RunDir
-from ppobr.schedules import EpsilonSchedule, TrainingSignals, as_schedule
+from ppobr.schedules import EpsilonSchedule, TrainingSignals, as_schedule, thresholds
 
 SchedulesArg = (float | EpsilonSchedule | Sequence[EpsilonSchedule] | Mapping[str, EpsilonSchedule]
                 | Callable[[], EpsilonSchedule] | None)
@@ -90,6 +90,7 @@ class Work:
     t_start: float
     batch: dict[str, torch.Tensor]
     eps: torch.Tensor
+    eps_high: torch.Tensor | None
     sched_s: float
     ent_buf: torch.Tensor
     alive_f: torch.Tensor
@@ -140,7 +141,8 @@ class MARLTrainer(BaseTrainer):
                                               share=cfg.share_parameters, hidden=cfg.hidden_size)
         self.optimizer = _adam(self.agent.parameters(), lr=cfg.learning_rate)
         self.value_norm = ValueNorm(A, shared=cfg.share_parameters, enabled=cfg.value_norm)
-        self.objective = make_objective(cfg.objective, kl_target=cfg.kl_target, kl_beta=cfg.kl_beta)
+        self.objective = make_objective(cfg.objective, kl_target=cfg.kl_target, kl_beta=cfg.kl_beta,
+                                        dual_clip_c=cfg.dual_clip_c)
         self.schedules: list[EpsilonSchedule] = self._build_schedules(schedule)
         self.schedules_from_config = schedule is None
         self._init_counters()
@@ -209,8 +211,18 @@ class MARLTrainer(BaseTrainer):
         return rec
 
     def epsilons(self) -> torch.Tensor:
-        """[A] the threshold each agent's samples are clipped with this iteration."""
+        """[A] the (lower) threshold each agent's samples are clipped with this iteration."""
         vals = [s.value for s in self.schedules]
+        if len(vals) == 1:
+            vals = vals * self.spec.num_agents
+        return torch.tensor(vals, dtype=torch.float32)
+
+    def epsilons_high(self) -> torch.Tensor | None:
+        """[A] the upper thresholds, where any schedule clips asymmetrically (clip-higher); else None."""
+        pairs = [thresholds(s) for s in self.schedules]
+        if all(high is None for _, high in pairs):
+            return None
+        vals = [low if high is None else high for low, high in pairs]
         if len(vals) == 1:
             vals = vals * self.spec.num_agents
         return torch.tensor(vals, dtype=torch.float32)
@@ -347,8 +359,8 @@ class MARLTrainer(BaseTrainer):
         if state_buf is not None:
             batch["state"] = state_buf.reshape(B, -1)
 
-        return Work(t_start, batch, eps, sched_s, ent_buf, alive_f, agent_steps, ent_agent, returns_by_agent,
-                    episodes, ret, values, value_rows)
+        return Work(t_start, batch, eps, self.epsilons_high(), sched_s, ent_buf, alive_f, agent_steps, ent_agent,
+                    returns_by_agent, episodes, ret, values, value_rows)
 
     def update(self, work: Work) -> dict[str, Any]:
         """The epochs (:func:`ppobr.engine.update_epochs`); a loss that stops being finite
@@ -364,7 +376,7 @@ class MARLTrainer(BaseTrainer):
             batch, forward, objective=self.objective, epsilon=eps, optimizer=self.optimizer,
             settings=LossSettings.from_config(cfg, B // cfg.num_minibatches),
             permutation=lambda n: torch.from_numpy(self.np_rng.permutation(n)),
-            on_nonfinite=self.loss_diverged)
+            on_nonfinite=self.loss_diverged, epsilon_high=work.eps_high)
 
     def finish(self, work: Work, stats: dict[str, Any], update_s: float) -> dict[str, Any]:
         """KL-PPO's step, the counters and the metrics row."""
@@ -406,8 +418,12 @@ class MARLTrainer(BaseTrainer):
             **self.schedule_metrics(spec.agents if cfg.per_agent else None),
         }
         row.update(self.objective_metrics())
+        if work.eps_high is not None and self.objective.uses_epsilon:
+            row["epsilon_high"] = float(work.eps_high.mean())
         for i, a in enumerate(spec.agents):
             row[f"epsilon/{a}"] = float(eps[i]) if self.objective.uses_epsilon else None
+            if work.eps_high is not None and self.objective.uses_epsilon:
+                row[f"epsilon_high/{a}"] = float(work.eps_high[i])
             row[f"entropy/{a}"] = float(ent_agent[i]) if agent_steps[i] > 0 else None
             row[f"episode_return_mean/{a}"] = _mean(returns_by_agent[a])
             row[f"clip_fraction/{a}"] = clip_per_agent[i] if clip_per_agent is not None else None

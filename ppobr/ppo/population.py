@@ -126,8 +126,10 @@ class PPOPopulation:
         active = torch.tensor([k in works for k in range(len(self.members))])
         perms = [m.permutation if k in works else torch.arange for k, m in enumerate(self.members)]
         t = time.perf_counter()
+        coef_high = self.members[0].coef_high([works.get(k) for k in range(len(self.members))])
         results = update_members(batch, self.learner, objective=self.members[0].objective, coef=coef,
-                                 settings=self.members[0].loss_settings(), permutations=perms, active=active)
+                                 settings=self.members[0].loss_settings(), permutations=perms, active=active,
+                                 coef_high=coef_high)
         share = (time.perf_counter() - t) / len(works)
         for k, work in works.items():
             try:

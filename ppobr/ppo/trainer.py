@@ -33,7 +33,7 @@ from ppobr.ppo.envs import check_env_id, check_spaces, env_family, is_atari, mak
 from ppobr.ppo.networks import MLPActorCritic, NumpyStackedPolicy, build_actor_critic
 from ppobr.ppo.vector import make_vector_env
 from ppobr.runlog import RunExistsError
-from ppobr.schedules import EpsilonSchedule, TrainingSignals, as_schedule
+from ppobr.schedules import EpsilonSchedule, TrainingSignals, as_schedule, thresholds
 
 __all__ = ["PPOTrainer", "TrainingDivergedError", "RunExistsError"]
 
@@ -64,6 +64,8 @@ class IterationWork:
     mean_entropy: float
     method_s: float
     epsilon: float
+    epsilon_high: float | None
+    """The upper threshold of an asymmetric clip (clip-higher); None: symmetric."""
     batch: dict[str, torch.Tensor]
     ret: np.ndarray
 
@@ -99,7 +101,8 @@ class PPOTrainer(BaseTrainer):
         torch.set_num_threads(cfg.torch_threads)
         self.schedules = [cfg.build_schedule() if schedule is None else as_schedule(schedule)]
         self.schedules_from_config = schedule is None
-        self.objective = make_objective(cfg.objective, kl_target=cfg.kl_target, kl_beta=cfg.kl_beta)
+        self.objective = make_objective(cfg.objective, kl_target=cfg.kl_target, kl_beta=cfg.kl_beta,
+                                        dual_clip_c=cfg.dual_clip_c)
 
         random.seed(cfg.seed)
         np.random.seed(cfg.seed % 2**32)
@@ -261,8 +264,16 @@ class PPOTrainer(BaseTrainer):
         (res,) = update_members({k: v.unsqueeze(0) for k, v in work.batch.items()}, self.learner,
                                 objective=self.objective, settings=self.loss_settings(),
                                 coef=torch.tensor([self.objective.coefficient(work.epsilon)]),
-                                permutations=[self.permutation])
+                                permutations=[self.permutation], coef_high=self.coef_high([work]))
         return res
+
+    def coef_high(self, works: list[IterationWork | None]) -> torch.Tensor | None:
+        """The upper thresholds of these iterations' members, where any clips asymmetrically
+        (a member without work, or a symmetric one, gets its lower threshold); else None."""
+        if not self.objective.uses_epsilon or all(w is None or w.epsilon_high is None for w in works):
+            return None
+        return torch.tensor([0.0 if w is None else w.epsilon if w.epsilon_high is None else w.epsilon_high
+                             for w in works])
 
     def loss_settings(self) -> LossSettings:
         return LossSettings.from_config(self.cfg, self.cfg.minibatch_size)
@@ -299,8 +310,9 @@ class PPOTrainer(BaseTrainer):
             "adv": torch.from_numpy(adv.reshape(B).astype(np.float32)),
             "ret": torch.from_numpy(ret.reshape(B).astype(np.float32)),
         }
+        low, high = thresholds(self.schedule)
         return IterationWork(t0=t0, prepare_s=time.perf_counter() - t0, buf=buf, episodes=episodes,
-                             mean_entropy=mean_entropy, method_s=method_s, epsilon=self.schedule.value,
+                             mean_entropy=mean_entropy, method_s=method_s, epsilon=low, epsilon_high=high,
                              batch=batch, ret=ret)
 
     def finish(self, work: IterationWork, res: MemberUpdate, update_s: float) -> dict[str, Any]:
@@ -342,6 +354,8 @@ class PPOTrainer(BaseTrainer):
             **self.schedule_metrics(),
             **self.objective_metrics(),
         }
+        if work.epsilon_high is not None and self.objective.uses_epsilon:
+            row["epsilon_high"] = float(work.epsilon_high)
         self.last_diag = diag
         return row
 
