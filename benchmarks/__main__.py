@@ -21,7 +21,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     r = sub.add_parser("run", help="run a suite (skips finished runs)")
     r.add_argument("--suite", default="paper")
     r.add_argument("--scale", default="smoke")
-    r.add_argument("--results", default=None, help="results directory (default benchmarks/results/_work/<suite>-<scale>)")
+    r.add_argument("--results", default=None,
+                   help="results directory (default benchmarks/results/_work/<suite>-<scale>)")
     r.add_argument("--jobs", type=int, default=2, help="runs in parallel (local backend)")
     r.add_argument("--tasks", nargs="*", default=None)
     r.add_argument("--methods", nargs="*", default=None)
@@ -39,7 +40,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     rep = sub.add_parser("report", help="write RESULTS/report.md and RESULTS/figures/")
     rep.add_argument("results")
     rep.add_argument("-o", "--output", default=None)
-    sm = sub.add_parser("summary", help="one Markdown table: each method vs what it is compared against, over results dirs")
+    sm = sub.add_parser("summary",
+                        help="one Markdown table: each method vs what it is compared against, over results dirs")
     sm.add_argument("results", nargs="+")
     sub.add_parser("list", help="suites, tasks and methods")
     args = p.parse_args(list(sys.argv[1:] if argv is None else argv))

@@ -473,7 +473,7 @@ def analyse(results: str | Path) -> Analysis:
     order = _ordered({r["method"] for r in rows})
     task_stats = {t: TaskStats(t, rs) for t, rs in by_task.items()}
     tests: list[Test] = []
-    for task, ts in task_stats.items():
+    for ts in task_stats.values():
         dg = _digits(ts.r_low, ts.r_ref)
         for m, b in comparisons([m for m in order if m in ts.by_method]):
             tests += task_tests(ts, m, b, dg)
@@ -485,7 +485,8 @@ def analyse(results: str | Path) -> Analysis:
         # runs are not held out unless the re-test names them)
         ts_main = task_stats[rt["task"]]
         runs = [r for r in held if r["task"] == rt["task"]] + [
-            r for r in ts_main.ok if r["method"] == ts_main.scale_from and r["method"] not in (rt["method"], rt["versus"])]
+            r for r in ts_main.ok
+            if r["method"] == ts_main.scale_from and r["method"] not in (rt["method"], rt["versus"])]
         ts = TaskStats(rt["task"], runs) if runs else ts_main
         ts.r_low, ts.r_ref, ts.span, ts.threshold = ts_main.r_low, ts_main.r_ref, ts_main.span, ts_main.threshold
         ts.scale_from = ts_main.scale_from
@@ -740,8 +741,10 @@ def _retest_lines(a: Analysis) -> list[str]:
              "| task | method vs baseline | seeds | registered | claim | measured | test | p | p (Holm) | verdict |",
              "|---|---|---|---|---|---|---|---|---|---|"]
     for rt, got in a.retests:
-        have = {r["seed"] for r in a.held_out if r["task"] == rt["task"] and r["method"] == rt["method"]}
-        base = {r["seed"] for r in a.held_out if r["task"] == rt["task"] and r["method"] == rt["versus"]}
+        done = [r for r in a.held_out if r["task"] == rt["task"] and r["status"] == "ok"
+                and r.get("final_return") is not None]
+        have = {r["seed"] for r in done if r["method"] == rt["method"]}
+        base = {r["seed"] for r in done if r["method"] == rt["versus"]}
         seeds = f"{min(rt['seeds'])}–{max(rt['seeds'])} ({len(have)} vs {len(base)} of {len(rt['seeds'])} in)"
         for t in got:
             lines.append(f"| {rt['task']} | {t.method} vs {t.baseline} | {seeds} | {rt['registered']} | {t.claim} | "
@@ -749,7 +752,7 @@ def _retest_lines(a: Analysis) -> list[str]:
                          + (f" ({t.why})" if t.why else "") + " |")
         if not got:
             lines.append(f"| {rt['task']} | {rt['method']} vs {rt['versus']} | {seeds} | {rt['registered']} | "
-                         f"{', '.join(rt['claims'])} | no runs yet | – | – | – | inconclusive |")
+                         f"{', '.join(rt['claims'])} | not all of its runs are in yet | – | – | – | inconclusive |")
     return lines + [""]
 
 
@@ -977,7 +980,8 @@ def build_report(results: str | Path, out: str | Path | None = None) -> Path:
                 f"{_fmt(row['sps'], 0)} | {overhead} | {_share(row['share'])} |")
             norm_scores[m][task] = [ts.norm(f) for f in row["finals"]]
         for cr in ts.crashed:
-            lines.append(f"| {cr['method']} seed {cr['seed']} | **crashed** | {cr.get('error', '')[:150]} | | | | | | |")
+            lines.append(f"| {cr['method']} seed {cr['seed']} | **crashed** | {cr.get('error', '')[:150]} "
+                         "| | | | | | |")
         if any(base_rows[m]["detr_estimated"] for m in methods):
             lines += ["", "\\* estimated from the summaries (raw std and the smoothed curve's slope), "
                       "not recorded by the run."]

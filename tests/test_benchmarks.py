@@ -232,12 +232,14 @@ def test_the_scale_is_fixed_by_the_reference_whatever_else_the_directory_holds()
 
     ppo = _row_runs("T", "ppo", [8, 10, 12], 300)
     alone = TaskStats("T", ppo)
-    crowded = TaskStats("T", ppo + _row_runs("T", "ppo-wide", [100, 200, 300], 300) + _row_runs("T", "kl-ppo", [-50], 300))
+    crowded = TaskStats("T", ppo + _row_runs("T", "ppo-wide", [100, 200, 300], 300)
+                        + _row_runs("T", "kl-ppo", [-50], 300))
     for ts in (alone, crowded):
         assert (ts.scale_from, ts.r_low, ts.r_ref, ts.threshold) == ("ppo", 0.0, 10.0, 9.0)
         assert ts.norm(10.0) == 1.0
     # without the reference, the first method in declaration order sets the scale
-    assert TaskStats("T", _row_runs("T", "kl-ppo", [4, 6], 300) + _row_runs("T", "anneal", [1, 2], 300)).scale_from == "anneal"
+    other = _row_runs("T", "kl-ppo", [4, 6], 300) + _row_runs("T", "anneal", [1, 2], 300)
+    assert TaskStats("T", other).scale_from == "anneal"
 
 
 def test_std_over_seeds_is_the_sample_std():
@@ -299,7 +301,8 @@ def test_a_preregistered_retest_is_held_out_and_tested_alone(tmp_path):
     assert len(got) == 1 and got[0].p == pytest.approx(0.00794, abs=1e-5) and got[0].p_adj == got[0].p
     assert got[0].verdict == "loss"
     text = build_report(tmp_path).read_text()
-    assert "## Pre-registered re-tests" in text and "| CartPole-v1 | ppobr-plateau vs ppo | 6–10 (5 vs 5 of 5 in) |" in text
+    assert "## Pre-registered re-tests" in text
+    assert "| CartPole-v1 | ppobr-plateau vs ppo | 6–10 (5 vs 5 of 5 in) |" in text
 
 
 def test_the_runner_keeps_each_runs_resolved_config(tmp_path):

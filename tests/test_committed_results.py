@@ -2,10 +2,11 @@
 
 Every ``benchmarks/results/*`` directory with a ``suite.json`` holds the summaries of its runs and
 the report built from them; the results table of docs/results.md is the output of ``benchmarks
-summary`` over the small-scale directories, and the README's headline table is a piece of that
-output; the per-method final-return tables of docs/results.md are the summaries' numbers as the
-report formats them. If a report or either document drifts from the summaries (edited by hand, or left behind
-by a change to the analysis), these fail.
+summary`` over the small-scale directories, the README's Results section is a short doorway
+whose paper-scale rows are the paper-mujoco report's; the per-method final-return tables of
+docs/results.md are the summaries' numbers as the report formats them. If a report or either
+document drifts from the summaries (edited by hand, or left behind by a change to the analysis),
+these fail.
 """
 
 from __future__ import annotations
@@ -59,15 +60,28 @@ def test_results_table_is_the_summary_of_the_committed_runs():
     assert _summary().strip() in results, f"docs/results.md's results table differs from {SUMMARY_COMMAND}"
 
 
-def test_readme_headline_table_is_the_pooled_single_agent_summary():
+def _readme_results() -> list[str]:
+    lines = (ROOT / "README.md").read_text().splitlines()
+    start = lines.index("## Results")
+    end = next(i for i in range(start + 1, len(lines)) if lines[i].startswith("## "))
+    return lines[start:end]
+
+
+def test_readme_results_is_a_short_doorway_to_the_docs():
+    # the README summarises (at most 40 lines) and links; the tables live in docs/results.md
+    section = _readme_results()
+    while section and not section[-1].strip():
+        section.pop()
+    assert len(section) <= 40, f"README's Results section is {len(section)} lines; keep it to 40"
+    assert "(docs/results.md)" in "\n".join(section)
+    # the small-scale pooled table the README used to carry is in the docs, as summary prints it
     table = _summary()
     start = table.index("Pooled over the 6 gym tasks")
     first = table.index("| method |", start)
     end = table.find("\n\n", first)
     pooled = table[first:end if end >= 0 else len(table)].strip()
     assert pooled.count("\n") >= 3 and "| kl-ppo |" in pooled, pooled  # not an empty slice
-    assert pooled in (ROOT / "README.md").read_text(), (
-        f"README's headline table differs from the gym pooled table of {SUMMARY_COMMAND}")
+    assert pooled in (ROOT / "docs" / "results.md").read_text()
 
 
 def _doc_table(header_start: str) -> list[list[str]]:
@@ -151,8 +165,7 @@ def test_results_learning_table_is_the_committed_runs():
 def test_readme_paper_scale_rows_are_the_paper_mujoco_report_rows():
     report = (RESULTS / "paper-mujoco" / "report.md").read_text().splitlines()
     claims = ("| higher final return", "| 29.1% faster", "| 2.3x lower", "| < 2% runtime")
-    quoted = [ln for ln in (ROOT / "README.md").read_text().splitlines()
-              if ln.startswith(claims) and " vs " in ln.split(" | ")[1]]
+    quoted = [ln for ln in _readme_results() if ln.startswith(claims) and " vs " in ln.split(" | ")[1]]
     assert len(quoted) == 4, "the README's paper-scale table should quote one row per claim"
     for ln in quoted:
         assert ln in report, f"README row not in benchmarks/results/paper-mujoco/report.md: {ln}"
@@ -161,7 +174,7 @@ def test_readme_paper_scale_rows_are_the_paper_mujoco_report_rows():
 def test_results_paper_scale_table_is_the_committed_runs():
     # one row per (task, method) committed in paper-mujoco, none missing, none left behind
     finals = _final_returns(["paper-mujoco"])
-    header, *rows = _doc_table("| task | method | seeds | final return (mean ± std) | final-phase std |")
+    header, *rows = _doc_table("| task | method | seeds | final return (mean ± std) | raw final-phase std |")
     shown = {(task, label.split(" ")[0]): (int(seeds), cell) for task, label, seeds, cell, *_ in rows}
     assert len(shown) == len(rows), "a (task, method) appears twice in the paper-scale table"
     assert shown == finals
