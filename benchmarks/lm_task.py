@@ -13,7 +13,9 @@ Methods: ``trl-ppo`` (TRL's PPOTrainer, constant clip), ``ppobr-ppo`` / ``ppobr-
 ``dapo``, symmetric clip 0.2), ``dapo`` (DAPO's clip-higher, ``epsilon = 0.2``,
 ``epsilon_high = 0.28``), ``gspo`` (sequence-level ratio, ``loss_type = "grpo"``, ``epsilon =
 3e-4``, ``epsilon_high = 4e-4``), ``grpo-ppobr`` / ``grpo-ppobr-token`` (GRPOBRTrainer, scalar /
-per-token PPO-BR on the ``grpo`` setting). Every method starts from the same warmed-up tiny
+per-token PPO-BR on the ``grpo`` setting), ``grpo-wide`` (a constant clip at 0.276, PPO-BR's
+starting threshold). ``--task pretrained`` runs benchmarks/lm_pretrained.py (SmolLM2-135M-Instruct).
+Every method starts from the same warmed-up tiny
 GPT-2 and is fed the same reward function. PPO and GRPO see the same number of completions per
 iteration (16), and GRPO runs 2 passes per batch so its clip is active (GRPO with beta = 0,
 TRL's default: no reference model; PPO keeps its KL penalty of 0.02).
@@ -43,8 +45,8 @@ from pathlib import Path
 from typing import Any
 
 METHODS = ("trl-ppo", "ppobr-ppo", "ppobr-ppo-token", "grpo", "dapo", "gspo", "grpo-ppobr",
-           "grpo-ppobr-token")
-GRPO_FAMILY = ("grpo", "dapo", "gspo", "grpo-ppobr", "grpo-ppobr-token")
+           "grpo-ppobr-token", "grpo-wide")
+GRPO_FAMILY = ("grpo", "dapo", "gspo", "grpo-ppobr", "grpo-ppobr-token", "grpo-wide")
 NORMALISERS = ("initial", "log_vocab")
 # The published settings of each GRPO-family variant (TRL's GRPOConfig fields).
 GRPO_SETTINGS: dict[str, dict[str, Any]] = {
@@ -54,6 +56,9 @@ GRPO_SETTINGS: dict[str, dict[str, Any]] = {
              "epsilon_high": 4e-4},
     "grpo-ppobr": {},
     "grpo-ppobr-token": {},
+    # a constant clip at PPO-BR's starting threshold, eps0 (1 + lambda1) = 0.276: the control
+    # for "PPO-BR only widens the clip" (its threshold stays within 0.2-0.276)
+    "grpo-wide": {"epsilon": 0.276},
 }
 BATCH = 16
 
@@ -292,9 +297,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--grpo-epochs", type=int, default=2, help="GRPO's num_iterations over each batch")
     p.add_argument("--grpo-minibatches", type=int, default=1,
                    help="GRPO optimizer steps per pass over a batch (steps_per_generation)")
-    p.add_argument("--task", default="add1", choices=("add1", "add2", "rlhf"),
+    p.add_argument("--task", default="add1", choices=("add1", "add2", "rlhf", "pretrained"),
                    help="add1: one-digit addition mod 10; add2: two-digit addition, graded credit; "
-                        "rlhf: add2 against a learned reward model (benchmarks/rlhf_task.py)")
+                        "rlhf: add2 against a learned reward model (benchmarks/rlhf_task.py); "
+                        "pretrained: chat arithmetic on SmolLM2-135M-Instruct (benchmarks/lm_pretrained.py)")
     p.add_argument("--probe-every", type=int, default=10,
                    help="rlhf only: iterations between proxy / gold / KL probes")
     p.add_argument("--learning-rate", type=float, default=None,
@@ -308,6 +314,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--entropy-normaliser", default="initial", choices=NORMALISERS,
                    help="PPO-BR's token-entropy normaliser: the first rollout's mean entropy, or log V")
     args = p.parse_args(argv)
+    if args.task == "pretrained":
+        from benchmarks.lm_pretrained import run as run_pretrained
+
+        print(json.dumps(run_pretrained(args.method, args.iterations, args.seed, args.run_dir)))
+        return 0
     if args.task == "rlhf":
         from benchmarks.rlhf_task import run as run_rlhf
 

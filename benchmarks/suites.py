@@ -153,6 +153,9 @@ LM_METHODS = {
                role="treatment", versus=("grpo", "dapo", "gspo")),
         Method("grpo-ppobr-token", "lm", ("--method", "grpo-ppobr-token"),
                "GRPO with a per-token PPO-BR threshold", role="treatment", versus=("grpo", "dapo", "gspo")),
+        # a constant clip at PPO-BR's starting threshold (0.276): is PPO-BR more than a wider clip?
+        Method("grpo-wide", "lm", ("--method", "grpo-wide"), "GRPO with a constant clip of 0.276",
+               role="alternative", versus=("grpo",)),
         Method("grpo-ppobr-token-logv", "lm", ("--method", "grpo-ppobr-token", "--entropy-normaliser", "log_vocab"),
                "GRPO + per-token PPO-BR, entropy normalised by log V instead of the initial entropy",
                role="ablation", versus=("grpo", "grpo-ppobr-token")),
@@ -271,6 +274,12 @@ TASKS: dict[str, Task] = {t.name: t for t in [
          {"smoke": 1, "small": 1, "paper": 3},
          ("--task", "add2", "--warmup-steps", "600", "--temperature", "1.0", "--disable-dropout",
           "--pad-vocab", "32000")),
+    # lm-pretrained: SmolLM2-135M-Instruct (the model PyPI ships; ppobr_trl.load_pretrained),
+    # chat-formatted addition with operands 10-30, held-out exact accuracy before and after
+    # (benchmarks/lm_pretrained.py). An iteration is one generation batch; GRPO reuses each for
+    # 2 passes so its clip acts. small: 30 iterations, about 25-45 min a run on 2 shared cores.
+    Task("lm-pretrained", "lm", "ppobr_trl.chat_arith", {"smoke": 1, "small": 30, "paper": 100},
+         {"smoke": 1, "small": 3, "paper": 5}, ("--task", "pretrained")),
 ]}
 
 
@@ -329,6 +338,11 @@ SUITES: dict[str, Suite] = {s.name: s for s in [
           "language models, a task that separates methods: TRL PPO, PPO-BR PPO (scalar, token), "
           "GRPO, DAPO clip-higher, GSPO, GRPO + PPO-BR (scalar, token)"),
 ]}
+SUITES["lm-pretrained"] = Suite(
+    "lm-pretrained", ("lm-pretrained",),
+    {"lm": ("grpo", "grpo-ppobr", "grpo-ppobr-token", "dapo", "grpo-wide", "trl-ppo", "ppobr-ppo")},
+    "a real pretrained instruct model (SmolLM2-135M-Instruct): GRPO, GRPO + PPO-BR (scalar, token), "
+    "DAPO, GRPO with a constant 0.276 clip, TRL PPO and PPO + PPO-BR; held-out exact accuracy")
 SUITES["all"] = Suite("all", SUITES["paper"].tasks + SUITES["marl"].tasks + SUITES["lm"].tasks,
                       {"gym": _ALL_GYM, "marl": tuple(MARL_METHODS), "lm": tuple(LM_METHODS)},
                       "everything")

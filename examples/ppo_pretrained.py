@@ -29,7 +29,7 @@ from trl.experimental.ppo import PPOConfig
 from ppobr.schedules import parse_schedule
 from ppobr_trl import PPOBRTrainer, RewardFunctionModel, load_pretrained
 from ppobr_trl.chat_arith import correct_reward, evaluate, format_reward, ppo_dataset, problems
-from ppobr_trl.pretrained import display_name
+from ppobr_trl.pretrained import display_name, value_model_for
 
 
 def parse(argv: list[str] | None = None) -> argparse.Namespace:
@@ -70,23 +70,6 @@ def lora_config(task_type: str | None):
                                       "down_proj"])
 
 
-def critic_for(policy, lora: bool):
-    """A value model with the policy's backbone (a copy) and a fresh scalar head."""
-    from transformers import AutoModelForSequenceClassification
-
-    config = copy.deepcopy(policy.config)
-    config.num_labels = 1
-    value = AutoModelForSequenceClassification.from_config(config, dtype=policy.dtype)
-    value.model.load_state_dict(policy.model.state_dict())
-    if lora:
-        from peft import get_peft_model
-
-        # adapters on the backbone only; TRL reads the backbone through `base_model_prefix`
-        # ("model") and the head through `.score`, which stays a plain, trained Linear
-        value.model = get_peft_model(value.model, lora_config(None))
-    return value
-
-
 def main(argv: list[str] | None = None) -> dict:
     args = parse(argv)
     torch.set_num_threads(args.torch_threads)
@@ -108,7 +91,7 @@ def main(argv: list[str] | None = None) -> dict:
         return [c + w * f for c, f in zip(correct_reward(prompts, completions),
                                           format_reward(prompts, completions), strict=True)]
 
-    value = critic_for(policy, args.lora)
+    value = value_model_for(policy, lora_config(None) if args.lora else None)
     ref = None if args.lora else copy.deepcopy(policy)
     lr = args.learning_rate if args.learning_rate is not None else (3e-4 if args.lora else 1e-5)
     t1 = time.time()

@@ -22,7 +22,8 @@ and the logged metrics after training against the parent, same seed). Metrics TR
 ``policy/entropy_avg`` and ``val/ratio`` average over every response position, padding
 included); PPO-BR's own are ``epsilon`` (scalar mode) or ``epsilon_mean|min|max`` (token mode)
 ``rollout_entropy`` (mean entropy of the sampling distribution over real response tokens,
-the schedule's input), and ``clip_fraction/on_policy`` / ``clip_fraction/off_policy``
+the schedule's input), ``rollout_tokens`` (real response tokens generated this iteration),
+and ``clip_fraction/on_policy`` / ``clip_fraction/off_policy``
 (``policy/clipfrac_avg`` split: the iteration's first optimizer step, where the ratio is 1,
 and every later one, where the clip can act). TRL's reporting integrations (TensorBoard, W&B) prefix training logs
 with ``train/``, so dashboards show ``train/epsilon``.
@@ -439,6 +440,7 @@ class PPOBRTrainer(PPOTrainer):  # type: ignore[misc,valid-type]
             "lr": self.lr_scheduler.get_last_lr()[0],
             "episode": self.state.episode,
             "rollout_entropy": self._last_entropy,
+            "rollout_tokens": float(acc.gather_for_metrics(valid.sum()).sum().item()),
         }
         if isinstance(epsilon, torch.Tensor):
             e = epsilon[valid] if bool(valid.any()) else epsilon.reshape(-1)

@@ -36,7 +36,8 @@ from typing import Any
 
 import torch
 
-__all__ = ["PACKAGED", "PackagedModel", "load_pretrained", "cache_root", "packaged_gguf"]
+__all__ = ["PACKAGED", "PackagedModel", "load_pretrained", "cache_root", "packaged_gguf", "value_model_for",
+           "display_name"]
 
 
 @dataclass(frozen=True)
@@ -172,3 +173,28 @@ def display_name(name_or_path: str | os.PathLike[str]) -> str:
     """The model's own name for a packaged one, else the folder's name."""
     key = str(name_or_path).lower()
     return PACKAGED[key].display if key in PACKAGED else Path(name_or_path).name
+
+
+def value_model_for(policy: Any, lora_config: Any = None) -> Any:
+    """A critic for TRL's PPO: a sequence-classification model (one label) of the policy's
+    architecture whose backbone starts as a copy of the policy's, with a fresh value head.
+
+    ``lora_config`` (a ``peft.LoraConfig`` without a task type): LoRA adapters on the copied
+    backbone only. TRL reads a critic through ``base_model_prefix`` (the backbone) and ``.score``
+    (the head), so the adapters wrap the backbone and the head stays a plain, fully trained
+    ``Linear``.
+    """
+    import copy
+
+    from transformers import AutoModelForSequenceClassification
+
+    config = copy.deepcopy(policy.config)
+    config.num_labels = 1
+    value = AutoModelForSequenceClassification.from_config(config, dtype=policy.dtype)
+    prefix = value.base_model_prefix
+    getattr(value, prefix).load_state_dict(getattr(policy, policy.base_model_prefix).state_dict())
+    if lora_config is not None:
+        from peft import get_peft_model
+
+        setattr(value, prefix, get_peft_model(getattr(value, prefix), lora_config))
+    return value
