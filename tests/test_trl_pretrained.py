@@ -230,3 +230,29 @@ def test_grpo_br_trains_lora_adapters_on_a_loaded_model(saved_llama, tmp_path):
         torch.testing.assert_close(base[k], v, rtol=0, atol=0)
     moved = [n for n, p in peft_model.named_parameters() if "lora_B" in n and p.abs().sum() > 0]
     assert moved
+
+
+# ------------------------------------------------------------------------------ the suite's report
+def test_lm_pretrained_report_reads_every_finished_run(tmp_path):
+    import json
+
+    from benchmarks import lm_pretrained
+
+    def write(method, seed, before, after, clip):
+        d = tmp_path / "runs" / "lm-pretrained" / method / f"seed{seed}"
+        d.mkdir(parents=True)
+        (d / "result.json").write_text(json.dumps({
+            "method": method, "seed": seed, "before": {"greedy": before, "sampled": 0.1, "format": 0.0},
+            "after": {"greedy": after, "sampled": 0.2, "format": 0.5}, "wall_s": 100.0, "tokens": 1000.0,
+            "clip_fraction_off_policy": clip, "epsilon_range": [0.2, 0.276]}))
+
+    for seed, (a, b) in enumerate([(0.3, 0.4), (0.3, 0.35), (0.3, 0.25)], start=1):
+        write("grpo", seed, a, b, 0.01)
+        write("grpo-ppobr", seed, a, b + 0.05, 0.02)
+    (tmp_path / "runs" / "lm-pretrained" / "dapo" / "seed1").mkdir(parents=True)  # unfinished
+    data = lm_pretrained.collect(tmp_path)
+    assert set(data["methods"]) == {"grpo", "grpo-ppobr"}
+    text = lm_pretrained.report(tmp_path)
+    assert "| grpo | 3 | 0.300 ± 0.000 → 0.333 ± 0.076 |" in text
+    assert "| 2/3 |" in text  # greedy rose on 2 of 3 seeds
+    assert "grpo-ppobr − grpo, greedy after, paired over 3 seeds: +0.050 (3/3 higher)" in text
