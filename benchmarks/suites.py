@@ -111,6 +111,20 @@ GYM_METHODS = {
                role="alternative", versus=("ppo",)),
         Method("kl-ppo", "gym", ("--schedule", "kl"), "adaptive KL penalty, no clipping",
                role="alternative", versus=("ppo",)),
+        # beyond PPO-BR: does any adaptive trust-region rule beat a well-chosen constant clip?
+        # the constants make "the best constant" a measured grid: 0.1, 0.2 (ppo), 0.276 (ppo-wide), 0.3
+        Method("ppo-0.1", "gym", ("--schedule", "constant:epsilon=0.1"), "control: PPO, constant epsilon = 0.1",
+               role="control", versus=("ppo",)),
+        Method("ppo-0.3", "gym", ("--schedule", "constant:epsilon=0.3"), "control: PPO, constant epsilon = 0.3",
+               role="control", versus=("ppo",)),
+        Method("kl-target", "gym", ("--schedule", "kl-target"),
+               "epsilon x/÷ 1.5 to hold the approx KL near 0.01 (rl_games' lr rule, on the clip)",
+               role="alternative", versus=("ppo", "ppo-0.1", "ppo-wide", "ppo-0.3")),
+        Method("clip-higher", "gym", ("--schedule", "clip-higher"), "DAPO's clip-higher, 0.2 / 0.28",
+               role="alternative", versus=("ppo", "ppo-0.1", "ppo-wide", "ppo-0.3")),
+        Method("dual-clip", "gym", ("--objective", "dual-clip", "--schedule", "constant"),
+               "dual-clip PPO (Ye et al. 2020), c = 3, constant epsilon = eps0",
+               role="alternative", versus=("ppo", "ppo-0.1", "ppo-wide", "ppo-0.3")),
         # the open-point sweep: PPO-BR's reward-term temperature tau and smoothing window k,
         # every pair spelled out (the default has moved once; the sweep's names never do)
         *[Method(f"ppobr-tau{tau:g}-w{w}", "gym", ("--schedule", f"ppobr:temperature={tau:g},window={w}"),
@@ -132,6 +146,14 @@ MARL_METHODS = {
                "MAPPO, one PPO-BR threshold for the team", role="treatment", versus=("mappo",)),
         Method("mappo-ppobr-per-agent", "marl", ("--algo", "mappo", "--schedule", "ppobr", "--per-agent"),
                "MAPPO, one PPO-BR threshold per agent", role="treatment", versus=("mappo",)),
+        # beyond PPO-BR. clip-higher's thresholds are constants, so per agent it is the shared rule
+        # exactly; kl-target per agent steers each agent's clip by its own samples' KL
+        *[Method(f"{algo}-{rule}-{how}", "marl", ("--algo", algo, "--schedule", rule, f"--{flag}"),
+                 f"{algo.upper()}, {rule}, {'one threshold per agent' if how == 'per-agent' else 'one for the team'}",
+                 role="alternative", versus=(algo,))
+          for algo in ("ippo", "mappo") for rule in ("kl-target", "clip-higher")
+          for how, flag in (("shared", "no-per-agent"), ("per-agent", "per-agent"))
+          if not (rule == "clip-higher" and how == "per-agent")],
     ]
 }
 LM_METHODS = {
@@ -293,7 +315,11 @@ class Suite:
 
 
 SWEEP_METHODS = ("ppo", *(m for m in GYM_METHODS if m.startswith("ppobr-tau")))
-_ALL_GYM = tuple(m for m in GYM_METHODS if m not in SWEEP_METHODS[1:])
+MARL_PPOBR = tuple(m for m in MARL_METHODS if m in ("ippo", "mappo") or "-ppobr-" in m)
+"""The multi-agent methods of the paper's question: constant vs shared vs per-agent PPO-BR."""
+TRUST_REGION = ("ppo-0.1", "ppo-0.3", "kl-target", "clip-higher", "dual-clip")
+"""Beyond PPO-BR: the trust-region rules and the constants that make the best constant a grid."""
+_ALL_GYM = tuple(m for m in GYM_METHODS if m not in SWEEP_METHODS[1:] and m not in TRUST_REGION)
 SUITES: dict[str, Suite] = {s.name: s for s in [
     Suite("paper", ("CartPole-v1", "LunarLander-v3", "Hopper-v5", "HalfCheetah-v5", "Walker2d-v5",
                     "Humanoid-v5", "Pong"),
@@ -304,15 +330,19 @@ SUITES: dict[str, Suite] = {s.name: s for s in [
           "PPO-BR's open points: tau in (0.05, 0.2, 0.5, 1) x window in (5, 10, 20), and PPO"),
     Suite("paper-mujoco", ("Hopper-v5", "Walker2d-v5", "HalfCheetah-v5", "Humanoid-v5"),
           {"gym": ("ppo", "ppobr-plateau", "ppo-wide", "ppobr-progress", "entropy-only", "reward-only",
-                   "anneal", "kl-ppo")},
+                   "anneal", "kl-ppo", "ppo-0.1", "ppo-0.3", "kl-target", "clip-higher", "dual-clip")},
           "the paper's MuJoCo tasks at 1M steps (--scale paper): the headline methods with --seeds 10, "
-          "the rest with --seeds 3, into one results directory"),
+          "the rest with --seeds 3, into one results directory; the trust-region rules and the "
+          "constants 0.1 / 0.3 with --seeds 10"),
+    Suite("trust-region", ("CartPole-v1", "Hopper-v5"), {"gym": ("ppo", "ppo-wide", *TRUST_REGION)},
+          "beyond PPO-BR, small scale: kl-target, clip-higher, dual-clip against the constant grid "
+          "0.1, 0.2, 0.276, 0.3 (the paper scale runs in paper-mujoco)"),
     Suite("humanoid-v4", ("Humanoid-v4",), {"gym": ("ppo",)},
           "PPO on Humanoid-v4 at 1M steps, 3 seeds (--scale paper --seeds 3): beside CleanRL's "
           "published v4 716 +- 49, is the Humanoid-v5 gap the env version or ours?"),
     Suite("learning", ("CartPole-v1", "Hopper-v5"), {"gym": ("ppo", "ppobr-plateau")},
           "ppobr vs CleanRL's reference returns (use with --scale paper: 500k / 1M steps)"),
-    Suite("marl", ("simple_spread", "multiwalker"), {"marl": tuple(MARL_METHODS)},
+    Suite("marl", ("simple_spread", "multiwalker"), {"marl": MARL_PPOBR},
           "multi-agent: constant vs shared vs per-agent PPO-BR, IPPO and MAPPO"),
     Suite("marl-paper", ("simple_speaker_listener", "knights_archers_zombies", "simple_spread"),
           {"marl": tuple(MARL_METHODS)},

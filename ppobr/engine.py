@@ -21,7 +21,7 @@ import torch
 
 from ppobr import fast
 from ppobr.errors import TrainingDivergedError
-from ppobr.functional import clip_outside, member_mean, value_error
+from ppobr.functional import clip_outside, kl_estimate, member_mean, value_error
 from ppobr.learners import EagerLearner
 from ppobr.objectives import Objective
 
@@ -95,7 +95,9 @@ class MemberUpdate:
     nonfinite: tuple[float, float, float] | None = None
     clip_fraction_per: list[float] | None = None
     """With samples that have a trailing axis (one entry per agent): the clip fraction of each
-    entry over the epochs (the clipped objective only)."""
+    entry over the epochs (the clipped objectives only)."""
+    approx_kl_per: list[float] | None = None
+    """The same for the approximate KL (what a per-agent kl-target schedule steers by)."""
 
 
 _STATS = ("policy_loss", "value_loss", "entropy_loss", "approx_kl", "clip_fraction")
@@ -127,6 +129,7 @@ class _Tally:
         self.epoch_steps = torch.zeros(K)
         self.total_per = torch.zeros(K, *entries) if entries is not None else None
         self.count_per = torch.zeros_like(self.total_per) if entries is not None else None
+        self.kl_per = torch.zeros_like(self.total_per) if entries is not None else None
 
     def add(self, terms: torch.Tensor, approx_kl: torch.Tensor, w: torch.Tensor | None) -> None:
         if w is None:  # every member stepped
@@ -143,12 +146,14 @@ class _Tally:
     @torch.no_grad()
     def add_per_entry(self, new_logp: torch.Tensor, old_logp: torch.Tensor, coef: torch.Tensor,
                       coef_high: torch.Tensor, mask: torch.Tensor | None, w: torch.Tensor | None) -> None:
-        ratio = (new_logp.detach() - old_logp).exp()
+        log_ratio = new_logp.detach() - old_logp
+        ratio = log_ratio.exp()
         outside = clip_outside(ratio, 1.0 - coef, 1.0 + coef_high)
         m = torch.ones_like(outside) if mask is None else mask.to(outside.dtype)
         if w is not None:
             m = m * w.view(-1, *([1] * (m.dim() - 1)))
         self.total_per += (outside * m).sum(1)
+        self.kl_per += (kl_estimate(ratio, log_ratio) * m).sum(1)
         self.count_per += m.sum(1)
 
     def end_epoch(self, live: torch.Tensor, target_kl: float | None) -> torch.Tensor:
@@ -164,11 +169,15 @@ class _Tally:
         K = self.count.shape[0]
         means = (self.total / self.count.clamp(min=1)).tolist()
         counts = self.count.tolist()
-        per = None if self.total_per is None else \
-            (self.total_per / self.count_per.clamp(min=1)).reshape(K, -1).tolist()
+        per = kl = None
+        if self.total_per is not None:
+            n = self.count_per.clamp(min=1)
+            per = (self.total_per / n).reshape(K, -1).tolist()
+            kl = (self.kl_per / n).reshape(K, -1).tolist()
         return [failed[k] if failed[k] is not None else MemberUpdate(
             {name: means[i][k] if counts[k] else None for i, name in enumerate(_STATS)},
-            clip_fraction_per=per[k] if per is not None and counts[k] else None) for k in range(K)]
+            clip_fraction_per=per[k] if per is not None and counts[k] else None,
+            approx_kl_per=kl[k] if kl is not None and counts[k] else None) for k in range(K)]
 
 
 def update_members(
@@ -293,5 +302,5 @@ def update_epochs(
     if res.nonfinite is not None:
         raise on_nonfinite(*res.nonfinite)
     if res.clip_fraction_per is not None:
-        return {**res.stats, "clip_fraction_per": res.clip_fraction_per}
+        return {**res.stats, "clip_fraction_per": res.clip_fraction_per, "approx_kl_per": res.approx_kl_per}
     return res.stats

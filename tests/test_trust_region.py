@@ -197,3 +197,15 @@ def test_sb3_callback_feeds_kl_target_and_refuses_an_asymmetric_clip():
     # target) widens epsilon at every step
     assert cb.history[:3] == pytest.approx([0.2, 0.2, 0.3]) and cb.history[-1] == 0.5
     assert 0 < cb.schedule.diagnostics()["kl"] < 0.25
+
+
+def test_per_agent_kl_target_reads_each_agents_own_kl():
+    m = MARLTrainer(MARLConfig(env="ppobr.marl.toy", schedule="kl-target:target=0.001", per_agent=True, seed=1,
+                               env_kwargs='{"n_actions": [2, 5], "obs_dims": [3, 7]}', total_timesteps=4 * 64,
+                               num_envs=2, num_steps=32, num_minibatches=2, update_epochs=4, **QUIET))
+    rows = m.train()
+    m.close()
+    for prev, row in zip(rows, rows[1:]):
+        for a in m.spec.agents:
+            assert row[f"epsilon_kl/{a}"] == pytest.approx(prev[f"approx_kl/{a}"])
+    assert any(r[f"approx_kl/{m.spec.agents[0]}"] != r[f"approx_kl/{m.spec.agents[1]}"] for r in rows)

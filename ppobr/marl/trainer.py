@@ -217,6 +217,16 @@ class MARLTrainer(BaseTrainer):
             vals = vals * self.spec.num_agents
         return torch.tensor(vals, dtype=torch.float32)
 
+    def _agent_diag(self, i: int, team: dict[str, float | None]) -> dict[str, float | None]:
+        """Agent ``i``'s own approx KL and clip fraction of the last update (the team's when the
+        update did not measure them per agent, as KL-PPO's does not)."""
+        out = dict(team)
+        for key in ("approx_kl", "clip_fraction"):
+            per = self.last_diag.get(f"{key}_per_agent")
+            if per is not None and per[i] is not None:
+                out[key] = per[i]
+        return out
+
     def epsilons_high(self) -> torch.Tensor | None:
         """[A] the upper thresholds, where any schedule clips asymmetrically (clip-higher); else None."""
         pairs = [thresholds(s) for s in self.schedules]
@@ -302,11 +312,13 @@ class MARLTrainer(BaseTrainer):
         returns_by_agent = {a: [ep.returns[a] for ep in episodes if a in ep.returns] for a in spec.agents}
         diag = {"approx_kl": self.last_diag.get("approx_kl"), "clip_fraction": self.last_diag.get("clip_fraction")}
         if cfg.per_agent:
-            # an agent absent for the whole rollout gets None: it keeps its threshold
+            # an agent absent for the whole rollout gets None: it keeps its threshold; each agent's
+            # schedule reads its own samples' KL and clip fraction of the last update
             signals = [None if agent_steps[i] == 0 else TrainingSignals(
                 iteration=self.iteration, progress=progress, entropy=float(ent_agent[i]),
                 max_entropy=spec.max_entropy(i), action_dims=spec.action_dims[i],
-                episode_returns=tuple(returns_by_agent[a]), **diag) for i, a in enumerate(spec.agents)]
+                episode_returns=tuple(returns_by_agent[a]), **self._agent_diag(i, diag))
+                for i, a in enumerate(spec.agents)]
         else:
             team_ent = float((ent_buf * alive_f).sum() / alive_f.sum().clamp(min=1))
             signals = [TrainingSignals(
@@ -391,8 +403,11 @@ class MARLTrainer(BaseTrainer):
         sched_s = work.sched_s + kl_s  # KL-PPO's extra forward pass and beta update count as the method's
         self.iteration += 1
         self.total_episodes += len(episodes)
-        self.last_diag = {"approx_kl": stats["approx_kl"], "clip_fraction": stats["clip_fraction"]}
         clip_per_agent = stats.pop("clip_fraction_per", None)  # how often each agent's clip binds
+        kl_per_agent = stats.pop("approx_kl_per", None)
+        self.last_diag = {"approx_kl": stats["approx_kl"], "clip_fraction": stats["clip_fraction"]}
+        if clip_per_agent is not None:
+            self.last_diag.update(approx_kl_per_agent=kl_per_agent, clip_fraction_per_agent=clip_per_agent)
 
         # ---- 5. the metrics row
         self.recent_returns.extend(ep.team_mean for ep in episodes)
@@ -427,6 +442,7 @@ class MARLTrainer(BaseTrainer):
             row[f"entropy/{a}"] = float(ent_agent[i]) if agent_steps[i] > 0 else None
             row[f"episode_return_mean/{a}"] = _mean(returns_by_agent[a])
             row[f"clip_fraction/{a}"] = clip_per_agent[i] if clip_per_agent is not None else None
+            row[f"approx_kl/{a}"] = kl_per_agent[i] if kl_per_agent is not None else None
         return row
 
     def close(self) -> None:
