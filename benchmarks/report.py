@@ -276,7 +276,7 @@ def _mw(x: list[float], y: list[float]) -> tuple[float | None, str]:
         return None, f"{len(x)} vs {len(y)} runs: the smallest attainable p is " \
                      f"{stats.mann_whitney_min_p(len(x), len(y)):.3f}"
     if len(set(x) | set(y)) == 1:
-        return None, "every value equal"
+        return 1.0, ""  # every value equal: the test runs and finds no difference
     return stats.mann_whitney(x, y), ""
 
 
