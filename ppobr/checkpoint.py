@@ -42,11 +42,22 @@ class CheckpointError(RuntimeError):
     """A checkpoint is missing, unreadable, corrupt or from an incompatible run."""
 
 
+def _on_cpu(x: Any) -> Any:
+    """Every tensor of a payload on the CPU, so a checkpoint loads on any device."""
+    if isinstance(x, torch.Tensor):
+        return x.detach().cpu() if x.device.type != "cpu" else x
+    if isinstance(x, dict):
+        return {k: _on_cpu(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return type(x)(_on_cpu(v) for v in x)
+    return x
+
+
 def save_checkpoint(path: str | os.PathLike[str], payload: dict[str, Any]) -> Path:
     """Atomically write ``payload`` (plus a format version) to ``path``."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    data = {"format_version": FORMAT_VERSION, **payload}
+    data = {"format_version": FORMAT_VERSION, **_on_cpu(payload)}
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as fh:

@@ -85,6 +85,8 @@ def evaluate_main(argv: Sequence[str]) -> int:
     p.add_argument("--seed", type=int, default=10_000)
     p.add_argument("--deterministic", action=argparse.BooleanOptionalAction, default=True,
                    help="act with the distribution's mode (default) or sample")
+    p.add_argument("--device", default="auto",
+                   help="auto (the CPU: one step at a time), cpu, cuda, cuda:N or mps; any run loads on any device")
     args = p.parse_args(list(argv))
     if args.episodes < 1:
         raise UsageError(f"--episodes={args.episodes} must be >= 1")
@@ -98,7 +100,7 @@ def evaluate_main(argv: Sequence[str]) -> int:
     if kind not in EVALUATORS:
         raise UsageError(f"{args.run_dir}: unknown run kind {kind!r}")
     result = _resolve(EVALUATORS[kind])(args.run_dir, episodes=args.episodes, video=args.video,
-                                        seed=args.seed, deterministic=args.deterministic)
+                                        seed=args.seed, deterministic=args.deterministic, device=args.device)
     print(json.dumps(result))
     return 0
 

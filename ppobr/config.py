@@ -13,6 +13,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import re
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -27,7 +28,7 @@ __all__ = ["TrainConfig", "cli_config", "auto_run_dir", "RESUME_IGNORED", "RESUM
            "FLAG_ALIASES"]
 
 RESUME_IGNORED = ("resume", "progress", "tensorboard", "torch_threads", "run_dir", "check_env",
-                  "extensions")
+                  "extensions", "device")
 """Fields that may differ between a run and its resumption without changing its results."""
 RESUME_EXTENDABLE = ("total_timesteps",)
 """Fields a resumption may raise: ``--resume`` with a larger budget extends the run."""
@@ -104,6 +105,10 @@ class TrainConfig:
     """Show a progress bar on stderr."""
     torch_threads: int = 1
     """torch intra-op threads (1 is fastest for small networks)."""
+    device: str = "auto"
+    """Where the networks, the batch and the updates live: auto, cpu, cuda, cuda:N or mps. auto
+    takes an accelerator for CNN policies and populations and the CPU for one small MLP run or
+    a multi-agent run; envs always step on the CPU. config.json records the resolved device."""
     extensions: Annotated[list[dict[str, Any]], tyro.conf.Suppress] = field(default_factory=list)
     """(recorded) each time --resume raised total_timesteps: the budget before and after."""
 
@@ -160,6 +165,9 @@ class TrainConfig:
                     raise self._bad(name, "use a finite number >= 0")
         if self.target_kl is not None and not (math.isfinite(self.target_kl) and self.target_kl > 0):
             raise self._bad("target_kl", "use None or a finite number > 0")
+        if not isinstance(self.device, str) or not re.fullmatch(r"auto|cpu|cuda(:\d+)?|mps",
+                                                                self.device.strip().lower()):
+            raise self._bad("device", "choose auto, cpu, cuda, cuda:N or mps")
         if self.resume and not self.run_dir:
             raise self._bad("resume", "--resume needs --run-dir pointing at the run to continue")
         if all(getattr(self, n) is not None for n in ("num_envs", "num_steps", "num_minibatches")):

@@ -122,12 +122,12 @@ class _Tally:
     epoch (for ``target_kl``), and, with a trailing sample axis, the clip fraction per entry.
     Elementwise adds round the same for every K; a reduction over a stacked axis would not."""
 
-    def __init__(self, K: int, entries: tuple[int, ...] | None) -> None:
-        self.total = torch.zeros(len(_STATS), K)
-        self.count = torch.zeros(K)
-        self.epoch_kl = torch.zeros(K)
-        self.epoch_steps = torch.zeros(K)
-        self.total_per = torch.zeros(K, *entries) if entries is not None else None
+    def __init__(self, K: int, entries: tuple[int, ...] | None, device: torch.device) -> None:
+        self.total = torch.zeros(len(_STATS), K, device=device)
+        self.count = torch.zeros(K, device=device)
+        self.epoch_kl = torch.zeros(K, device=device)
+        self.epoch_steps = torch.zeros(K, device=device)
+        self.total_per = torch.zeros(K, *entries, device=device) if entries is not None else None
         self.count_per = torch.zeros_like(self.total_per) if entries is not None else None
         self.kl_per = torch.zeros_like(self.total_per) if entries is not None else None
 
@@ -213,15 +213,16 @@ def update_members(
     K = learner.K
     n = batch["logp"].shape[1]
     mb = settings.minibatch_size
-    live = torch.ones(K, dtype=torch.bool) if active is None else active.clone()
+    dev, dtype = batch["logp"].device, batch["logp"].dtype  # the learner's device: the batch's
+    live = torch.ones(K, dtype=torch.bool, device=dev) if active is None else active.to(dev, copy=True)
     failed: list[MemberUpdate | None] = [None] * K
-    coef = coef.to(batch["logp"].dtype).unsqueeze(1)  # [K, 1, ...] broadcasts over samples
+    coef = coef.to(dev, dtype).unsqueeze(1)  # [K, 1, ...] broadcasts over samples
     if coef_high is not None:
-        coef_high = coef_high.to(batch["logp"].dtype).unsqueeze(1)
+        coef_high = coef_high.to(dev, dtype).unsqueeze(1)
     has_mask = "mask" in batch
-    rows = torch.arange(K).unsqueeze(1)
+    rows = torch.arange(K, device=dev).unsqueeze(1)
     per_entry = batch["logp"].dim() > 2 and objective.uses_epsilon
-    tally = _Tally(K, tuple(batch["logp"].shape[2:]) if per_entry else None)
+    tally = _Tally(K, tuple(batch["logp"].shape[2:]) if per_entry else None, dev)
     live_all = bool(live.all())
     # stacked MLPs with an objective the fast update covers skip autograd altogether
     use_fast = (learner.fast and fast.covers(objective) and not has_mask and not per_entry
@@ -229,7 +230,7 @@ def update_members(
     for _epoch in range(settings.update_epochs):
         if not bool(live.any()):
             break
-        perm = torch.stack([permutations[k](n) for k in range(K)])
+        perm = torch.stack([permutations[k](n) for k in range(K)]).to(dev)  # drawn on the CPU: same order anywhere
         # shuffle once per epoch, then every minibatch is a cheap contiguous slice
         shuffled = {k: t[rows, perm] for k, t in batch.items()}
         for start in range(0, n - mb + 1, mb):
@@ -296,9 +297,11 @@ def update_epochs(
     """
     learner = EagerLearner(forward, optimizer)
     coef = torch.as_tensor(objective.coefficient(epsilon), dtype=torch.float32).unsqueeze(0)
+    dev = batch["logp"].device
     high = None if epsilon_high is None else torch.as_tensor(epsilon_high, dtype=torch.float32).unsqueeze(0)
     (res,) = update_members({k: t.unsqueeze(0) for k, t in batch.items()}, learner, objective=objective,
-                            coef=coef, settings=settings, permutations=[permutation], coef_high=high)
+                            coef=coef.to(dev), settings=settings, permutations=[permutation],
+                            coef_high=None if high is None else high.to(dev))
     if res.nonfinite is not None:
         raise on_nonfinite(*res.nonfinite)
     if res.clip_fraction_per is not None:

@@ -52,7 +52,7 @@ def clip_grad_norm(params: Sequence[torch.Tensor], max_norm: float) -> None:
 class StackedActorCritic:
     """The parameters of K identically shaped MLP actor-critics as one ``[K, P]`` leaf."""
 
-    def __init__(self, nets: Sequence[nn.Module]) -> None:
+    def __init__(self, nets: Sequence[nn.Module], device: str | torch.device = "cpu") -> None:
         if not nets:
             raise ValueError("a population needs at least one member")
         self.names: list[str] = [n for n, _ in nets[0].named_parameters()]
@@ -67,7 +67,7 @@ class StackedActorCritic:
         self.discrete = bool(nets[0].discrete)
         with torch.no_grad():
             flat = torch.stack([torch.cat([p.detach().reshape(-1) for p in net.parameters()]) for net in nets])
-        self.flat = flat.requires_grad_(True)
+        self.flat = flat.to(device).requires_grad_(True)
         self.nets = list(nets)
         for k, net in enumerate(nets):
             self.bind(k, net)
@@ -161,8 +161,9 @@ class StackedAdam:
             a = on.to(g.dtype)
             self.exp_avg.lerp_(g, a * (1 - b1))
             self.exp_avg_sq.lerp_(g * g, a * (1 - b2))
-        denom = (self.exp_avg_sq.sqrt() / torch.tensor(bc2_sqrt).unsqueeze(1)).add_(self.eps)
-        self.param.addcdiv_(self.exp_avg * torch.tensor(step_size).unsqueeze(1), denom, value=-1.0)
+        dev = self.param.device
+        denom = (self.exp_avg_sq.sqrt() / torch.tensor(bc2_sqrt, device=dev).unsqueeze(1)).add_(self.eps)
+        self.param.addcdiv_(self.exp_avg * torch.tensor(step_size, device=dev).unsqueeze(1), denom, value=-1.0)
 
     # ---- one member's state in torch.optim.Adam's format ------------------------------
     def member_state_dict(self, k: int, sizes: Sequence[int], shapes: Sequence[torch.Size]) -> dict[str, Any]:
@@ -170,9 +171,10 @@ class StackedAdam:
         if self.steps[k] > 0:
             m = self.exp_avg[k].split(list(sizes))
             v = self.exp_avg_sq[k].split(list(sizes))
-            for i, shape in enumerate(shapes):
+            for i, shape in enumerate(shapes):  # on the CPU: a checkpoint resumes on any device
                 state[i] = {"step": torch.tensor(float(self.steps[k])),
-                            "exp_avg": m[i].reshape(shape).clone(), "exp_avg_sq": v[i].reshape(shape).clone()}
+                            "exp_avg": m[i].reshape(shape).cpu().clone(),
+                            "exp_avg_sq": v[i].reshape(shape).cpu().clone()}
         group = {"lr": self.lr[k], "betas": self.betas, "eps": self.eps, "weight_decay": 0,
                  "amsgrad": False, "maximize": False, "foreach": None, "capturable": False,
                  "differentiable": False, "fused": None, "decoupled_weight_decay": False,
@@ -201,8 +203,8 @@ class StackedAdam:
             m.append(s["exp_avg"].reshape(-1))
             v.append(s["exp_avg_sq"].reshape(-1))
             step = float(s["step"])
-        self.exp_avg[k].copy_(torch.cat(m))
-        self.exp_avg_sq[k].copy_(torch.cat(v))
+        self.exp_avg[k].copy_(torch.cat(m).to(self.exp_avg.device))
+        self.exp_avg_sq[k].copy_(torch.cat(v).to(self.exp_avg_sq.device))
         self.steps[k] = int(step)
 
 
@@ -247,8 +249,9 @@ class StackedLearner:
     """K MLP members in one stacked network and one :class:`StackedAdam`. ``fast``: take the
     hand-written gradient of :mod:`ppobr.fast` wherever it covers the objective and the batch."""
 
-    def __init__(self, nets: Sequence[nn.Module], lr: float, fast: bool = True) -> None:
-        self.net = StackedActorCritic(nets)
+    def __init__(self, nets: Sequence[nn.Module], lr: float, fast: bool = True,
+                 device: str | torch.device = "cpu") -> None:
+        self.net = StackedActorCritic(nets, device)
         self.K = self.net.K
         self.fast = fast
         self.adam = StackedAdam(self.net.flat, lr)

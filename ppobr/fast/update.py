@@ -132,7 +132,8 @@ def _grad(net: Any, pieces, saved, g_logp, g_entropy, g_value) -> torch.Tensor:
     saved_actor, saved_critic, dist = saved
     K, B = net.K, saved_actor[0][0].shape[1]
     grads: list[torch.Tensor | None] = [None] * len(net.sizes)
-    gl = (torch.zeros(K, B) if g_logp is None else g_logp).unsqueeze(-1)
+    dev = saved_actor[0][0].device
+    gl = (torch.zeros(K, B, device=dev) if g_logp is None else g_logp).unsqueeze(-1)
     if net.discrete:
         logp_all, p, entropy, idx = dist
         # d log p(a) / d logits = onehot(a) - p;  d H / d logits = -p (log p + H)
@@ -148,7 +149,7 @@ def _grad(net: Any, pieces, saved, g_logp, g_entropy, g_value) -> torch.Tensor:
             g_logstd = g_logstd + g_entropy.sum(1, keepdim=True)
         grads[net.logstd_index] = g_logstd
     _mlp_grad(pieces, net.actor_layers, saved_actor, g_head, grads)
-    gv = torch.zeros(K, B) if g_value is None else g_value
+    gv = torch.zeros(K, B, device=dev) if g_value is None else g_value
     _mlp_grad(pieces, net.critic_layers, saved_critic, gv.unsqueeze(-1), grads)
     return torch.cat([g.reshape(K, -1) for g in grads], 1)
 

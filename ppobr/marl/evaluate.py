@@ -15,6 +15,7 @@ import numpy as np
 import torch
 
 from ppobr.checkpoint import CheckpointError, load_checkpoint, upgrade_checkpoint
+from ppobr.devices import resolve_device
 from ppobr.marl.config import MARLConfig
 from ppobr.marl.envs import describe_env, load_env_factory
 from ppobr.marl.networks import ActorCritic
@@ -38,7 +39,8 @@ class MARLPolicy:
             i = self.index[a]
             obs[0, i, : spec.obs_dims[i]] = torch.as_tensor(np.asarray(o, np.float32).reshape(-1))
         with torch.no_grad():
-            action, _, _ = self.agent.act(obs, deterministic=deterministic)
+            action, _, _ = self.agent.act(obs.to(self.agent.action_valid.device), deterministic=deterministic)
+        action = action.cpu()
         out: dict[str, Any] = {}
         for a in observations:
             i = self.index[a]
@@ -50,8 +52,8 @@ class MARLPolicy:
         return out
 
 
-def load_policy(run_dir: str | Path) -> tuple[MARLPolicy, MARLConfig]:
-    """The actor of the run's latest checkpoint, and the run's config."""
+def load_policy(run_dir: str | Path, device: str = "auto") -> tuple[MARLPolicy, MARLConfig]:
+    """The actor of the run's latest checkpoint (on ``device``; ``auto``: the CPU), and the run's config."""
     rd = RunDir(run_dir)
     data = rd.read_config()
     if data.get("kind") != "marl":
@@ -73,7 +75,7 @@ def load_policy(run_dir: str | Path) -> tuple[MARLPolicy, MARLConfig]:
         agent.load_state_dict(ck["model"])
     except RuntimeError as exc:
         raise CheckpointError(f"{rd.latest_checkpoint} does not match the run's config ({exc})") from None
-    return MARLPolicy(agent), cfg
+    return MARLPolicy(agent.to(resolve_device(device, wants_accelerator=False))), cfg
 
 
 def evaluate_policy(policy: MARLPolicy, make_env, episodes: int, seed: int,
@@ -130,9 +132,9 @@ def _write_video(frames: list[np.ndarray], directory: Path) -> None:
 
 
 def evaluate_run(run_dir: str, episodes: int = 10, video: str | None = None, seed: int = 10_000,
-                 deterministic: bool = True) -> dict[str, Any]:
+                 deterministic: bool = True, device: str = "auto") -> dict[str, Any]:
     """``ppobr evaluate`` for runs whose config.json has ``"kind": "marl"``."""
-    policy, cfg = load_policy(run_dir)
+    policy, cfg = load_policy(run_dir, device)
     kwargs = cfg.env_kwargs_dict()
     if video is not None:
         kwargs["render_mode"] = "rgb_array"

@@ -164,7 +164,7 @@ def _numpy_layers(mlp: MultiAgentMLP) -> Layers:
     first-layer bias (the id's weight rows); separate networks are stacked, with zero rows for
     the input padding and zero columns for the output padding."""
     def lin(m: nn.Linear) -> tuple[np.ndarray, np.ndarray]:
-        return m.weight.detach().numpy().T.copy(), m.bias.detach().numpy().copy()
+        return m.weight.detach().cpu().numpy().T.copy(), m.bias.detach().cpu().numpy().copy()
 
     if mlp.share:
         (w1, b1), (w2, b2), (w3, b3) = (lin(m) for m in mlp.net if isinstance(m, nn.Linear))
@@ -198,9 +198,9 @@ class NumpyActorCritic:
         self.centralized = net.centralized
         self.actor = _numpy_layers(net.actor)
         self.critic = _numpy_layers(net.critic)
-        self.valid = net.action_valid.numpy().copy()  # [A, max_action_dim]
+        self.valid = net.action_valid.cpu().numpy().copy()  # [A, max_action_dim]
         self.all_valid = bool(self.valid.all())
-        self.log_std = None if self.discrete else net.log_std.detach().numpy().copy()
+        self.log_std = None if self.discrete else net.log_std.detach().cpu().numpy().copy()
         self._index: tuple[np.ndarray, np.ndarray] | None = None
 
     @staticmethod

@@ -28,6 +28,7 @@ import numpy as np
 import torch
 
 from ppobr.base import BaseTrainer
+from ppobr.devices import resolve_device
 from ppobr.engine import LossSettings, explained_variance, update_epochs
 from ppobr.gae import compute_gae
 from ppobr.marl.config import RESUME_IGNORED, MARLConfig
@@ -137,8 +138,11 @@ class MARLTrainer(BaseTrainer):
                                     with_state=self.centralized,
                                     fresh_env_per_episode=cfg.fresh_env_per_episode,
                                     lean_aec_step=cfg.lean_aec_step)
+        # small MLPs: auto is the CPU (ppobr.devices); the rollout's numpy policy reads host weights
+        self.device = torch.device(resolve_device(cfg.device, wants_accelerator=False))
+        self.cfg = cfg = replace(cfg, device=str(self.device))  # config.json records the resolved device
         self.model = self.agent = ActorCritic(self.spec, centralized=self.centralized,
-                                              share=cfg.share_parameters, hidden=cfg.hidden_size)
+                                              share=cfg.share_parameters, hidden=cfg.hidden_size).to(self.device)
         self.optimizer = _adam(self.agent.parameters(), lr=cfg.learning_rate)
         self.value_norm = ValueNorm(A, shared=cfg.share_parameters, enabled=cfg.value_norm)
         self.objective = make_objective(cfg.objective, kl_target=cfg.kl_target, kl_beta=cfg.kl_beta,
@@ -293,19 +297,10 @@ class MARLTrainer(BaseTrainer):
         return Rollout(obs_buf, state_buf, act_buf, logp_buf, ent_buf, vnorm_buf, rew_buf, alive_buf,
                        term_buf, trunc_buf, reset_buf, boot_all, boot_buf, last_v, episodes)
 
-    def prepare(self) -> Work:
-        """The rollout, each schedule's step from its own agent's signals (or the team's), the
-        advantages and the update's batch (a sample is one env-time step, all its agents)."""
+    def _signals(self, ent_buf: torch.Tensor, alive_f: torch.Tensor, episodes: list[Any]):
+        """Each schedule's signals: one per agent (its own entropy, returns, KL and clip
+        fraction), or one for the team; and the per-agent statistics the row reports."""
         cfg, spec = self.cfg, self.spec
-        T, E, A = cfg.num_steps, cfg.num_envs, spec.num_agents
-        t_start = time.perf_counter()
-        self.anneal_learning_rate()
-        ro = self.collect()
-        (obs_buf, state_buf, act_buf, logp_buf, ent_buf, vnorm_buf, rew_buf, alive_buf, term_buf,
-         trunc_buf, reset_buf, boot_all, boot_buf, last_v, episodes) = vars(ro).values()
-
-        # ---- 2. schedules: each agent's own entropy and returns
-        alive_f = alive_buf.float()
         agent_steps = alive_f.sum((0, 1))  # [A]
         ent_agent = (ent_buf * alive_f).sum((0, 1)) / agent_steps.clamp(min=1)
         progress = self.iteration / cfg.num_iterations
@@ -326,6 +321,22 @@ class MARLTrainer(BaseTrainer):
                 max_entropy=math.log(spec.max_action_dim) if spec.discrete else None,
                 action_dims=spec.max_action_dim,
                 episode_returns=tuple(ep.team_mean for ep in episodes), **diag)]
+        return signals, agent_steps, ent_agent, returns_by_agent
+
+    def prepare(self) -> Work:
+        """The rollout, each schedule's step from its own agent's signals (or the team's), the
+        advantages and the update's batch (a sample is one env-time step, all its agents)."""
+        cfg, spec = self.cfg, self.spec
+        T, E, A = cfg.num_steps, cfg.num_envs, spec.num_agents
+        t_start = time.perf_counter()
+        self.anneal_learning_rate()
+        ro = self.collect()
+        (obs_buf, state_buf, act_buf, logp_buf, ent_buf, vnorm_buf, rew_buf, alive_buf, term_buf,
+         trunc_buf, reset_buf, boot_all, boot_buf, last_v, episodes) = vars(ro).values()
+
+        # ---- 2. schedules: each agent's own entropy and returns
+        alive_f = alive_buf.float()
+        signals, agent_steps, ent_agent, returns_by_agent = self._signals(ent_buf, alive_f, episodes)
         sched_s = self.step_schedules(signals)
         eps = self.epsilons()
 
@@ -370,6 +381,8 @@ class MARLTrainer(BaseTrainer):
                 batch["value_mask"] = value_rows.reshape(B, A)
         if state_buf is not None:
             batch["state"] = state_buf.reshape(B, -1)
+        if self.device.type != "cpu":  # GAE and the value normaliser ran on the host
+            batch = {k: v.to(self.device, non_blocking=True) for k, v in batch.items()}
 
         return Work(t_start, batch, eps, self.epsilons_high(), sched_s, ent_buf, alive_f, agent_steps, ent_agent,
                     returns_by_agent, episodes, ret, values, value_rows)

@@ -11,6 +11,7 @@ import torch
 from gymnasium import spaces
 
 from ppobr.checkpoint import CheckpointError, load_checkpoint, upgrade_checkpoint
+from ppobr.devices import resolve_device
 from ppobr.normalize import ObsNormalizer
 from ppobr.ppo.config import PPOConfig
 from ppobr.ppo.envs import is_atari, make_env
@@ -39,8 +40,9 @@ class Policy:
             batch = self.obs_norm(batch)
         elif not is_atari(self.config.env):
             batch = batch.astype(np.float32)
+        dev = next(self.net.parameters()).device
         with torch.no_grad():
-            act = self.net.act(torch.from_numpy(np.ascontiguousarray(batch)), deterministic).numpy()
+            act = self.net.act(torch.from_numpy(np.ascontiguousarray(batch)).to(dev), deterministic).cpu().numpy()
         if isinstance(self.action_space, spaces.Box):
             act = np.clip(act, self.action_space.low, self.action_space.high)
         return act[0] if single else act
@@ -51,8 +53,9 @@ def _checkpoint_path(path: str | os.PathLike[str]) -> Path:
     return p / "checkpoints" / "latest.pt" if p.is_dir() else p
 
 
-def load_policy(path: str | os.PathLike[str]) -> Policy:
-    """Load the policy from a run directory or a checkpoint file."""
+def load_policy(path: str | os.PathLike[str], device: str = "auto") -> Policy:
+    """Load the policy from a run directory or a checkpoint file, onto ``device`` (a checkpoint
+    holds CPU tensors, so any device works; ``auto``: the CPU, fastest one step at a time)."""
     ckpt_path = _checkpoint_path(path)
     ckpt = upgrade_checkpoint(load_checkpoint(ckpt_path))
     if ckpt.get("kind") != "ppo":
@@ -70,7 +73,7 @@ def load_policy(path: str | os.PathLike[str]) -> Policy:
     if ckpt["extra"].get("obs_norm"):
         obs_norm = ObsNormalizer(obs_space.shape, cfg.obs_clip)
         obs_norm.load_state_dict(ckpt["extra"]["obs_norm"])
-    return Policy(net, cfg, obs_space, act_space, obs_norm)
+    return Policy(net.to(resolve_device(device, wants_accelerator=False)), cfg, obs_space, act_space, obs_norm)
 
 
 def evaluate_policy(policy: Policy, episodes: int, seed: int, deterministic: bool = True,
@@ -100,8 +103,8 @@ def evaluate_policy(policy: Policy, episodes: int, seed: int, deterministic: boo
 
 
 def evaluate_run(run_dir: str, episodes: int = 10, video: str | None = None, seed: int = 10_000,
-                 deterministic: bool = True) -> dict[str, Any]:
-    policy = load_policy(run_dir)
+                 deterministic: bool = True, device: str = "auto") -> dict[str, Any]:
+    policy = load_policy(run_dir, device)
     returns = evaluate_policy(policy, episodes, seed, deterministic, video)
     return {
         "env": policy.config.env,

@@ -104,15 +104,15 @@ class NumpyStackedPolicy:
     def __init__(self, nets: list[MLPActorCritic]) -> None:
         def stack(attr: str) -> list[tuple[np.ndarray, np.ndarray]]:
             layers = [[m for m in getattr(net, attr) if isinstance(m, nn.Linear)] for net in nets]
-            return [(np.stack([ls[j].weight.detach().numpy().T for ls in layers]).astype(np.float64),
-                     np.stack([ls[j].bias.detach().numpy()[None] for ls in layers]).astype(np.float64))
+            return [(np.stack([ls[j].weight.detach().cpu().numpy().T for ls in layers]).astype(np.float64),
+                     np.stack([ls[j].bias.detach().cpu().numpy()[None] for ls in layers]).astype(np.float64))
                     for j in range(len(layers[0]))]
 
         self.actor = stack("actor")
         self.critic = stack("critic")
         self.discrete = nets[0].discrete
         self.logstd = None if nets[0].logstd is None else \
-            np.stack([net.logstd.detach().numpy() for net in nets]).astype(np.float64)
+            np.stack([net.logstd.detach().cpu().numpy() for net in nets]).astype(np.float64)
 
     @staticmethod
     def _forward(layers: list[tuple[np.ndarray, np.ndarray]], x: np.ndarray) -> np.ndarray:

@@ -26,6 +26,7 @@ import numpy as np
 import torch
 
 from ppobr.config import auto_run_dir
+from ppobr.devices import resolve_device
 from ppobr.engine import update_members
 from ppobr.errors import TrainingDivergedError
 from ppobr.learners import StackedLearner
@@ -74,7 +75,9 @@ class PPOPopulation:
                 self.members.append(PPOTrainer(cfg, sched, _learner="deferred"))
             self._check_shared()
             first = self.members[0].cfg
-            self.learner = StackedLearner([m.net for m in self.members], first.learning_rate, fast=first.fast_update)
+            device = resolve_device(first.device, wants_accelerator=len(self.members) > 1)
+            self.learner = StackedLearner([m.net for m in self.members], first.learning_rate, fast=first.fast_update,
+                                          device=device)
             for k, m in enumerate(self.members):
                 m.attach(self.learner, k)
             for m in self.members:

@@ -13,7 +13,7 @@ from __future__ import annotations
 import math
 import random
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -22,6 +22,7 @@ from gymnasium import spaces
 
 from ppobr.base import BaseTrainer
 from ppobr.config import RESUME_IGNORED as _SHARED_IGNORED
+from ppobr.devices import resolve_device
 from ppobr.engine import LossSettings, MemberUpdate, explained_variance, update_members
 from ppobr.errors import TrainingDivergedError
 from ppobr.gae import compute_gae
@@ -125,6 +126,9 @@ class PPOTrainer(BaseTrainer):
         self.discrete = isinstance(self.act_space, spaces.Discrete)
         self.model = self.net = build_actor_critic(self.obs_space, self.act_space, atari=self.atari,
                                                    hidden=tuple(cfg.hidden_sizes))
+        # a population resolves the device for all its members when it attaches them
+        self.device = torch.device(resolve_device(cfg.device, wants_accelerator=self.atari)) \
+            if learner == "own" else torch.device("cpu")
         self.obs_norm = ObsNormalizer(self.obs_space.shape, cfg.obs_clip) if cfg.normalize_obs else None
         self.reward_scaler = RewardScaler(cfg.num_envs, cfg.gamma, cfg.reward_clip) if cfg.normalize_reward else None
         self._init_counters()
@@ -138,18 +142,31 @@ class PPOTrainer(BaseTrainer):
     def attach(self, learner: StackedLearner | None = None, member: int = 0) -> None:
         """Give this run its learner: an MLP run is member ``member`` of a stacked ``learner``
         (a population of one when None); the Atari CNN trains eagerly with ``torch.optim.Adam``."""
+        if learner is not None:
+            self.device = learner.net.flat.device
+        self.cfg = replace(self.cfg, device=str(self.device))  # config.json records the resolved device
         if isinstance(self.net, MLPActorCritic):
-            self.learner = StackedLearner([self.net], self.cfg.learning_rate, fast=self.cfg.fast_update) \
-                if learner is None else learner
+            self.learner = StackedLearner([self.net], self.cfg.learning_rate, fast=self.cfg.fast_update,
+                                          device=self.device) if learner is None else learner
             self.member = member
             self.optimizer = self.learner.optimizers[member]
             self.optimizer.param_groups[0]["lr"] = self.cfg.learning_rate
         else:
             if learner is not None:
                 raise ValueError("populations need MLP policies; the Atari CNN trains one run per process")
+            self.net.to(self.device)
             self.optimizer = torch.optim.Adam(self.net.parameters(), lr=self.cfg.learning_rate, eps=1e-5)
             net = self.net
             self.learner = EagerLearner(lambda mb: net.evaluate(mb["obs"], mb["act"]), self.optimizer)
+
+    def to_device(self, x: np.ndarray) -> torch.Tensor:
+        """A host array as a tensor on the run's device: one copy, from pinned memory on CUDA."""
+        t = torch.from_numpy(np.ascontiguousarray(x))
+        if self.device.type == "cpu":
+            return t
+        if self.device.type == "cuda":
+            t = t.pin_memory()
+        return t.to(self.device, non_blocking=True)
 
     def permutation(self, n: int) -> torch.Tensor:
         """This run's minibatch order for one epoch (its own generator, so a run draws the same
@@ -196,8 +213,8 @@ class PPOTrainer(BaseTrainer):
                 step = policy.step(self.next_obs[None], [self.rng])[0]
             else:
                 with torch.no_grad():
-                    a, lp, v, e = self.net.act_value(torch.from_numpy(self.next_obs))
-                step = (a.numpy(), lp.numpy(), v.numpy(), e.numpy())
+                    a, lp, v, e = self.net.act_value(self.to_device(self.next_obs))
+                step = (a.cpu().numpy(), lp.cpu().numpy(), v.cpu().numpy(), e.cpu().numpy())
             self.rollout_step(state, t, *step)
         last = self._value(self.next_obs) if policy is None else policy.value(self.next_obs[None])[0]
         return self.rollout_end(state, last)
@@ -256,7 +273,7 @@ class PPOTrainer(BaseTrainer):
 
     def _value(self, obs: np.ndarray) -> np.ndarray:
         with torch.no_grad():
-            return self.net.value(torch.from_numpy(obs)).numpy()
+            return self.net.value(self.to_device(obs)).cpu().numpy()
 
     # ---- one PPO iteration -----------------------------------------------------------
     def update(self, work: IterationWork) -> MemberUpdate:
@@ -303,12 +320,12 @@ class PPOTrainer(BaseTrainer):
                                buf.truncated, cfg.gamma, cfg.gae_lambda)
         B = cfg.batch_size
         batch = {
-            "obs": torch.from_numpy(buf.obs.reshape(B, *self.obs_space.shape)),
-            "act": torch.from_numpy(buf.actions.reshape(B, *buf.actions.shape[2:])),
-            "logp": torch.from_numpy(buf.logprobs.reshape(B)),
-            "value": torch.from_numpy(buf.values.reshape(B)),
-            "adv": torch.from_numpy(adv.reshape(B).astype(np.float32)),
-            "ret": torch.from_numpy(ret.reshape(B).astype(np.float32)),
+            "obs": self.to_device(buf.obs.reshape(B, *self.obs_space.shape)),
+            "act": self.to_device(buf.actions.reshape(B, *buf.actions.shape[2:])),
+            "logp": self.to_device(buf.logprobs.reshape(B)),
+            "value": self.to_device(buf.values.reshape(B)),
+            "adv": self.to_device(adv.reshape(B).astype(np.float32)),
+            "ret": self.to_device(ret.reshape(B).astype(np.float32)),
         }
         low, high = thresholds(self.schedule)
         return IterationWork(t0=t0, prepare_s=time.perf_counter() - t0, buf=buf, episodes=episodes,

@@ -1,0 +1,113 @@
+"""``--device``: auto's rule, the one-line refusal of a device this machine lacks, the resolved
+device in config.json, and checkpoints that hold CPU tensors so that a run resumes anywhere.
+On a CPU-only machine the device path runs with device "cpu"; ``python -m benchmarks.device_check``
+is the check for a machine with an accelerator."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+import torch
+
+from ppobr.checkpoint import load_checkpoint, save_checkpoint
+from ppobr.devices import available_devices, resolve_device
+from ppobr.marl import MARLConfig, MARLTrainer
+from ppobr.ppo import PPOConfig, PPOTrainer, load_policy
+
+QUIET = dict(progress=False, tensorboard=False)
+NO_CUDA = not torch.cuda.is_available()
+
+
+def test_auto_takes_an_accelerator_only_where_it_pays():
+    have = available_devices()
+    assert have[0] == "cpu"
+    assert resolve_device("auto", wants_accelerator=False) == "cpu"
+    accel = next((d for d in ("cuda", "mps") if d in have), "cpu")
+    assert resolve_device("auto", wants_accelerator=True) == accel
+    assert resolve_device(" CPU ", wants_accelerator=True) == "cpu"
+
+
+@pytest.mark.parametrize("bad, needle", [("gpu", "invalid"), ("cuda:x", "invalid")])
+def test_a_malformed_device_is_refused(bad, needle):
+    with pytest.raises(ValueError, match=needle):
+        resolve_device(bad, wants_accelerator=False)
+    with pytest.raises(ValueError, match="device"):
+        PPOConfig(device=bad)
+
+
+@pytest.mark.skipif(not NO_CUDA, reason="this machine has CUDA")
+def test_a_device_this_machine_lacks_is_refused_in_one_line(tmp_path):
+    with pytest.raises(ValueError, match="not available here.*available: cpu"):
+        resolve_device("cuda", wants_accelerator=False)
+    for cmd in (["train", "--device", "cuda:0"], ["train-marl", "--env", "mpe2.simple_spread", "--device", "cuda"]):
+        res = subprocess.run([sys.executable, "-m", "ppobr.cli", *cmd], capture_output=True, text=True,
+                             cwd=tmp_path, env={**os.environ, "PPOBR_DEBUG": ""})
+        assert res.returncode == 2, res.stderr
+        lines = [ln for ln in res.stderr.strip().splitlines() if ln.strip()]
+        assert len(lines) == 1 and "not available here" in lines[0] and "available: cpu" in lines[0]
+        assert not (tmp_path / "runs").exists()
+
+
+def test_config_json_records_the_resolved_device(tmp_path):
+    tr = PPOTrainer(PPOConfig(env="CartPole-v1", total_timesteps=256, num_envs=2, num_steps=64,
+                              run_dir=str(tmp_path / "p"), **QUIET))
+    tr.train()
+    tr.close()
+    assert json.loads((tmp_path / "p" / "config.json").read_text())["device"] == "cpu"
+    m = MARLTrainer(MARLConfig(env="mpe2.simple_spread", total_timesteps=64, num_envs=2, num_steps=32,
+                               num_minibatches=2, update_epochs=1, run_dir=str(tmp_path / "m"), **QUIET))
+    m.train()
+    m.close()
+    assert json.loads((tmp_path / "m" / "config.json").read_text())["device"] == "cpu"
+
+
+def test_checkpoints_hold_cpu_tensors_and_a_run_resumes_and_evaluates_on_another_device_setting(tmp_path):
+    run = tmp_path / "r"
+    cfg = PPOConfig(env="CartPole-v1", total_timesteps=3 * 256, num_envs=2, num_steps=128, device="cpu",
+                    checkpoint_every=1, run_dir=str(run), **QUIET)
+    first = PPOTrainer(cfg)
+    first.train(max_iterations=2)
+    first.close()
+
+    def devices(x):
+        if isinstance(x, torch.Tensor):
+            yield x.device.type
+        elif isinstance(x, dict):
+            for v in x.values():
+                yield from devices(v)
+        elif isinstance(x, (list, tuple)):
+            for v in x:
+                yield from devices(v)
+
+    assert set(devices(load_checkpoint(run / "checkpoints" / "latest.pt"))) == {"cpu"}
+    resumed = PPOTrainer(PPOConfig(**{**cfg.__dict__, "device": "auto", "resume": True}))
+    assert resumed.iteration == 2
+    resumed.train()
+    resumed.close()
+    policy = load_policy(run, device="cpu")
+    assert policy.predict(torch.zeros(4).numpy()) in (0, 1)
+
+
+def test_save_checkpoint_moves_every_tensor_to_the_cpu(tmp_path, monkeypatch):
+    """A tensor on another device is saved as a CPU tensor (``.cpu()`` is what the saver calls:
+    a stand-in tensor records it, since this machine has no second device)."""
+    calls = []
+
+    class OnDevice(torch.Tensor):
+        @property
+        def device(self):
+            return torch.device("meta")
+
+        def cpu(self, *a, **k):
+            calls.append(1)
+            return torch.Tensor(self.as_subclass(torch.Tensor))
+
+    t = torch.ones(3).as_subclass(OnDevice)
+    save_checkpoint(tmp_path / "c.pt", {"model": {"w": t}, "list": [t]})
+    assert len(calls) == 2
+    back = load_checkpoint(tmp_path / "c.pt")
+    assert torch.equal(back["model"]["w"], torch.ones(3)) and type(back["model"]["w"]) is torch.Tensor
