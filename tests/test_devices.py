@@ -111,3 +111,11 @@ def test_save_checkpoint_moves_every_tensor_to_the_cpu(tmp_path, monkeypatch):
     assert len(calls) == 2
     back = load_checkpoint(tmp_path / "c.pt")
     assert torch.equal(back["model"]["w"], torch.ones(3)) and type(back["model"]["w"]) is torch.Tensor
+
+
+def test_the_device_checks_agreement_measure_finds_identical_runs_identical():
+    from benchmarks.device_check import agreement
+
+    out = agreement("cpu", 1)
+    assert set(out) == {"CartPole-v1", "Hopper-v5"}
+    assert all(v["identical"] and v["agree"] and v["max_relative_difference"] == 0.0 for v in out.values())

@@ -1,0 +1,182 @@
+"""The device check: what ``--device DEV`` does to speed and results, in one short script.
+
+    python -m benchmarks.device_check --device cuda          # at most ~8 minutes on one H100
+    python -m benchmarks.device_check --device cpu --quick   # a few minutes on a CPU (CI runs it)
+
+Measured, each in the process that runs this script (steps/s are aggregate over a population):
+
+* Hopper-v5 with CleanRL's MuJoCo settings: one run, and populations of 8 and 32 (``--quick``:
+  one run and a population of 4, fewer steps);
+* ALE/Pong-v5 (Nature CNN, 8 envs): 100k agent steps with the built-in vector env and with
+  envpool, where envpool is installed (``--quick``: 4k steps, built-in only);
+* CartPole-v1 to 500: the classic preset until the mean of the last 100 episodes reaches 475,
+  or 500k steps (``--quick``: 50k steps, the return reached is reported);
+* results on DEV against the CPU: the first iterations of a fixed-seed CartPole run and a Hopper
+  run on both, which must agree to float rounding (the update's arithmetic is the same; the
+  order of reductions differs between devices).
+
+It prints a table and writes ``benchmarks/results/device/<device-name>.json`` (``--out`` to put
+it elsewhere). A figure it cannot measure (no envpool, no ALE ROMs) says why in its row.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import platform
+import re
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from benchmarks.runner import cpu_model
+from ppobr.devices import resolve_device
+from ppobr.versions import package_versions
+
+ROOT = Path(__file__).resolve().parent / "results" / "device"
+HOPPER = dict(env="Hopper-v5", num_envs=1, num_steps=2048, update_epochs=10, num_minibatches=32,
+              learning_rate=3e-4, ent_coef=0.0)
+
+
+def _quiet(tmp: str, name: str, **kw: Any):
+    from ppobr.ppo import PPOConfig
+
+    return PPOConfig(progress=False, tensorboard=False, checkpoint_every=10_000, run_dir=f"{tmp}/{name}", **kw)
+
+
+def hopper(device: str, members: int, steps: int) -> dict[str, Any]:
+    """Aggregate training steps/s of ``members`` Hopper-v5 runs (one: a single run)."""
+    from ppobr.ppo import PPOPopulation, PPOTrainer
+
+    with tempfile.TemporaryDirectory() as tmp:
+        cfgs = [_quiet(tmp, f"s{k}", seed=k, total_timesteps=steps, device=device, **HOPPER) for k in range(members)]
+        runner = PPOTrainer(cfgs[0]) if members == 1 else PPOPopulation(cfgs)
+        t0 = time.perf_counter()
+        rows = runner.train()
+        dt = time.perf_counter() - t0
+        runner.close()
+    return {"steps_per_s": members * steps / dt, "seconds": dt, "runs": members, "steps_per_run": steps,
+            "iterations": len(rows) if members == 1 else len(rows[0])}
+
+
+def pong(device: str, steps: int, vector_env: str) -> dict[str, Any]:
+    from ppobr.ppo import PPOTrainer
+
+    try:
+        with tempfile.TemporaryDirectory() as tmp:
+            tr = PPOTrainer(_quiet(tmp, "pong", env="ALE/Pong-v5", total_timesteps=steps, num_envs=8, num_steps=128,
+                                   device=device, vector_env=vector_env))
+            t0 = time.perf_counter()
+            tr.train()
+            dt = time.perf_counter() - t0
+            tr.close()
+    except (ImportError, ValueError) as exc:  # no envpool, or no ALE: say so in the row
+        return {"skipped": str(exc).splitlines()[0][:200]}
+    return {"steps_per_s": steps / dt, "seconds": dt, "steps": steps,
+            "hours_for_10M": 10_000_000 / (steps / dt) / 3600}
+
+
+def cartpole_to_500(device: str, budget: int) -> dict[str, Any]:
+    from ppobr.ppo import PPOTrainer
+
+    with tempfile.TemporaryDirectory() as tmp:
+        tr = PPOTrainer(_quiet(tmp, "cp", env="CartPole-v1", total_timesteps=budget, seed=1, device=device))
+        t0, best, at = time.perf_counter(), -math.inf, None
+        while tr.iteration < tr.cfg.num_iterations:
+            row = tr.train(max_iterations=1)[-1]
+            r = row.get("episode_return_last100")
+            if r is not None:
+                best = max(best, r)
+                if r >= 475 and at is None:
+                    at = tr.global_step
+                    break
+        dt = time.perf_counter() - t0
+        tr.close()
+    return {"reached_475_at": at, "best_last100": best, "seconds": dt, "budget": budget}
+
+
+def agreement(device: str, iterations: int) -> dict[str, Any]:
+    """The first ``iterations`` metrics rows of fixed-seed runs on ``device`` and on the CPU."""
+    from ppobr.ppo import PPOTrainer
+
+    out = {}
+    for name, kw in (("CartPole-v1", dict(env="CartPole-v1", total_timesteps=iterations * 512)),
+                     ("Hopper-v5", dict(HOPPER, total_timesteps=iterations * 2048))):
+        rows = []
+        for dev in ("cpu", device):  # two runs even when DEV is the CPU: then they must be identical
+            with tempfile.TemporaryDirectory() as tmp:
+                tr = PPOTrainer(_quiet(tmp, "a", seed=3, device=dev, **kw))
+                rows.append(tr.train())
+                tr.close()
+        keys = ("policy_loss", "value_loss", "approx_kl", "clip_fraction", "epsilon", "entropy")
+        worst = 0.0
+        for a, b in zip(*rows):
+            for k in keys:
+                if a.get(k) is not None and b.get(k) is not None:
+                    worst = max(worst, abs(a[k] - b[k]) / max(abs(a[k]), 1e-8))
+        timing = ("time_s", "steps_per_second", "schedule_time_s")
+        same = [{k: v for k, v in r.items() if k not in timing} for r in rows[0]] == \
+            [{k: v for k, v in r.items() if k not in timing} for r in rows[1]]
+        out[name] = {"iterations": len(rows[0]), "max_relative_difference": worst,
+                     "agree": worst < 1e-3, "identical": same}
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m benchmarks.device_check", description=__doc__.split("\n\n")[0])
+    p.add_argument("--device", default="auto", help="auto, cpu, cuda, cuda:N or mps")
+    p.add_argument("--quick", action="store_true", help="a few minutes on a CPU: smaller runs")
+    p.add_argument("--out", default=None, help="the JSON file (default benchmarks/results/device/<name>.json)")
+    args = p.parse_args(argv)
+    device = resolve_device(args.device, wants_accelerator=True)
+    q = args.quick
+    import torch
+
+    name = torch.cuda.get_device_name(torch.device(device)) if device.startswith("cuda") else \
+        (cpu_model() or platform.machine()) if device == "cpu" else device
+    res: dict[str, Any] = {"device": device, "device_name": name, "quick": q, "packages": package_versions(),
+                           "date": time.strftime("%Y-%m-%d")}
+    t_all = time.perf_counter()
+    res["hopper"] = {str(k): hopper(device, k, 4096 if q else (32_768 if k < 32 else 16_384))
+                     for k in ((1, 4) if q else (1, 8, 32))}
+    res["pong"] = {"sync": pong(device, 4096 if q else 100_000, "sync")}
+    if not q:
+        res["pong"]["envpool"] = pong(device, 100_000, "envpool")
+    res["cartpole"] = cartpole_to_500(device, 50_000 if q else 500_000)
+    res["agreement_with_cpu"] = agreement(device, 1 if q else 3)
+    res["seconds"] = time.perf_counter() - t_all
+    lines = [f"device check: {device} ({name}), {'quick' if q else 'full'}, {res['seconds']:.0f} s", "",
+             "| figure | value |", "|---|---|"]
+    for k, v in res["hopper"].items():
+        lines.append(f"| Hopper-v5, {k} run(s), aggregate steps/s | {v['steps_per_s']:,.0f} |")
+    for k, v in res["pong"].items():
+        cell = f"{v['steps_per_s']:,.0f} (10M: {v['hours_for_10M']:.1f} h)" if "steps_per_s" in v \
+            else f"skipped: {v['skipped']}"
+        lines.append(f"| ALE/Pong-v5 ({k}), agent steps/s | {cell} |")
+    c = res["cartpole"]
+    reached = c["reached_475_at"] or f"not within {c['budget']}"
+    lines.append(f"| CartPole-v1, steps to a last-100 mean of 475 | {reached} (best {c['best_last100']:.1f}, "
+                 f"{c['seconds']:.0f} s) |")
+    for k, v in res["agreement_with_cpu"].items():
+        if isinstance(v, dict):
+            verdict = "agree" if v["agree"] else "DIFFER"
+            lines.append(f"| {k}: first {v['iterations']} iterations vs the CPU | max rel. diff "
+                         f"{v['max_relative_difference']:.1e} ({verdict}) |")
+    table = "\n".join(lines)
+    print(table)
+    out = Path(args.out) if args.out else ROOT / (re.sub(r"[^A-Za-z0-9._-]+", "-", name).strip("-") + ".json")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps({**res, "table": table}, indent=2, default=float) + "\n")
+    print(f"wrote {out}", file=sys.stderr)
+    bad = [k for k, v in res["agreement_with_cpu"].items() if isinstance(v, dict) and not v["agree"]]
+    return 1 if bad else 0
+
+
+if __name__ == "__main__":
+    np.seterr(all="ignore")
+    raise SystemExit(main())
