@@ -492,6 +492,10 @@ def analyse(results: str | Path) -> Analysis:
         ts.scale_from = ts_main.scale_from
         got = [t for t in task_tests(ts, rt["method"], rt["versus"], _digits(ts.r_low, ts.r_ref))
                if t.claim in rt["claims"]]
+        missing = [(m, s) for m in (rt["method"], rt["versus"]) for s in rt["seeds"]
+                   if not any(r["method"] == m and r["seed"] == s for r in ts.ok)]
+        for t in got if missing else []:  # the registered test is on every registered seed, or none
+            t.p, t.why = None, f"{len(missing)} of {2 * len(rt['seeds'])} registered runs not in yet"
         retests.append((rt, got))
     adjust([t for _, got in retests for t in got])
     return Analysis(results, manifest, all_rows, held, task_stats, order, tests, retests)

@@ -303,6 +303,10 @@ def test_a_preregistered_retest_is_held_out_and_tested_alone(tmp_path):
     text = build_report(tmp_path).read_text()
     assert "## Pre-registered re-tests" in text
     assert "| CartPole-v1 | ppobr-plateau vs ppo | 6–10 (5 vs 5 of 5 in) |" in text
+    # with a registered run missing, the registered test waits rather than run on fewer seeds
+    (tmp_path / "summaries" / "CartPole-v1__ppo__seed10.json").unlink()
+    (_, got), = analyse(tmp_path).retests
+    assert got[0].p is None and got[0].verdict == "inconclusive" and "1 of 10 registered runs" in got[0].why
 
 
 def test_the_runner_keeps_each_runs_resolved_config(tmp_path):
