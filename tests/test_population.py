@@ -134,15 +134,15 @@ def test_population_resumes_exactly(tmp_path):
 def test_a_member_that_diverges_stops_and_the_others_go_on(tmp_path):
     pop = PPOPopulation([cfg(tmp_path, f"m{s}", seed=s) for s in (1, 2, 3)])
     bad = pop.members[1]
-    real_step = bad.pool.step
+    real_wait = bad.pool.step_wait  # a population's members step through step_async / step_wait
 
-    def poisoned(actions):
-        res = real_step(actions)
+    def poisoned():
+        res = real_wait()
         if bad.iteration >= 3:
             res.rewards[:] = np.nan
         return res
 
-    bad.pool.step = poisoned
+    bad.pool.step_wait = poisoned
     rows = pop.train()
     pop.close()
     assert [len(r) for r in rows] == [8, 3, 8]
@@ -218,3 +218,28 @@ def test_runner_population_process_the_ray_backend_uses(tmp_path):
         run = tmp_path / "runs" / spec.task.name / spec.method.name / f"seed{spec.seed}"
         assert s["global_step"] == 1024 and (run / "output.log").is_file()
         assert not (run / "status.json").exists()
+
+
+def test_a_populations_envs_step_in_workers_by_default_with_the_same_results(tmp_path, monkeypatch):
+    import os
+
+    from ppobr.ppo.vecenv import EnvPool
+    from ppobr.ppo.vecenv_async import AsyncEnvPool
+
+    monkeypatch.setattr(os, "cpu_count", lambda: 2)
+    pop = PPOPopulation([cfg(tmp_path, f"a{s}", seed=s, total_timesteps=2 * 256) for s in (1, 2)])
+    try:
+        assert all(isinstance(m.pool, AsyncEnvPool) for m in pop.members)
+        rows = pop.train()
+    finally:
+        pop.close()
+    assert json.loads((tmp_path / "a1" / "config.json").read_text())["vector_env"] == "async"
+    solo = PPOTrainer(cfg(tmp_path, "solo", seed=2, total_timesteps=2 * 256))
+    try:
+        assert isinstance(solo.pool, EnvPool) and solo.cfg.vector_env == "sync"
+        want = solo.train()
+    finally:
+        solo.close()
+    strip = ("time_s", "steps_per_second", "schedule_time_s")
+    assert [{k: v for k, v in r.items() if k not in strip} for r in rows[1]] == \
+        [{k: v for k, v in r.items() if k not in strip} for r in want]

@@ -19,7 +19,7 @@ from ppobr.presets import FAMILIES, PRESETS, env_rules
 
 __all__ = ["PPOConfig", "PRESETS", "FAMILIES", "VECTOR_ENVS"]
 
-VECTOR_ENVS = ("sync", "async", "envpool")
+VECTOR_ENVS = ("sync", "async", "envpool", "auto")
 """The ``--vector-env`` backends (``ppobr.ppo.vector.make_vector_env`` builds them)."""
 
 
@@ -38,11 +38,13 @@ class PPOConfig(TrainConfig):
     default: runs/<env>__<schedule>__<seed>__<time>; from Python, None is a run without files."""
     num_envs: int | None = None
     """Parallel env copies."""
-    vector_env: Literal["sync", "async", "envpool"] = "sync"
+    vector_env: Literal["sync", "async", "envpool", "auto"] = "auto"
     """How the env copies are stepped: sync (in this process), async (subprocess workers, one
-    per core; same results as sync, seed for seed) or envpool (the envpool library's C++ thread
-    pool, pip install envpool; its own env implementations). A resume may switch it: sync and
-    async resume exactly, envpool starts fresh episodes (docs/vector-env.md)."""
+    per core; same results as sync, seed for seed), envpool (the envpool library's C++ thread
+    pool, pip install envpool; its own env implementations), or auto: async for the members of a
+    population on a machine with more than one core (their envs then step at once, on every
+    core), sync otherwise. A resume may switch it: sync and async resume exactly, envpool starts
+    fresh episodes (docs/vector-env.md). config.json records the resolved backend."""
     num_steps: int | None = None
     """Steps per env copy per PPO iteration (rollout length)."""
     learning_rate: float | None = None

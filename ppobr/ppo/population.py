@@ -155,11 +155,14 @@ class PPOPopulation:
         with np.errstate(over="ignore", invalid="ignore"):
             for t in range(members[0].cfg.num_steps):
                 outs = policy.step(np.stack([m.next_obs for m in members]), [m.rng for m in members])
+                for j, m in enumerate(members):  # every member's envs start; async workers step at once
+                    if ok[j]:
+                        m.rollout_send(outs[j][0])
                 for j, m in enumerate(members):
                     if not ok[j]:
                         continue
                     try:
-                        m.rollout_step(states[j], t, *outs[j])
+                        m.rollout_step(states[j], t, *outs[j], sent=True)
                     except TrainingDivergedError as exc:
                         ok[j] = False
                         self._fail(ks[j], exc)

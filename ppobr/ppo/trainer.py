@@ -11,6 +11,7 @@ log, checkpoint.
 from __future__ import annotations
 
 import math
+import os
 import random
 import time
 from dataclasses import dataclass, replace
@@ -112,6 +113,9 @@ class PPOTrainer(BaseTrainer):
         self.torch_rng = torch.Generator().manual_seed(cfg.seed)  # the minibatch permutations
 
         self.atari = is_atari(cfg.env)
+        if cfg.vector_env == "auto":  # a population's envs step at once in workers where cores allow
+            kind = "async" if _learner == "deferred" and (os.cpu_count() or 1) > 1 else "sync"
+            self.cfg = cfg = replace(cfg, vector_env=kind)
         self.pool = make_vector_env(cfg.vector_env, cfg.env, cfg.num_envs, cfg.seed,
                                     cfg.env_kwargs_dict(), sticky_actions=cfg.sticky_actions)
         try:
@@ -237,13 +241,21 @@ class PPOTrainer(BaseTrainer):
         )
         return buf, [], [0.0]
 
+    def rollout_send(self, actions: np.ndarray) -> None:
+        """Start the envs' step with the policy's actions (a population starts every member's,
+        so worker processes step them at once, then ends each with :meth:`rollout_step`)."""
+        self.pool.step_async(self._env_actions(actions))
+
     def rollout_step(self, state, t: int, actions: np.ndarray, logp: np.ndarray, values: np.ndarray,
-                     ent: np.ndarray) -> None:
-        """Step the envs with the policy's output for observation ``self.next_obs``."""
+                     ent: np.ndarray, sent: bool = False) -> None:
+        """Step the envs with the policy's output for observation ``self.next_obs`` (``sent``:
+        :meth:`rollout_send` started the step already)."""
         buf, episodes, entropy_sum = state
         buf.obs[t] = self.next_obs
         entropy_sum[0] += float(ent.sum())
-        res = self.pool.step(self._env_actions(actions))
+        if not sent:
+            self.rollout_send(actions)
+        res = self.pool.step_wait()
         done = res.terminated | res.truncated
         self.next_obs = self._prep_obs(res.obs, update=True)
         rewards = res.rewards

@@ -62,6 +62,16 @@ class VectorEnv:
     def step(self, actions: np.ndarray) -> StepResult:
         raise NotImplementedError
 
+    def step_async(self, actions: np.ndarray) -> None:
+        """Start a step and return at once; :meth:`step_wait` ends it. A backend whose envs
+        step elsewhere (worker processes) steps them meanwhile, so several pools step at once;
+        here the step waits for :meth:`step_wait`."""
+        self._pending = actions
+
+    def step_wait(self) -> StepResult:
+        actions, self._pending = self._pending, None
+        return self.step(actions)
+
     def state_dict(self) -> dict[str, Any]:
         raise NotImplementedError
 

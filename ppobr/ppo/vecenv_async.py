@@ -275,8 +275,15 @@ class AsyncEnvPool(VectorEnv):
         return self._obs_buf.copy()
 
     def step(self, actions: np.ndarray) -> StepResult:
+        self.step_async(actions)
+        return self.step_wait()
+
+    def step_async(self, actions: np.ndarray) -> None:
         actions = np.asarray(actions)
-        replies = self._call("step", [actions[f:f + n] for f, n in self._blocks])
+        self._send("step", [actions[f:f + n] for f, n in self._blocks])
+
+    def step_wait(self) -> StepResult:
+        replies = self._gather()
         rewards, term, trunc, finals, episodes = [], [], [], {}, []
         for r, te, tr, fin, eps in replies:
             rewards += r
