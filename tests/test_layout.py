@@ -116,3 +116,16 @@ def test_docs_name_no_module_that_is_gone(doc):
     text = (ROOT / doc).read_text()
     for gone in ("ppobr.core", "ppobr/core.py", "ppobr.stacked", "stacked.py", "NumpyMLPPolicy"):
         assert gone not in text, f"{doc} still names {gone}"
+
+
+def test_the_readme_is_a_doorway():
+    text = (ROOT / "README.md").read_text()
+    lines = text.splitlines()
+    assert len(lines) <= 300, f"README.md has {len(lines)} lines; long tables belong in docs/"
+    heads = [ln for ln in lines if ln.startswith("## ")]
+    names = [h[3:] for h in heads]
+    assert names.index("Tests") > max(i for i, n in enumerate(names) if n.startswith("Quick start"))
+    start = lines.index("## Results")
+    end = next(i for i in range(start + 1, len(lines)) if lines[i].startswith("## "))
+    assert end - start <= 40, f"the Results section has {end - start} lines; at most 40, the rest in docs/"
+    assert "docs/results.md" in "\n".join(lines[start:end])
