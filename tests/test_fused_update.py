@@ -5,6 +5,7 @@ built from :mod:`ppobr.functional`; and the reference network against the ordina
 from __future__ import annotations
 
 import copy
+import math
 
 import gymnasium as gym
 import pytest
@@ -152,3 +153,35 @@ def test_the_reference_network_is_the_members_own_network(discrete):
         np.testing.assert_allclose(lp, ref_logp.detach().numpy(), rtol=1e-4, atol=1e-4)
         np.testing.assert_allclose(v, ref_value.detach().numpy(), rtol=1e-4, atol=1e-4)
         np.testing.assert_allclose(e, ref_ent.detach().numpy(), rtol=1e-4, atol=1e-4)
+
+
+def test_a_network_the_stacked_path_does_not_cover_trains_through_its_own_modules(monkeypatch):
+    """Change the network (ReLU in place of tanh) and nothing else: the run leaves the stacked
+    learner, its fast update and the numpy rollout policy, and trains through the modules."""
+    from torch import nn
+
+    from ppobr.learners import EagerLearner
+    from ppobr.ppo import PPOConfig, PPOTrainer
+    from ppobr.ppo import trainer as trainer_module
+    from ppobr.ppo.networks import MLPActorCritic, build_actor_critic, stackable
+
+    def relu_net(obs_space, action_space, *, atari, hidden):
+        net = build_actor_critic(obs_space, action_space, atari=atari, hidden=hidden)
+        for seq in (net.actor, net.critic):
+            for i, m in enumerate(seq):
+                if isinstance(m, nn.Tanh):
+                    seq[i] = nn.ReLU()
+        return net
+
+    monkeypatch.setattr(trainer_module, "build_actor_critic", relu_net)
+    tr = PPOTrainer(PPOConfig(env="Pendulum-v1", total_timesteps=2 * 512, num_steps=512, num_minibatches=8,
+                              progress=False, tensorboard=False))
+    try:
+        assert isinstance(tr.net, MLPActorCritic) and not stackable(tr.net)
+        assert isinstance(tr.learner, EagerLearner)
+        before = [p.detach().clone() for p in tr.net.parameters()]
+        rows = tr.train()
+    finally:
+        tr.close()
+    assert len(rows) == 2 and all(math.isfinite(r["policy_loss"]) for r in rows)
+    assert any(not torch.equal(a, b.detach()) for a, b in zip(before, tr.net.parameters()))

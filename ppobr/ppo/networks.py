@@ -25,7 +25,7 @@ from torch import nn
 
 from ppobr.functional import LOG_2PI, categorical_log_prob_entropy, gaussian_entropy, gaussian_log_prob
 
-__all__ = ["MLPActorCritic", "NatureCNNActorCritic", "build_actor_critic", "NumpyStackedPolicy"]
+__all__ = ["MLPActorCritic", "NatureCNNActorCritic", "build_actor_critic", "NumpyStackedPolicy", "stackable"]
 
 
 def _layer(inp: int, out: int, gain: float) -> nn.Linear:
@@ -93,6 +93,14 @@ class MLPActorCritic(nn.Module, _Heads):
 
     def act(self, obs: torch.Tensor, deterministic: bool = False) -> torch.Tensor:
         return self._sample(self.actor(obs), deterministic)
+
+    def act_value(self, obs: torch.Tensor):
+        """(actions, log-probs, values, entropies) through the modules themselves: the rollout of
+        a network the stacked fast path does not cover (see :func:`stackable`)."""
+        head = self.actor(obs)
+        actions = self._sample(head, deterministic=False)
+        logp, entropy = self._dist_terms(head, actions)
+        return actions, logp, self.value(obs), entropy
 
 
 class NumpyStackedPolicy:
@@ -206,6 +214,15 @@ class NatureCNNActorCritic(nn.Module, _Heads):
         actions = torch.multinomial(torch.log_softmax(head, -1).exp(), 1).squeeze(-1)
         logp, entropy = self._dist_terms(head, actions)
         return actions, logp, self.critic(f).squeeze(-1), entropy
+
+
+def stackable(net: nn.Module) -> bool:
+    """Whether ``net`` is the tanh MLP actor-critic that the stacked learner, its fast update and
+    the numpy rollout policy compute: exactly :class:`MLPActorCritic` with Linear and Tanh layers.
+    Any other network (a subclass with ReLU or LayerNorm, say) trains through its own modules
+    and autograd instead."""
+    return type(net) is MLPActorCritic and all(
+        isinstance(m, (nn.Linear, nn.Tanh)) for seq in (net.actor, net.critic) for m in seq)
 
 
 def build_actor_critic(obs_space: spaces.Box, action_space: spaces.Space, *, atari: bool,

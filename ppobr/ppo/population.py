@@ -31,7 +31,7 @@ from ppobr.engine import update_members
 from ppobr.errors import TrainingDivergedError
 from ppobr.learners import StackedLearner
 from ppobr.ppo.config import PPOConfig
-from ppobr.ppo.networks import MLPActorCritic, NumpyStackedPolicy
+from ppobr.ppo.networks import NumpyStackedPolicy, stackable
 from ppobr.ppo.trainer import PPOTrainer
 from ppobr.schedules import EpsilonSchedule
 
@@ -90,7 +90,7 @@ class PPOPopulation:
 
     def _check_shared(self) -> None:
         first = self.members[0]
-        if not isinstance(first.net, MLPActorCritic):
+        if not stackable(first.net):
             raise ValueError(f"{first.cfg.env}: populations need MLP policies; the Atari CNN trains "
                              "one run per process (drop --seeds, or run the seeds one after another)")
         base = {k: v for k, v in first.cfg.to_dict().items() if k not in MEMBER_FIELDS}

@@ -32,7 +32,7 @@ from ppobr.normalize import ObsNormalizer, RewardScaler
 from ppobr.objectives import make_objective
 from ppobr.ppo.config import PPOConfig
 from ppobr.ppo.envs import check_env_id, check_spaces, env_family, is_atari, make_env
-from ppobr.ppo.networks import MLPActorCritic, NumpyStackedPolicy, build_actor_critic
+from ppobr.ppo.networks import NumpyStackedPolicy, build_actor_critic, stackable
 from ppobr.ppo.vector import make_vector_env
 from ppobr.runlog import RunExistsError
 from ppobr.schedules import EpsilonSchedule, TrainingSignals, as_schedule, thresholds
@@ -149,7 +149,7 @@ class PPOTrainer(BaseTrainer):
         if learner is not None:
             self.device = learner.net.flat.device
         self.cfg = replace(self.cfg, device=str(self.device))  # config.json records the resolved device
-        if isinstance(self.net, MLPActorCritic):
+        if stackable(self.net):
             self.learner = StackedLearner([self.net], self.cfg.learning_rate, fast=self.cfg.fast_update,
                                           device=self.device) if learner is None else learner
             self.member = member
@@ -157,7 +157,8 @@ class PPOTrainer(BaseTrainer):
             self.optimizer.param_groups[0]["lr"] = self.cfg.learning_rate
         else:
             if learner is not None:
-                raise ValueError("populations need MLP policies; the Atari CNN trains one run per process")
+                raise ValueError("populations need ppobr's tanh MLP policies; the Atari CNN (or another "
+                                 "network) trains one run per process")
             self.net.to(self.device)
             self.optimizer = torch.optim.Adam(self.net.parameters(), lr=self.cfg.learning_rate, eps=1e-5)
             net = self.net
@@ -210,7 +211,7 @@ class PPOTrainer(BaseTrainer):
             return self._collect()
 
     def _collect(self) -> tuple[Rollout, list[tuple[float, int]]]:
-        policy = NumpyStackedPolicy([self.net]) if isinstance(self.net, MLPActorCritic) else None
+        policy = NumpyStackedPolicy([self.net]) if stackable(self.net) else None
         state = self.rollout_begin()
         for t in range(self.cfg.num_steps):
             if policy is not None:
