@@ -256,3 +256,62 @@ def test_lm_pretrained_report_reads_every_finished_run(tmp_path):
     assert "| grpo | 3 | 0.300 ± 0.000 → 0.333 ± 0.076 |" in text
     assert "| 2/3 |" in text  # greedy rose on 2 of 3 seeds
     assert "grpo-ppobr − grpo, greedy after, paired over 3 seeds: +0.050 (3/3 higher)" in text
+
+
+# ------------------------------------------------------------------------------ the examples, end to end
+@pytest.fixture(scope="module")
+def chat_llama(tmp_path_factory):
+    """A tiny Llama with a printable-ASCII tokenizer and a chat template, saved as a folder."""
+    import string
+
+    from tokenizers import Regex, Tokenizer, decoders, models, pre_tokenizers
+    from transformers import PreTrainedTokenizerFast
+
+    specials = ["<pad>", "<eos>", "<bos>"]
+    vocab = {t: i for i, t in enumerate(specials + sorted(set(string.printable)))}
+    core = Tokenizer(models.WordLevel(vocab=vocab, unk_token="<pad>"))
+    core.pre_tokenizer = pre_tokenizers.Split(Regex("."), behavior="isolated")
+    core.decoder = decoders.Fuse()
+    tok = PreTrainedTokenizerFast(tokenizer_object=core, pad_token="<pad>", eos_token="<eos>",
+                                  bos_token="<bos>", unk_token="<pad>")
+    tok.chat_template = ("{% for m in messages %}{{ m['role'] }}: {{ m['content'] }}\n{% endfor %}"
+                         "{% if add_generation_prompt %}assistant: {% endif %}")
+    folder = tmp_path_factory.mktemp("chat-llama")
+    tiny_llama(tok).save_pretrained(folder)
+    tok.save_pretrained(folder)
+    return folder
+
+
+def _example(name):
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "examples" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.mark.parametrize("extra", [[], ["--lora", "--token-level"]])
+def test_grpo_pretrained_example_runs_on_a_local_model(chat_llama, capsys, extra):
+    pytest.importorskip("trl")
+    pytest.importorskip("peft")
+    out = _example("grpo_pretrained").main(
+        ["--model", str(chat_llama), "--batches", "1", "--prompts", "2", "--generations", "2",
+         "--max-tokens", "3", "--held-out", "4", *extra])
+    text = capsys.readouterr().out
+    assert "model: " in text and "held-out exact accuracy: before " in text
+    assert 0.0 <= out["after"][0]["exact"] <= 1.0 and len(out["clip_off_policy"]) == 1
+
+
+def test_ppo_pretrained_example_runs_on_a_local_model(chat_llama, capsys):
+    pytest.importorskip("trl.experimental.ppo", reason="TRL's PPO ships only in TRL 1.12.x")
+    pytest.importorskip("peft")
+    for extra in ([], ["--lora"]):
+        out = _example("ppo_pretrained").main(
+            ["--model", str(chat_llama), "--iterations", "1", "--prompts", "2", "--max-tokens", "3",
+             "--held-out", "4", *extra])
+        text = capsys.readouterr().out
+        assert "held-out exact accuracy: before " in text
+        assert 0.0 <= out["after"][0]["exact"] <= 1.0

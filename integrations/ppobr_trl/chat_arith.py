@@ -150,7 +150,7 @@ def evaluate(model: Any, tokenizer: Any, pairs: Sequence[tuple[int, int]], max_n
         raise ValueError(f"temperature={temperature} must be > 0 and samples={samples} >= 1")
     reps = samples if temperature is not None else 1
     prompts = chat_ids(tokenizer, pairs)
-    texts = [tokenizer.decode(p) for p in prompts]
+    texts = [question(a, b) for a, b in pairs]
     pad = tokenizer.pad_token_id
     was_training = model.training
     model.eval()
