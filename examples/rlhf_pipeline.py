@@ -38,8 +38,14 @@ from trl.experimental.ppo import PPOConfig
 
 from ppobr.schedules import parse_schedule
 from ppobr_trl import GRPOBRTrainer, PPOBRTrainer
-from ppobr_trl.rlhf_toy import (evaluate, pairwise_accuracy, preference_pairs, reward_model_from,
-                                sft_warm_up, train_reward_model)
+from ppobr_trl.rlhf_toy import (
+    evaluate,
+    pairwise_accuracy,
+    preference_pairs,
+    reward_model_from,
+    sft_warm_up,
+    train_reward_model,
+)
 from ppobr_trl.toy import char_tokenizer, prompt_dataset, sum_prompts, tiny_value_model
 
 

@@ -97,7 +97,8 @@ def test_the_asymmetric_bound_reaches_the_loss():
     sym = ClipObjective().member_loss(new, old, adv, coef, None)
     asym = ClipObjective().member_loss(new, old, adv, coef, None, high)
     ref = clipped_surrogate(new, old, adv, 0.2, epsilon_high=0.28)
-    assert float(asym[0]) == pytest.approx(float(ref.loss)) and float(asym[1]) == pytest.approx(float(ref.clip_fraction))
+    assert float(asym[0]) == pytest.approx(float(ref.loss))
+    assert float(asym[1]) == pytest.approx(float(ref.clip_fraction))
     assert float(asym[0]) != pytest.approx(float(sym[0])) and float(asym[1]) < float(sym[1])
 
 
