@@ -6,8 +6,8 @@ The scores are the normalised final returns per task, built as ``benchmarks/repo
 them for its aggregate table. ``small-control`` and ``small-mujoco`` have 3 or 5 runs per task
 (IQMs over 9, 15, 6 and 10 runs, so ``n mod 4`` of 1, 3 and 2; small-lm's 8 runs give 0, where
 trimming a whole number of runs is exact); ``learning`` has ties (all CartPole runs at 500, so
-normalised 1.0); ``small-lm`` has unequal runs per task (5 on lm-arith-cold, 3 on lm-arith), which rliable's ``(num_runs,
-num_tasks)`` matrix cannot hold: there we hand rliable the per-task arrays its own way (its
+normalised 1.0); ``small-lm`` has unequal runs per task (5 on lm-arith-cold, 3 on lm-arith),
+which rliable's ``(num_runs, num_tasks)`` matrix cannot hold: there we hand rliable the per-task arrays its own way (its
 bootstrap takes a list of arrays of different lengths; its probability of improvement is a mean
 of per-task terms) and skip the profile, which rliable only defines on the matrix.
 
