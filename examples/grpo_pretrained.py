@@ -27,7 +27,7 @@ from trl import GRPOConfig
 
 from ppobr.schedules import parse_schedule
 from ppobr_trl import GRPOBRTrainer, grpo_reward, load_pretrained
-from ppobr_trl.chat_arith import correct_reward, evaluate, format_reward, grpo_dataset, problems
+from ppobr_trl.chat_arith import correct_reward, format_reward, grpo_dataset, held_out_accuracy, problems
 from ppobr_trl.pretrained import display_name
 
 
@@ -55,10 +55,7 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
 
 
 def held_out(model, tok, pairs, args) -> tuple[dict, dict]:
-    greedy = evaluate(model, tok, pairs, max_new_tokens=args.max_tokens)
-    sampled = evaluate(model, tok, pairs, max_new_tokens=args.max_tokens,
-                       temperature=args.temperature, samples=2, seed=args.seed + 12345)
-    return greedy, sampled
+    return held_out_accuracy(model, tok, pairs, args.max_tokens, args.temperature, args.seed)
 
 
 def main(argv: list[str] | None = None) -> dict:

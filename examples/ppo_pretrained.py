@@ -28,7 +28,7 @@ from trl.experimental.ppo import PPOConfig
 
 from ppobr.schedules import parse_schedule
 from ppobr_trl import PPOBRTrainer, RewardFunctionModel, load_pretrained
-from ppobr_trl.chat_arith import correct_reward, evaluate, format_reward, ppo_dataset, problems
+from ppobr_trl.chat_arith import correct_reward, format_reward, held_out_accuracy, ppo_dataset, problems
 from ppobr_trl.pretrained import display_name, value_model_for
 
 
@@ -56,10 +56,7 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
 
 
 def held_out(model, tok, pairs, args) -> tuple[dict, dict]:
-    greedy = evaluate(model, tok, pairs, max_new_tokens=args.max_tokens)
-    sampled = evaluate(model, tok, pairs, max_new_tokens=args.max_tokens,
-                       temperature=args.temperature, samples=2, seed=args.seed + 12345)
-    return greedy, sampled
+    return held_out_accuracy(model, tok, pairs, args.max_tokens, args.temperature, args.seed)
 
 
 def lora_config(task_type: str | None):

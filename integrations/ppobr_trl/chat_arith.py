@@ -29,7 +29,8 @@ from typing import Any
 import torch
 
 __all__ = ["QUESTION", "problems", "question", "messages", "extract_answer", "operands",
-           "correct_reward", "format_reward", "grpo_dataset", "ppo_dataset", "evaluate"]
+           "correct_reward", "format_reward", "grpo_dataset", "ppo_dataset", "evaluate",
+           "held_out_accuracy"]
 
 QUESTION = "What is {a} + {b}? Answer with the number only."
 _OPERANDS = re.compile(r"What is (-?\d+) \+ (-?\d+)\?")
@@ -178,3 +179,12 @@ def evaluate(model: Any, tokenizer: Any, pairs: Sequence[tuple[int, int]], max_n
     correct = correct_reward(flat_texts, completions)
     fmt = format_reward(flat_texts, completions)
     return {"exact": sum(correct) / len(correct), "format": sum(fmt) / len(fmt), "n": float(len(correct))}
+
+
+def held_out_accuracy(model: Any, tokenizer: Any, pairs: Sequence[tuple[int, int]], max_new_tokens: int,
+                      temperature: float, seed: int) -> tuple[dict[str, float], dict[str, float]]:
+    """The examples' metric on held-out ``pairs``: (greedy, sampled with two answers a prompt)."""
+    greedy = evaluate(model, tokenizer, pairs, max_new_tokens=max_new_tokens)
+    sampled = evaluate(model, tokenizer, pairs, max_new_tokens=max_new_tokens, temperature=temperature,
+                       samples=2, seed=seed + 12345)
+    return greedy, sampled
