@@ -33,7 +33,15 @@ Definitions (the same for every method; each report's header repeats them):
   under 6 pairs) gets no test and is *inconclusive*.
 * **multiplicity** — a report's family is every test it runs (per task and pooled); each p is
   shown raw and Holm-adjusted over that family, and win / partial / loss need the adjusted p
-  below 0.05. A pre-registered re-test (``RESULTS/retests.json``) is its own family.
+  below 0.05. A pre-registered re-test (``RESULTS/retests.json``) is its own family, and so are
+  the tests of the question "does any rule beat the best constant?" (below).
+* **best constant** — on each task, the constant clip of the family's grid
+  (``suites.CONSTANT_GRID``: 0.1, 0.2, 0.276, 0.3) with the highest mean final return there,
+  chosen on the very runs it is tested on (which favours the constant). Every adaptive rule
+  (a treatment or an alternative) is tested against it per task (Mann-Whitney) and pooled,
+  against each task's own best (Wilcoxon paired by task and seed).
+* **read_with** — a results directory whose ``suite.json`` names siblings of the same suite and
+  scale (``"read_with": ["paper-mujoco"]``) is analysed with their runs as well as its own.
 * **runtime overhead** — every run times the threshold rule's own code inside the run
   (``schedule_time_s`` per iteration: the schedule's ``update()``, KL-PPO's penalty step, the
   TRL trainers' per-token thresholds); with ``share`` its fraction of the run's training time,
@@ -56,7 +64,7 @@ from typing import Any
 import numpy as np
 
 from benchmarks import stats
-from benchmarks.suites import METHODS, comparisons, reference
+from benchmarks.suites import CONSTANT_GRID, METHODS, comparisons, reference
 
 __all__ = ["load_summaries", "build_report", "summary_table", "analyse", "Analysis", "TaskStats", "Test"]
 
@@ -91,6 +99,27 @@ def load_summaries(results: str | Path) -> tuple[dict[str, Any], list[dict[str, 
     rows = [json.loads(p.read_text()) for p in sorted((results / "summaries").glob("*.json"))]
     if not rows:
         raise ValueError(f"{results} has no run summaries yet; run `python -m benchmarks run` first")
+    # a sibling directory of the same suite and scale whose runs this one is read together with
+    # (suite.json's "read_with", names relative to this directory's parent)
+    seen = {(r["task"], r["method"], r["seed"]) for r in rows}
+    for name in manifest.get("read_with", []):
+        other = results.parent / name
+        if not (other / "suite.json").is_file():
+            raise FileNotFoundError(f"{manifest_path} reads {other} with its own runs (read_with), and "
+                                    f"{other} is not a results directory (no suite.json)")
+        theirs = json.loads((other / "suite.json").read_text())
+        if (theirs.get("suite"), theirs.get("scale")) != (manifest.get("suite"), manifest.get("scale")):
+            raise ValueError(f"{manifest_path} reads {other} (read_with), whose runs are of suite "
+                             f"{theirs.get('suite')!r} at scale {theirs.get('scale')!r}, not "
+                             f"{manifest.get('suite')!r} at {manifest.get('scale')!r}")
+        for p in sorted((other / "summaries").glob("*.json")):
+            row = json.loads(p.read_text())
+            key = (row["task"], row["method"], row["seed"])
+            if key in seen:
+                raise ValueError(f"{key[0]} / {key[1]} seed {key[2]} is in both {results} and {other}; "
+                                 "a run belongs to one results directory")
+            seen.add(key)
+            rows.append(row)
     return manifest, rows
 
 
@@ -429,6 +458,79 @@ def pooled_tests(task_stats: dict[str, TaskStats], method_order: list[str]) -> l
     return out
 
 
+BEST_CONSTANT = "best constant"
+"""The baseline name of the tests against the best constant clip (per task, or each task's own)."""
+
+
+@dataclass
+class BestConstantTest(PooledTest):
+    """A rule's final return against the best constant clip: on one task (Mann-Whitney against
+    the task's best constant), or pooled (``scope == "pooled"``: Wilcoxon against each task's)."""
+
+    best: str = ""
+    """The best constant's method name (per task), or the tasks' bests in words (pooled)."""
+    grid: str = ""
+    """Every constant of the grid on the task with its mean final return (per task)."""
+
+
+def best_constant(ts: TaskStats) -> str | None:
+    """The constant clip with the highest mean final return on the task, of its family's grid
+    (``suites.CONSTANT_GRID``); None unless at least two constants ran there, two runs each."""
+    grid = [m for m in CONSTANT_GRID.get(ts.kind, {}) if len(ts.by_method.get(m, [])) >= 2]
+    if len(grid) < 2:
+        return None
+    return max(grid, key=lambda m: statistics.fmean(r["final_return"] for r in ts.by_method[m]))
+
+
+def _rules(ts: TaskStats, order: list[str]) -> list[str]:
+    """The task's adaptive rules: its family's treatments and alternatives, not a constant."""
+    grid = CONSTANT_GRID.get(ts.kind, {})
+    return [m for m in order if m in ts.by_method and m not in grid and m in METHODS
+            and METHODS[m].family == ts.kind and METHODS[m].role in ("treatment", "alternative")]
+
+
+def best_constant_tests(task_stats: dict[str, TaskStats], order: list[str]) -> list[BestConstantTest]:
+    """Every rule against the best constant: per task, then pooled over the tasks it ran on."""
+    out: list[BestConstantTest] = []
+    bests = {t: b for t, ts in task_stats.items() if (b := best_constant(ts))}
+    pooled: dict[str, tuple[dict[str, dict[int, float]], dict[str, dict[int, float]]]] = {}
+    for task, best in bests.items():
+        ts = task_stats[task]
+        dg = _digits(ts.r_low, ts.r_ref)
+        grid = ", ".join(f"{m} {_fmt(ts.method_row(m)['final_mean'], dg)} ({ts.method_row(m)['n']})"
+                         for m in CONSTANT_GRID[ts.kind] if m in ts.by_method)
+        br = ts.method_row(best)
+        for m in _rules(ts, order):
+            r = ts.method_row(m)
+            p, why = _mw(r["finals"], br["finals"])
+            out.append(BestConstantTest(
+                RETURN, task, m, BEST_CONSTANT, f"{_fmt(r['final_mean'], dg)} ± {_fmt(r['final_std'], dg)} "
+                f"({r['n']}) vs {_fmt(br['final_mean'], dg)} ± {_fmt(br['final_std'], dg)} ({br['n']}, {best})",
+                f"{r['final_mean'] - br['final_mean']:+.{dg}f}", p, r["final_mean"] > br["final_mean"], why=why,
+                tasks=1, runs=f"{r['n']} vs {br['n']}", best=best, grid=grid))
+            xs, ys = pooled.setdefault(m, ({}, {}))
+            xs[task] = {run["seed"]: ts.norm(run["final_return"]) for run in ts.by_method[m]}
+            ys[task] = {run["seed"]: ts.norm(run["final_return"]) for run in ts.by_method[best]}
+    for m, (xs, ys) in pooled.items():
+        if len(xs) < 2:
+            continue  # one task: its row above is the whole comparison
+        tasks = sorted(xs)
+        (px, lx, hx) = stats.stratified_bootstrap_ci({t: list(xs[t].values()) for t in tasks})
+        (py, ly, hy) = stats.stratified_bootstrap_ci({t: list(ys[t].values()) for t in tasks})
+        poi = stats.probability_of_improvement({t: list(xs[t].values()) for t in tasks},
+                                               {t: list(ys[t].values()) for t in tasks})
+        a = [xs[t][s] for t in tasks for s in sorted(set(xs[t]) & set(ys[t]))]
+        c = [ys[t][s] for t in tasks for s in sorted(set(xs[t]) & set(ys[t]))]
+        p, n = stats.paired_wilcoxon(a, c)
+        out.append(BestConstantTest(
+            RETURN, "pooled", m, BEST_CONSTANT, f"{px - py:+.2f}", f"{px - py:+.2f}", p, px > py,
+            why="" if p is not None else f"{n} pairs: too few for the paired test", test="Wilcoxon",
+            tasks=len(tasks), runs=f"{sum(len(xs[t]) for t in tasks)} vs {sum(len(ys[t]) for t in tasks)}",
+            method_iqm=f"{px:.2f} [{lx:.2f}, {hx:.2f}]", base_iqm=f"{py:.2f} [{ly:.2f}, {hy:.2f}]",
+            poi=poi, n_pairs=n, best=", ".join(f"{t}: {bests[t]}" for t in tasks)))
+    return out
+
+
 def adjust(tests: list[Test]) -> None:
     """Holm over the family ``tests`` (the tests that ran), then each verdict."""
     for t, q in zip(tests, stats.holm([t.p for t in tests])):
@@ -448,12 +550,13 @@ class Analysis:
     task_stats: dict[str, TaskStats]
     method_order: list[str]
     tests: list[Test]
-    """Per-task tests, then pooled ones: the report's family."""
+    """Per-task tests, then pooled ones (the report's family), then those against the best constant."""
     retests: list[tuple[dict[str, Any], list[Test]]]
 
     @property
     def family(self) -> list[Test]:
-        return [t for t in self.tests if t.p is not None]
+        """The paper's claims' family (the tests against the best constant are a family apart)."""
+        return [t for t in self.tests if t.p is not None and not isinstance(t, BestConstantTest)]
 
 
 def _held_out(row: dict[str, Any], retests: list[dict[str, Any]]) -> bool:
@@ -464,7 +567,8 @@ def _held_out(row: dict[str, Any], retests: list[dict[str, Any]]) -> bool:
 def analyse(results: str | Path) -> Analysis:
     results = Path(results)
     manifest, all_rows = load_summaries(results)
-    registered = load_retests(results)
+    registered = load_retests(results) + [rt for name in manifest.get("read_with", [])
+                                           for rt in load_retests(results.parent / name)]
     held = [r for r in all_rows if _held_out(r, registered)]
     rows = [r for r in all_rows if not _held_out(r, registered)]
     by_task: dict[str, list[dict]] = defaultdict(list)
@@ -479,6 +583,10 @@ def analyse(results: str | Path) -> Analysis:
             tests += task_tests(ts, m, b, dg)
     tests += pooled_tests(task_stats, order)
     adjust(tests)
+    # the question "does any rule beat the best constant?" is a family of its own, Holm over it alone
+    versus_best = best_constant_tests(task_stats, order)
+    adjust(versus_best)
+    tests += versus_best
     retests = []
     for rt in registered:
         # the re-test's runs, on the main analysis' fixed scale for the task (its scale method's
@@ -650,7 +758,7 @@ def _aggregate_table(task_stats: dict[str, TaskStats], norm_scores: dict[str, di
 
 
 def _pooled_lines(tests: list[Test]) -> list[str]:
-    pooled = [t for t in tests if isinstance(t, PooledTest)]
+    pooled = [t for t in tests if isinstance(t, PooledTest) and not isinstance(t, BestConstantTest)]
     if not pooled:
         return []
     lines = ["## The paper's claims, pooled over tasks", "",
@@ -672,6 +780,56 @@ def _pooled_lines(tests: list[Test]) -> list[str]:
             test = f"n={t.n_pairs} too small"
         lines.append(f"| {t.claim} | {t.method} vs {t.baseline} | {t.tasks} | {t.runs} | {t.method_iqm} | "
                      f"{t.base_iqm} | {t.cell} | {t.poi:.2f} | {test} | {_pv(t.p)} | {_pv(t.p_adj)} | {t.verdict} |")
+    return lines + [""]
+
+
+def _best_constant_lines(a: Analysis) -> list[str]:
+    """The section that asks whether any rule beats a well-chosen constant clip."""
+    tests = [t for t in a.tests if isinstance(t, BestConstantTest)]
+    if not tests:
+        return []
+    kinds = sorted({a.task_stats[t.scope].kind for t in tests if t.scope in a.task_stats})
+    grid = "; ".join(", ".join(f"{m} = {eps:g}" for m, eps in CONSTANT_GRID[k].items()) for k in kinds)
+    lines = ["## Against the best constant clip", "",
+             "Does any adaptive rule beat a well-chosen constant? On each task the *best constant* is the "
+             f"constant clip of the grid ({grid}) with the highest mean final return there. It is chosen "
+             "on the same runs it is then tested on, which favours the constant: a rule that beats it "
+             "has beaten a clip tuned per task. Per task: Mann-Whitney on the final return; pooled: the "
+             "normalised final return against each task's own best constant, Wilcoxon paired by (task, "
+             "seed), IQM with a 95% stratified bootstrap CI, P(better) as above. These tests are a family "
+             "of their own: p raw and Holm-adjusted over this section's tests.", "",
+             "| task | constants: mean final return (runs) | best constant | rule | rule vs best: mean ± std "
+             "(runs) | difference | test | p | p (Holm) | verdict |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for t in tests:
+        if t.scope != "pooled":
+            lines.append(f"| {t.scope} | {t.grid} | {t.best} | {t.method} | {t.text} | {t.cell} | "
+                         f"{t.test} | {_pv(t.p)} | {_pv(t.p_adj)} | {t.verdict}"
+                         + (f" ({t.why})" if t.why else "") + " |")
+    pooled = [t for t in tests if t.scope == "pooled"]
+    if pooled:
+        lines += ["", "| rule | tasks | runs | rule: IQM [95% CI] | best constant per task: IQM [95% CI] | "
+                  "effect | P(better) | test | p | p (Holm) | verdict |", "|---" * 11 + "|"]
+        for t in pooled:
+            test = f"Wilcoxon (n={t.n_pairs})" if t.p is not None else f"n={t.n_pairs} too small"
+            lines.append(f"| {t.method} | {t.tasks} | {t.runs} | {t.method_iqm} | {t.base_iqm} | {t.cell} | "
+                         f"{t.poi:.2f} | {test} | {_pv(t.p)} | {_pv(t.p_adj)} | {t.verdict} |")
+        lines += ["", "Each task's best constant: " + "; ".join(
+            f"{task} {best}" for task, best in ((s, best_constant(ts)) for s, ts in a.task_stats.items())
+            if best) + "."]
+        # one constant for every task instead: each constant's IQM over the tasks that ran it
+        single = []
+        for k in kinds:
+            for m in CONSTANT_GRID[k]:
+                sc = {task: [ts.norm(r["final_return"]) for r in ts.by_method[m]]
+                      for task, ts in a.task_stats.items() if ts.kind == k and ts.by_method.get(m)}
+                if sc:
+                    single.append((stats.iqm([v for vs in sc.values() for v in vs]), m, len(sc)))
+        if single:
+            lines += ["", "One constant for every task instead, each constant's IQM of normalised final "
+                         "return over the tasks it ran: " + ", ".join(
+                             f"{m} {v:.2f} ({n} tasks)" for v, m, n in single) + "; the best single "
+                         f"constant is {max(single)[1]}."]
     return lines + [""]
 
 
@@ -705,7 +863,8 @@ def _scale_lines(a: Analysis) -> list[str]:
               "over the final phase).",
               f"- family of tests: {len(fam)} tests ran ({sum(not isinstance(t, PooledTest) for t in fam)} per "
               f"task, {sum(isinstance(t, PooledTest) for t in fam)} pooled); "
-              f"{sum(t.p is None for t in a.tests)} comparisons had too few runs for a test (inconclusive). "
+              f"{sum(t.p is None and not isinstance(t, BestConstantTest) for t in a.tests)} comparisons "
+              "had too few runs for a test (inconclusive). "
               f"Raw p < 0.05: {sum(t.p < ALPHA for t in fam)}; Holm-adjusted p < 0.05: "
               f"{sum(t.p_adj < ALPHA for t in fam)}."]
     configs = a.results / "configs"
@@ -1015,6 +1174,7 @@ def build_report(results: str | Path, out: str | Path | None = None) -> Path:
     prof = _profile_figure(norm_scores, fig_dir)
     lines += ["", f"![performance profiles](figures/{prof})", ""]
     lines += _pooled_lines(a.tests)
+    lines += _best_constant_lines(a)
     out_path = Path(out) if out else results / "report.md"
     out_path.write_text("\n".join(lines) + "\n")
     return out_path

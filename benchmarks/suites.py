@@ -323,6 +323,10 @@ class Suite:
 SWEEP_METHODS = ("ppo", *(m for m in GYM_METHODS if m.startswith("ppobr-tau")))
 MARL_PPOBR = tuple(m for m in MARL_METHODS if m in ("ippo", "mappo") or "-ppobr-" in m)
 """The multi-agent methods of the paper's question: constant vs shared vs per-agent PPO-BR."""
+CONSTANT_GRID: dict[str, dict[str, float]] = {"gym": {"ppo-0.1": 0.1, "ppo": 0.2, "ppo-wide": 0.276, "ppo-0.3": 0.3}}
+"""Per trainer family, the constant clips (method -> epsilon) that "the best constant" is chosen
+from: every adaptive rule of the family (role treatment or alternative) is also tested against
+the best of them on each task (``benchmarks.report``)."""
 TRUST_REGION = ("ppo-0.1", "ppo-0.3", "kl-target", "clip-higher", "dual-clip")
 """Beyond PPO-BR: the trust-region rules and the constants that make the best constant a grid."""
 _ALL_GYM = tuple(m for m in GYM_METHODS if m not in SWEEP_METHODS[1:] and m not in TRUST_REGION)

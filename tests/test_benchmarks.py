@@ -510,3 +510,67 @@ def test_a_resumed_suite_records_the_machine_when_the_cpu_changes(tmp_path, monk
     monkeypatch.setattr(runner, "machine_info", lambda: {"cpu_model": "Some Other CPU"})
     runner._check_manifest(tmp_path, "paper", "smoke")
     assert "machine" not in json.loads((tmp_path / "suite.json").read_text())["resumed"][-1]
+
+
+def test_every_rule_meets_the_best_constant_per_task_and_pooled():
+    from benchmarks.report import BEST_CONSTANT, TaskStats, adjust, best_constant, best_constant_tests
+
+    runs = {}
+    for t, scale in (("A", 1.0), ("B", 100.0)):
+        runs[t] = (_row_runs(t, "ppo-0.1", [scale * (1 + i / 100) for i in range(5)])
+                   + _row_runs(t, "ppo", [scale * (2 + i / 100) for i in range(5)])
+                   # the wide clip is the best constant on both tasks
+                   + _row_runs(t, "ppo-wide", [scale * (3 + i / 100) for i in range(5)])
+                   + _row_runs(t, "kl-target", [scale * (4 + i / 100) for i in range(5)])
+                   + _row_runs(t, "dual-clip", [scale * (2.5 + i / 100) for i in range(5)])
+                   # an ablation is not a rule: it gets no row
+                   + _row_runs(t, "reward-only", [scale * (9 + i / 100) for i in range(5)]))
+    stats_ = {t: TaskStats(t, rs) for t, rs in runs.items()}
+    assert {t: best_constant(ts) for t, ts in stats_.items()} == {"A": "ppo-wide", "B": "ppo-wide"}
+    got = best_constant_tests(stats_, ["ppo", "ppo-wide", "reward-only", "ppo-0.1", "kl-target", "dual-clip"])
+    adjust(got)
+    rows = {(t.scope, t.method): t for t in got}
+    assert set(rows) == {(s, m) for s in ("A", "B", "pooled") for m in ("kl-target", "dual-clip")}
+    assert all(t.baseline == BEST_CONSTANT for t in got)
+    assert rows["A", "kl-target"].best == "ppo-wide" and rows["A", "kl-target"].verdict == "win"
+    assert rows["B", "dual-clip"].verdict == "loss"  # beats ppo, loses to the best constant
+    pooled = rows["pooled", "kl-target"]
+    assert (pooled.tasks, pooled.runs, pooled.n_pairs) == (2, "10 vs 10", 10)
+    assert pooled.verdict == "win" and pooled.poi == 1.0
+    assert pooled.cell == "+0.50"  # normalised by ppo's span on each task: (4 - 3) / (2 - 0)
+    # one constant is no grid: no best constant, no rows
+    lone = {"A": TaskStats("A", runs["A"][5:10] + runs["A"][15:20])}
+    assert best_constant(lone["A"]) is None and best_constant_tests(lone, ["ppo", "kl-target"]) == []
+
+
+def test_a_results_directory_reads_a_sibling_with_its_own_runs(tmp_path):
+    from benchmarks.report import analyse, build_report, load_summaries
+
+    def write(name, runs, **extra):
+        d = tmp_path / name
+        (d / "summaries").mkdir(parents=True)
+        (d / "suite.json").write_text(json.dumps({"suite": "paper-mujoco", "scale": "paper", **extra}))
+        for r in runs:
+            (d / "summaries" / f"{r['task']}__{r['method']}__seed{r['seed']}.json").write_text(json.dumps(r))
+        return d
+
+    write("base", _row_runs("A", "ppo", [1, 2, 3, 4, 5]) + _row_runs("A", "ppo-wide", [2, 3, 4, 5, 6]))
+    rules = write("rules", _row_runs("A", "kl-target", [5, 6, 7, 8, 9]), read_with=["base"])
+    _, rows = load_summaries(rules)
+    assert sorted({r["method"] for r in rows}) == ["kl-target", "ppo", "ppo-wide"]
+    a = analyse(rules)
+    assert a.task_stats["A"].scale_from == "ppo"  # the sibling's reference fixes the scale
+    assert any(t.method == "kl-target" and t.baseline == "best constant" for t in a.tests)
+    assert "## Against the best constant clip" in build_report(rules).read_text()
+    # a run in both directories, a sibling that is not there, or one of another suite: clear errors
+    dup = write("dup", _row_runs("A", "ppo", [1]), read_with=["base"])
+    with pytest.raises(ValueError, match="seed 1 is in both"):
+        load_summaries(dup)
+    gone = write("gone", _row_runs("A", "kl-target", [1]), read_with=["nowhere"])
+    with pytest.raises(FileNotFoundError, match="not a results directory"):
+        load_summaries(gone)
+    other = write("other", _row_runs("B", "ppo", [1]))
+    (other / "suite.json").write_text(json.dumps({"suite": "control", "scale": "small"}))
+    odd = write("odd", _row_runs("A", "kl-target", [1]), read_with=["other"])
+    with pytest.raises(ValueError, match="suite 'control' at scale 'small'"):
+        load_summaries(odd)

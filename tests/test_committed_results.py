@@ -11,6 +11,7 @@ these fail.
 
 from __future__ import annotations
 
+import json
 import shutil
 from pathlib import Path
 
@@ -35,6 +36,9 @@ def test_committed_report_regenerates_from_its_summaries(tmp_path, name):
     dst.mkdir()
     shutil.copy(src / "suite.json", dst / "suite.json")
     shutil.copytree(src / "summaries", dst / "summaries")
+    for sibling in json.loads((src / "suite.json").read_text()).get("read_with", []):  # read with it
+        shutil.copytree(RESULTS / sibling / "summaries", tmp_path / sibling / "summaries")
+        shutil.copy(RESULTS / sibling / "suite.json", tmp_path / sibling / "suite.json")
     for extra in ("retests.json", "configs"):  # a re-test's registration; the runs' configs
         if (src / extra).is_file():
             shutil.copy(src / extra, dst / extra)
