@@ -212,6 +212,36 @@ def _ms(xs: list[float]) -> str:
     return f"{statistics.fmean(xs):.3f} ± {statistics.stdev(xs):.3f}" if len(xs) > 1 else f"{xs[0]:.3f}"
 
 
+CONSTANTS = ("grpo", "grpo-wide")
+"""GRPO's constant clips, 0.2 and 0.276: the best of them is what a GRPO-family rule must beat."""
+GRPO_RULES = ("grpo-ppobr", "grpo-ppobr-token", "dapo", "grpo-token-prob")
+
+
+def _mw_min_p(n: int) -> float:
+    return 2 / math.comb(2 * n, n)
+
+
+def _best_constant_lines(data: dict[str, Any]) -> list[str]:
+    """Each GRPO-family rule against the better of GRPO's constant clips (by mean greedy accuracy
+    after training, chosen on the same runs, which favours the constant), paired by seed."""
+    after = {m: {s: r["after"]["greedy"] for s, r in data["methods"].get(m, {}).items()} for m in CONSTANTS}
+    present = [m for m in CONSTANTS if after[m]]
+    if len(present) < 2:
+        return []
+    best = max(present, key=lambda m: statistics.fmean(after[m].values()))
+    out = []
+    for m in GRPO_RULES:
+        runs = data["methods"].get(m, {})
+        common = sorted(set(runs) & set(after[best]))
+        if common:
+            d = [runs[s]["after"]["greedy"] - after[best][s] for s in common]
+            out.append(f"- {m} − {best}, greedy after, paired over {len(common)} seeds: "
+                       f"{statistics.fmean(d):+.3f} ({sum(1 for x in d if x > 0)}/{len(d)} higher)")
+    means = ", ".join(f"{m} {statistics.fmean(after[m].values()):.3f}" for m in present)
+    return ["", f"Against the best constant clip ({means} greedy after; the best, {best}, is chosen on "
+            "these same runs, which favours it):", "", *out] if out else []
+
+
 def report(results: Path) -> str:
     data = json.loads((results / "pretrained.json").read_text())
     lines = ["# lm-pretrained: SmolLM2-135M-Instruct, chat arithmetic (operands 10-30)", "",
@@ -251,6 +281,16 @@ def report(results: Path) -> str:
                           f"{statistics.fmean(d):+.3f} ({sum(1 for x in d if x > 0)}/{len(d)} higher)")
     if paired:
         lines += ["", "Paired differences (a seed fixes the prompts and the held-out set of both):", "", *paired]
+    lines += _best_constant_lines(data)
+    seeds = max((len(v) for v in data["methods"].values()), default=0)
+    if seeds:
+        lines += ["", f"Power: with {seeds} seeds per method these differences are descriptive. A Mann-Whitney "
+                  f"test of {seeds} vs {seeds} runs " + (
+                      f"cannot reach p < 0.05 (its smallest p is {_mw_min_p(seeds):.3f}), and a sign "
+                      f"test over {seeds} paired seeds cannot either (smallest p {2 * 0.5 ** seeds:.3f}); "
+                      if _mw_min_p(seeds) >= 0.05 else "can reach p < 0.05; ")
+                  + "at 5 seeds a one-task difference must be about 2.35 seed stds to be found 80% of the "
+                  "time (`python -m benchmarks.power`, docs/results.md)."]
     text = "\n".join(lines) + "\n"
     (results / "pretrained.md").write_text(text)
     return text

@@ -256,6 +256,14 @@ def test_lm_pretrained_report_reads_every_finished_run(tmp_path):
     assert "| grpo | 3 | 0.300 ± 0.000 → 0.333 ± 0.076 |" in text
     assert "| 2/3 |" in text  # greedy rose on 2 of 3 seeds
     assert "grpo-ppobr − grpo, greedy after, paired over 3 seeds: +0.050 (3/3 higher)" in text
+    assert "cannot reach p < 0.05 (its smallest p is 0.100)" in text  # 3 seeds: descriptive only
+    assert "Against the best constant" not in text  # one constant is no grid
+    for seed, (a, b) in enumerate([(0.3, 0.5), (0.3, 0.45), (0.3, 0.4)], start=1):
+        write("grpo-wide", seed, a, b, 0.01)  # the wider constant is the better one
+    lm_pretrained.collect(tmp_path)
+    text = lm_pretrained.report(tmp_path)
+    assert "the best, grpo-wide, is chosen on these same runs" in text
+    assert "grpo-ppobr − grpo-wide, greedy after, paired over 3 seeds: -0.067 (0/3 higher)" in text
 
 
 # ------------------------------------------------------------------------------ the examples, end to end
