@@ -56,10 +56,13 @@ GRPO_PROMPTS, GRPO_GENERATIONS, PPO_PROMPTS, LR = 4, 4, 8, 1e-5
 def _held_out(model: Any, tok: Any, pairs: Any, seed: int) -> dict[str, float]:
     from ppobr_trl.chat_arith import evaluate
 
-    greedy = evaluate(model, tok, pairs, max_new_tokens=MAX_TOKENS)
+    greedy = evaluate(model, tok, pairs, max_new_tokens=MAX_TOKENS, answers=4)
     sampled = evaluate(model, tok, pairs, max_new_tokens=MAX_TOKENS, temperature=TEMPERATURE,
                        samples=2, seed=seed + 12345)
-    return {"greedy": greedy["exact"], "sampled": sampled["exact"], "format": greedy["format"]}
+    # the greedy answers' forms (number alone / "a + b = c" / other) and a few of them, so a report
+    # can say what the format reward's rate measures
+    return {"greedy": greedy["exact"], "sampled": sampled["exact"], "format": greedy["format"],
+            "forms": greedy["forms"], "answers": greedy["answers"]}
 
 
 def run(method: str, iterations: int, seed: int, run_dir: str, torch_threads: int = 1) -> dict[str, Any]:
@@ -212,6 +215,14 @@ def _ms(xs: list[float]) -> str:
     return f"{statistics.fmean(xs):.3f} ± {statistics.stdev(xs):.3f}" if len(xs) > 1 else f"{xs[0]:.3f}"
 
 
+def _forms(runs: list[dict[str, Any]]) -> str:
+    """The mean share of each greedy answer form after training (runs that recorded them)."""
+    got = [r["after"]["forms"] for r in runs if r["after"].get("forms")]
+    if not got:
+        return "–"
+    return " / ".join(f"{statistics.fmean(f[k] for f in got):.2f}" for k in ("number", "equation", "other"))
+
+
 CONSTANTS = ("grpo", "grpo-wide")
 """GRPO's constant clips, 0.2 and 0.276: the best of them is what a GRPO-family rule must beat."""
 GRPO_RULES = ("grpo-ppobr", "grpo-ppobr-token", "dapo", "grpo-token-prob")
@@ -251,8 +262,9 @@ def report(results: Path) -> str:
              "time and tokens generated per run. Regenerate: "
              "`python -m benchmarks.lm_pretrained collect|report benchmarks/results/lm-pretrained`.", "",
              "| method | seeds | greedy before → after | sampled before → after | gain > 0 (greedy) | "
-             "off-policy clip fraction | threshold range | run time (s) | tokens |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             "off-policy clip fraction | threshold range | run time (s) | tokens | greedy answer forms after: "
+             "number alone / a + b = c / other |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for m in METHODS:
         runs = list(data["methods"].get(m, {}).values())
         if not runs:
@@ -270,7 +282,7 @@ def report(results: Path) -> str:
             span += f" (upper {min(x[0] for x in highs):.3f}–{max(x[1] for x in highs):.3f})"
         lines.append(f"| {m} | {len(runs)} | {_ms(g0)} → {_ms(g1)} | {_ms(s0)} → {_ms(s1)} | {up}/{len(runs)} | "
                      f"{_ms(clip)} | {span} | {statistics.fmean(r['wall_s'] for r in runs):.0f} | "
-                     f"{statistics.fmean(r['tokens'] for r in runs):.0f} |")
+                     f"{statistics.fmean(r['tokens'] for r in runs):.0f} | {_forms(runs)} |")
     paired = []
     for m, base in BASELINES.items():
         a, b = data["methods"].get(m, {}), data["methods"].get(base, {})

@@ -126,6 +126,9 @@ def main(argv: list[str] | None = None) -> dict:
           f"{before[1]['exact']:.3f}, after {after[1]['exact']:.3f}")
     print(f"held-out format (number alone), greedy: before {before[0]['format']:.3f}, after "
           f"{after[0]['format']:.3f}")
+    print("held-out greedy answer forms (number alone / 'a + b = c' / other): before "
+          + " / ".join(f"{v:.2f}" for v in before[0]["forms"].values()) + ", after "
+          + " / ".join(f"{v:.2f}" for v in after[0]["forms"].values()))
     print(f"whole run: {time.time() - t0:.0f} s wall, {time.process_time():.0f} s CPU "
           f"({args.torch_threads} torch thread(s))")
     return {"before": before, "after": after, "train_s": train_s, "tokens": tokens,

@@ -20,6 +20,7 @@ pytest.importorskip("transformers")
 
 from ppobr_trl import pretrained  # noqa: E402
 from ppobr_trl.chat_arith import (  # noqa: E402
+    answer_form,
     correct_reward,
     extract_answer,
     format_reward,
@@ -172,6 +173,10 @@ def test_correctness_and_format_are_separate_rewards():
     completions = ["71", "23 + 48 = 71", "70", "The sum is 70"]
     assert correct_reward(prompts, completions) == [1.0, 1.0, 0.0, 0.0]
     assert format_reward(prompts, completions) == [1.0, 0.0, 1.0, 0.0]
+    # the form of each answer: what the format rate counts, and what the model says instead
+    assert [answer_form(c) for c in completions + [" 71.", "23+48=71", "23 + 48 = 7"]] == [
+        "number", "equation", "number", "other", "number", "equation", "equation"]
+    assert answer_form("To solve this, add") == answer_form("23 + 48 = 71 because") == "other"
     assert operands("<|im_start|>user\nWhat is 5 + 17? Answer with the number only.") == (5, 17)
     with pytest.raises(ValueError, match="no 'What is a \\+ b\\?'"):
         correct_reward(["hello"], ["1"])
@@ -255,6 +260,7 @@ def test_lm_pretrained_report_reads_every_finished_run(tmp_path):
     text = lm_pretrained.report(tmp_path)
     assert "| grpo | 3 | 0.300 ± 0.000 → 0.333 ± 0.076 |" in text
     assert "| 2/3 |" in text  # greedy rose on 2 of 3 seeds
+    assert "| 100 | 1000 | – |" in text  # runs that recorded no answer forms
     assert "grpo-ppobr − grpo, greedy after, paired over 3 seeds: +0.050 (3/3 higher)" in text
     assert "cannot reach p < 0.05 (its smallest p is 0.100)" in text  # 3 seeds: descriptive only
     assert "Against the best constant" not in text  # one constant is no grid

@@ -29,13 +29,15 @@ from typing import Any
 import torch
 
 __all__ = ["QUESTION", "problems", "question", "messages", "extract_answer", "operands",
-           "correct_reward", "format_reward", "grpo_dataset", "ppo_dataset", "evaluate",
+           "correct_reward", "format_reward", "answer_form", "grpo_dataset", "ppo_dataset", "evaluate",
            "held_out_accuracy"]
 
 QUESTION = "What is {a} + {b}? Answer with the number only."
 _OPERANDS = re.compile(r"What is (-?\d+) \+ (-?\d+)\?")
 _NUMBER = re.compile(r"-?\d[\d,]*")
 _ALONE = re.compile(r"\s*-?\d+\.?\s*")
+_EQUATION = re.compile(r"\s*-?\d+\s*\+\s*-?\d+\s*=\s*-?[\d,]+\.?\s*")
+FORMS = ("number", "equation", "other")
 
 
 def problems(n: int, seed: int, split: str = "train", low: int = 10, high: int = 99) -> list[tuple[int, int]]:
@@ -113,6 +115,15 @@ def format_reward(prompts: list[str], completions: list[str]) -> list[float]:
     return [1.0 if _ALONE.fullmatch(c) else 0.0 for c in completions]
 
 
+def answer_form(completion: str) -> str:
+    """What a completion looks like: ``"number"`` (the number alone, what :func:`format_reward`
+    pays for), ``"equation"`` ("23 + 48 = 71", the sum restated), or ``"other"`` (a sentence, an
+    explanation, a cut-off text)."""
+    if _ALONE.fullmatch(completion):
+        return "number"
+    return "equation" if _EQUATION.fullmatch(completion) else "other"
+
+
 def grpo_dataset(pairs: Sequence[tuple[int, int]]) -> Any:
     """A conversational ``datasets.Dataset`` (column ``prompt``: a message list) for GRPO."""
     from datasets import Dataset
@@ -141,8 +152,10 @@ def ppo_dataset(tokenizer: Any, pairs: Sequence[tuple[int, int]]) -> Any:
 @torch.no_grad()
 def evaluate(model: Any, tokenizer: Any, pairs: Sequence[tuple[int, int]], max_new_tokens: int = 16,
              temperature: float | None = None, samples: int = 1, seed: int = 12345,
-             batch_size: int = 32) -> dict[str, float]:
-    """Exact accuracy (the :func:`correct_reward` mean) and format rate on ``pairs``.
+             batch_size: int = 32, answers: int = 0) -> dict[str, Any]:
+    """Exact accuracy (the :func:`correct_reward` mean), format rate and the share of each
+    :func:`answer_form` (``forms``) on ``pairs``; with ``answers``, the first that many
+    completions as text too (``answers``).
 
     Greedy decoding by default; with ``temperature``, ``samples`` completions per prompt drawn
     from a generator of their own (seed ``seed``), so the caller's RNG is untouched.
@@ -178,7 +191,12 @@ def evaluate(model: Any, tokenizer: Any, pairs: Sequence[tuple[int, int]], max_n
     flat_texts = [t for t in texts for _ in range(reps)]
     correct = correct_reward(flat_texts, completions)
     fmt = format_reward(flat_texts, completions)
-    return {"exact": sum(correct) / len(correct), "format": sum(fmt) / len(fmt), "n": float(len(correct))}
+    forms = [answer_form(c) for c in completions]
+    out: dict[str, Any] = {"exact": sum(correct) / len(correct), "format": sum(fmt) / len(fmt),
+                           "n": float(len(correct)), "forms": {f: forms.count(f) / len(forms) for f in FORMS}}
+    if answers:
+        out["answers"] = completions[:answers]
+    return out
 
 
 def held_out_accuracy(model: Any, tokenizer: Any, pairs: Sequence[tuple[int, int]], max_new_tokens: int,
