@@ -37,6 +37,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                    help="at most this many single-agent runs of one task per process, trained as a "
                         "population (stacked parameters, batched updates); 1 runs each alone")
     r.add_argument("--no-report", action="store_true", help="do not write the report afterwards")
+    r.add_argument("--read-with", nargs="*", default=(), metavar="DIR",
+                   help="sibling results directories (names beside --results, same suite and scale) whose "
+                        "runs this directory's report reads too; runs finished there are not run again")
     rep = sub.add_parser("report", help="write RESULTS/report.md and RESULTS/figures/")
     rep.add_argument("results")
     rep.add_argument("-o", "--output", default=None)
@@ -69,7 +72,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             results = args.results or f"benchmarks/results/_work/{args.suite}-{args.scale}"
             summaries = run_specs(specs, results, jobs=args.jobs, backend=args.backend,
                                   address=args.address, timeout=args.timeout,
-                                  retry_crashed=args.retry_crashed, population=args.population)
+                                  retry_crashed=args.retry_crashed, population=args.population,
+                                  read_with=args.read_with)
             crashed = [s for s in summaries if s["status"] != "ok"]
             print(f"{len(summaries) - len(crashed)} ok, {len(crashed)} crashed; results in {results}")
             if not args.no_report:

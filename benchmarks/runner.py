@@ -29,6 +29,7 @@ import statistics
 import subprocess
 import sys
 import time
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -442,7 +443,23 @@ def _run_local(groups: list[list[RunSpec]], results: Path, jobs: int, timeout: f
                     record(spec, _finish_member(spec, cmd, run_dir, rc, now - t0, len(group), log))
 
 
-def _check_manifest(results: Path, suite: str, scale: str) -> None:
+def _siblings(results: Path, names: Sequence[str], suite: str, scale: str) -> list[Path]:
+    """The results directories ``names`` (beside ``results``) that it is read together with."""
+    out = []
+    for name in names:
+        other = results.parent / name
+        manifest = other / "suite.json"
+        if other.resolve() == results.resolve() or not manifest.is_file():
+            raise ValueError(f"--read-with {name}: {other} is not another results directory (no suite.json)")
+        theirs = json.loads(manifest.read_text())
+        if (theirs.get("suite"), theirs.get("scale")) != (suite, scale):
+            raise ResultsMismatchError(f"--read-with {name}: {other} holds suite {theirs.get('suite')!r} at "
+                                       f"scale {theirs.get('scale')!r}, not {suite!r} at {scale!r}")
+        out.append(other)
+    return out
+
+
+def _check_manifest(results: Path, suite: str, scale: str, read_with: Sequence[str] = ()) -> None:
     manifest = results / "suite.json"
     if manifest.exists():
         old = json.loads(manifest.read_text())
@@ -451,6 +468,8 @@ def _check_manifest(results: Path, suite: str, scale: str) -> None:
                 f"{results} holds results of suite {old.get('suite')!r} at scale {old.get('scale')!r}, "
                 f"not {suite!r} at {scale!r}; use another --results directory"
             )
+        if read_with:
+            old["read_with"] = list(dict.fromkeys([*old.get("read_with", []), *read_with]))
         # a resumed suite may run on newer code: keep every (commit, time) it ran under
         entry = {"time": time.strftime("%Y-%m-%d %H:%M:%S"), "commit": git_commit(),
                  "command": _command()}
@@ -467,6 +486,7 @@ def _check_manifest(results: Path, suite: str, scale: str) -> None:
             "suite": suite, "scale": scale, "started": time.strftime("%Y-%m-%d %H:%M:%S"),
             "commit": git_commit(), "machine": machine_info(),
             "packages": package_versions(), "command": _command(),
+            **({"read_with": list(dict.fromkeys(read_with))} if read_with else {}),
         }, indent=2) + "\n")
 
 
@@ -476,17 +496,26 @@ def _command() -> str:
 
 def run_specs(specs: list[RunSpec], results: str | os.PathLike[str], *, jobs: int = 2,
               backend: str = "local", address: str | None = None, timeout: float | None = None,
-              retry_crashed: bool = False, population: int = 10) -> list[dict[str, Any]]:
+              retry_crashed: bool = False, population: int = 10,
+              read_with: Sequence[str] = ()) -> list[dict[str, Any]]:
     """Run every spec not already finished; return all summaries (old and new). Runs that can
     share a process train as populations of at most ``population`` (1: every run alone);
-    ``jobs`` processes run at a time, and ``timeout`` is per process."""
+    ``jobs`` processes run at a time, and ``timeout`` is per process. ``read_with`` names sibling
+    results directories (of the same suite and scale) that this one's report reads as well: it
+    is recorded in ``suite.json``, and a run finished there is not run again here."""
     results = Path(results)
     if not specs:
         raise ValueError("nothing to run: the selection of tasks and methods is empty")
-    _check_manifest(results, specs[0].suite, specs[0].scale)
+    _check_manifest(results, specs[0].suite, specs[0].scale, read_with)
+    recorded = json.loads((results / "suite.json").read_text()).get("read_with", [])
+    siblings = _siblings(results, recorded, specs[0].suite, specs[0].scale)
     (results / "summaries").mkdir(parents=True, exist_ok=True)
     todo, done = [], []
     for spec in specs:
+        there = [summary_path(o, spec) for o in siblings if summary_path(o, spec).exists()]
+        if there:  # finished in a directory read with this one: its run, not ours
+            done.append(json.loads(there[0].read_text()))
+            continue
         p = summary_path(results, spec)
         if p.exists():
             s = json.loads(p.read_text())

@@ -574,3 +574,30 @@ def test_a_results_directory_reads_a_sibling_with_its_own_runs(tmp_path):
     odd = write("odd", _row_runs("A", "kl-target", [1]), read_with=["other"])
     with pytest.raises(ValueError, match="suite 'control' at scale 'small'"):
         load_summaries(odd)
+
+
+def test_the_runner_reads_a_sibling_and_does_not_run_its_runs_again(tmp_path):
+    from benchmarks.report import load_summaries
+    from benchmarks.runner import ResultsMismatchError, run_specs
+
+    def spec(method, seed=1):
+        return suites.expand("trust-region", "smoke", tasks=["CartPole-v1"], methods=[method], seeds=1,
+                             seed_start=seed)[0]
+
+    base, rules = tmp_path / "base", tmp_path / "rules"
+    run_specs([spec("ppo")], base, jobs=1)
+    got = run_specs([spec("ppo"), spec("kl-target")], rules, jobs=1, read_with=["base"])
+    assert [s["method"] for s in got] == ["ppo", "kl-target"] and all(s["status"] == "ok" for s in got)
+    assert not (rules / "summaries" / "CartPole-v1__ppo__seed1.json").exists()  # base's run, not rerun
+    assert json.loads((rules / "suite.json").read_text())["read_with"] == ["base"]
+    _, rows = load_summaries(rules)
+    assert sorted(r["method"] for r in rows) == ["kl-target", "ppo"]
+    # resumed without the flag, the manifest still reads the sibling
+    run_specs([spec("kl-target")], rules, jobs=1)
+    assert json.loads((rules / "suite.json").read_text())["read_with"] == ["base"]
+    with pytest.raises(ValueError, match="not another results directory"):
+        run_specs([spec("ppo")], tmp_path / "x", jobs=1, read_with=["nowhere"])
+    other = suites.expand("control", "smoke", tasks=["CartPole-v1"], methods=["ppo"])[0]
+    run_specs([other], tmp_path / "control", jobs=1)
+    with pytest.raises(ResultsMismatchError, match="holds suite 'control'"):
+        run_specs([spec("ppo")], tmp_path / "y", jobs=1, read_with=["control"])
