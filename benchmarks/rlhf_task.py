@@ -39,7 +39,10 @@ RM_LR = 5e-4
 HELD_OUT_PAIRS = 500
 PROBE_PROMPTS = 64
 FINAL_PROMPTS = 200
-METHODS = ("trl-ppo", "ppobr-ppo", "ppobr-ppo-token", "grpo", "grpo-ppobr", "grpo-ppobr-token")
+METHODS = ("trl-ppo", "ppobr-ppo", "ppobr-ppo-token", "grpo", "grpo-ppobr", "grpo-ppobr-token", "grpo-wide",
+           "grpo-token-prob")
+GRPO_CLIP = {"grpo-wide": {"epsilon": 0.276}}
+"""GRPO's clip where a method sets its own constant (PPO-BR's starting threshold, the control)."""
 
 
 def _versions() -> dict[str, str]:
@@ -105,8 +108,7 @@ def run(method: str, iterations: int, seed: int, run_dir: str, probe_every: int 
     import torch
     import transformers
 
-    from benchmarks.lm_task import BATCH, _rows_from_logs, optimizer_steps
-    from ppobr.schedules import PPOBRSchedule
+    from benchmarks.lm_task import BATCH, _rows_from_logs, method_schedule, optimizer_steps
     from ppobr_trl.rlhf_toy import RLHFProbe, evaluate
     from ppobr_trl.toy import char_tokenizer, prompt_dataset, sum_prompts, tiny_value_model
 
@@ -130,8 +132,7 @@ def run(method: str, iterations: int, seed: int, run_dir: str, probe_every: int 
     before = evaluate(policy, reward_model, tok, final_prompts)
     probe = RLHFProbe(policy, reward_model, tok, [p for p, _ in sum_prompts(PROBE_PROMPTS, seed=777)],
                       every=probe_every * (grpo_epochs if grpo else 1))
-    schedule = PPOBRSchedule() if "ppobr" in method else None
-    token = method.endswith("-token")
+    schedule, token = method_schedule(method)
     t0 = time.time()
     with tempfile.TemporaryDirectory() as tmp:
         if grpo:
@@ -144,7 +145,8 @@ def run(method: str, iterations: int, seed: int, run_dir: str, probe_every: int 
                              max_completion_length=3, num_iterations=grpo_epochs,
                              max_steps=grpo_epochs * iterations, report_to="none", logging_steps=1,
                              bf16=False, disable_tqdm=True, learning_rate=learning_rate, seed=seed, beta=0.0,
-                             save_strategy="no", disable_dropout=True, temperature=1.0)
+                             save_strategy="no", disable_dropout=True, temperature=1.0,
+                             **GRPO_CLIP.get(method, {}))
             trainer = GRPOBRTrainer(model=policy, reward_funcs=[reward_model], args=cfg,
                                     reward_processing_classes=[tok], train_dataset=ds,
                                     processing_class=tok, epsilon=schedule, token_level=token,

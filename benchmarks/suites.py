@@ -172,13 +172,14 @@ LM_METHODS = {
                role="alternative", versus=("grpo",)),
         # PPO-BR on GRPO against its constant baseline and against today's clipping variants
         Method("grpo-ppobr", "lm", ("--method", "grpo-ppobr"), "GRPO with a scalar PPO-BR threshold",
-               role="treatment", versus=("grpo", "dapo", "gspo")),
+               role="treatment", versus=("grpo", "dapo", "gspo", "grpo-wide")),
         Method("grpo-ppobr-token", "lm", ("--method", "grpo-ppobr-token"),
-               "GRPO with a per-token PPO-BR threshold", role="treatment", versus=("grpo", "dapo", "gspo")),
+               "GRPO with a per-token PPO-BR threshold", role="treatment",
+               versus=("grpo", "dapo", "gspo", "grpo-wide")),
         # a constant clip at PPO-BR's starting threshold (0.276): is PPO-BR more than a wider clip?
         Method("grpo-wide", "lm", ("--method", "grpo-wide"), "GRPO with a constant clip of 0.276",
                role="alternative", versus=("grpo",)),
-        # issue 30's per-token rule from the old token probability (TokenProbabilitySchedule)
+        # the per-token rule from the old token probability (TokenProbabilitySchedule)
         Method("grpo-token-prob", "lm", ("--method", "grpo-token-prob"),
                "GRPO with per-token bounds from the old token probability", role="alternative",
                versus=("grpo", "dapo")),
@@ -370,13 +371,16 @@ SUITES: dict[str, Suite] = {s.name: s for s in [
           "RLHF against a learned reward model: proxy vs gold reward (over-optimisation), TRL PPO vs "
           "PPO-BR PPO (scalar, token), GRPO vs GRPO + PPO-BR (scalar, token)"),
     Suite("lm-rlhf-hot", ("lm-rlhf-hot",),
-          {"lm": ("trl-ppo", "ppobr-ppo", "ppobr-ppo-token", "grpo", "grpo-ppobr", "grpo-ppobr-token")},
-          "lm-rlhf at learning rate 3e-4: hard over-optimisation of the learned reward"),
+          {"lm": ("trl-ppo", "ppobr-ppo", "ppobr-ppo-token", "grpo", "grpo-ppobr", "grpo-ppobr-token", "grpo-wide",
+                  "grpo-token-prob")},
+          "lm-rlhf at learning rate 3e-4: hard over-optimisation of the learned reward; with GRPO at a "
+          "constant 0.276 (PPO-BR's starting threshold) and the per-token rule from the old token probability"),
     Suite("lm-add2", ("lm-add2",),
           {"lm": ("trl-ppo", "ppobr-ppo", "ppobr-ppo-token", "grpo", "dapo", "gspo", "grpo-ppobr",
-                  "grpo-ppobr-token")},
+                  "grpo-ppobr-token", "grpo-wide", "grpo-token-prob")},
           "language models, a task that separates methods: TRL PPO, PPO-BR PPO (scalar, token), "
-          "GRPO, DAPO clip-higher, GSPO, GRPO + PPO-BR (scalar, token)"),
+          "GRPO, DAPO clip-higher, GSPO, GRPO + PPO-BR (scalar, token), GRPO at a constant 0.276, "
+          "the per-token rule from the old token probability"),
 ]}
 SUITES["lm-pretrained"] = Suite(
     "lm-pretrained", ("lm-pretrained",),
