@@ -296,10 +296,11 @@ def report(results: Path) -> str:
     lines += _best_constant_lines(data)
     seeds = max((len(v) for v in data["methods"].values()), default=0)
     if seeds:
-        lines += ["", f"Power: with {seeds} seeds per method these differences are descriptive. A Mann-Whitney "
-                  f"test of {seeds} vs {seeds} runs " + (
+        lines += ["", f"Power: with {seeds} seed{'s' if seeds > 1 else ''} per method these differences are "
+                  f"descriptive. A Mann-Whitney test of {seeds} vs {seeds} runs " + (
                       f"cannot reach p < 0.05 (its smallest p is {_mw_min_p(seeds):.3f}), and a sign "
-                      f"test over {seeds} paired seeds cannot either (smallest p {2 * 0.5 ** seeds:.3f}); "
+                      f"test over {seeds} paired seed{'s' if seeds > 1 else ''} cannot either "
+                      f"(smallest p {2 * 0.5 ** seeds:.3f}); "
                       if _mw_min_p(seeds) >= 0.05 else "can reach p < 0.05; ")
                   + "at 5 seeds a one-task difference must be about 2.35 seed stds to be found 80% of the "
                   "time (`python -m benchmarks.power`, docs/results.md)."]
