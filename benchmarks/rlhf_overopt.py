@@ -25,9 +25,12 @@ from pathlib import Path
 from typing import Any
 
 TASKS = ("lm-rlhf", "lm-rlhf-hot")
-BASELINES = {"ppobr-ppo": "trl-ppo", "ppobr-ppo-token": "trl-ppo", "grpo-ppobr": "grpo",
-             "grpo-ppobr-token": "grpo"}
-ORDER = ("trl-ppo", "ppobr-ppo", "ppobr-ppo-token", "grpo", "grpo-ppobr", "grpo-ppobr-token")
+BASELINES = {"ppobr-ppo": ("trl-ppo",), "ppobr-ppo-token": ("trl-ppo",), "grpo-ppobr": ("grpo", "grpo-wide"),
+             "grpo-ppobr-token": ("grpo", "grpo-wide"), "grpo-wide": ("grpo",), "grpo-token-prob": ("grpo",)}
+"""What each method is paired against: its constant baseline, and for PPO-BR on GRPO also the
+constant 0.276 clip it starts at (``grpo-wide``: is PPO-BR more than a wider clip?)."""
+ORDER = ("trl-ppo", "ppobr-ppo", "ppobr-ppo-token", "grpo", "grpo-ppobr", "grpo-ppobr-token", "grpo-wide",
+         "grpo-token-prob")
 
 
 def collect(results: Path) -> dict[str, Any]:
@@ -97,12 +100,13 @@ def report(results: Path) -> str:
         lines.append(f"| {m} | {seeds[m]} | {s['gold0']:.3f} | {s['peak']:.3f} | {s['peak_at']:.0f} | "
                      f"{s['final']:.3f} | {s['drop']:.3f} | {s['proxy_gain']:+.3f} | {s['kl']:.2f} | "
                      f"{s['gold_after']:.3f} |")
-    lines += ["", "Paired per-seed differences, PPO-BR variant minus its own baseline:", "",
+    lines += ["", "Paired per-seed differences, each method minus what it is compared against:", "",
               "| method | vs | gold end | drop peak->end | peak at iter | proxy gain | KL end |",
               "|---|---|---|---|---|---|---|"]
     for m in methods:
-        base = BASELINES.get(m)
-        if base in stats:
+        for base in BASELINES.get(m, ()):
+            if base not in stats:
+                continue
             a, b = stats[m], stats[base]
             lines.append(f"| {m} | {base} | {_paired(a, b, 'final')} | {_paired(a, b, 'drop')} | "
                          f"{_paired(a, b, 'peak_at')} | {_paired(a, b, 'proxy_gain')} | {_paired(a, b, 'kl')} |")
