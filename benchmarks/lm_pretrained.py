@@ -246,7 +246,7 @@ def _best_constant_lines(data: dict[str, Any]) -> list[str]:
         common = sorted(set(runs) & set(after[best]))
         if common:
             d = [runs[s]["after"]["greedy"] - after[best][s] for s in common]
-            out.append(f"- {m} − {best}, greedy after, paired over {len(common)} seeds: "
+            out.append(f"- {m} − {best}, greedy after, paired over {len(common)} seed{'s' if len(common) > 1 else ''}: "
                        f"{statistics.fmean(d):+.3f} ({sum(1 for x in d if x > 0)}/{len(d)} higher)")
     means = ", ".join(f"{m} {statistics.fmean(after[m].values()):.3f}" for m in present)
     return ["", f"Against the best constant clip ({means} greedy after; the best, {best}, is chosen on "
@@ -289,7 +289,8 @@ def report(results: Path) -> str:
         common = sorted(set(a) & set(b))
         if common:
             d = [a[s]["after"]["greedy"] - b[s]["after"]["greedy"] for s in common]
-            paired.append(f"- {m} − {base}, greedy after, paired over {len(common)} seeds: "
+            paired.append(f"- {m} − {base}, greedy after, paired over {len(common)} "
+                          f"seed{'s' if len(common) > 1 else ''}: "
                           f"{statistics.fmean(d):+.3f} ({sum(1 for x in d if x > 0)}/{len(d)} higher)")
     if paired:
         lines += ["", "Paired differences (a seed fixes the prompts and the held-out set of both):", "", *paired]
