@@ -228,10 +228,6 @@ CONSTANTS = ("grpo", "grpo-wide")
 GRPO_RULES = ("grpo-ppobr", "grpo-ppobr-token", "dapo", "grpo-token-prob")
 
 
-def _mw_min_p(n: int) -> float:
-    return 2 / math.comb(2 * n, n)
-
-
 def _best_constant_lines(data: dict[str, Any]) -> list[str]:
     """Each GRPO-family rule against the better of GRPO's constant clips (by mean greedy accuracy
     after training, chosen on the same runs, which favours the constant), paired by seed."""
@@ -254,6 +250,8 @@ def _best_constant_lines(data: dict[str, Any]) -> list[str]:
 
 
 def report(results: Path) -> str:
+    from benchmarks import stats
+
     data = json.loads((results / "pretrained.json").read_text())
     lines = ["# lm-pretrained: SmolLM2-135M-Instruct, chat arithmetic (operands 10-30)", "",
              "Held-out exact accuracy on 64 prompts never trained on (greedy; sampled: T = 0.7, 2 per "
@@ -296,13 +294,14 @@ def report(results: Path) -> str:
         lines += ["", "Paired differences (a seed fixes the prompts and the held-out set of both):", "", *paired]
     lines += _best_constant_lines(data)
     seeds = max((len(v) for v in data["methods"].values()), default=0)
+    min_p = stats.mann_whitney_min_p(seeds, seeds)
     if seeds:
         lines += ["", f"Power: with {seeds} seed{'s' if seeds > 1 else ''} per method these differences are "
                   f"descriptive. A Mann-Whitney test of {seeds} vs {seeds} runs " + (
-                      f"cannot reach p < 0.05 (its smallest p is {_mw_min_p(seeds):.3f}), and a sign "
+                      f"cannot reach p < 0.05 (its smallest p is {min_p:.3f}), and a sign "
                       f"test over {seeds} paired seed{'s' if seeds > 1 else ''} cannot either "
                       f"(smallest p {2 * 0.5 ** seeds:.3f}); "
-                      if _mw_min_p(seeds) >= 0.05 else "can reach p < 0.05; ")
+                      if min_p >= 0.05 else "can reach p < 0.05; ")
                   + "at 5 seeds a one-task difference must be about 2.35 seed stds to be found 80% of the "
                   "time (`python -m benchmarks.power`, docs/results.md)."]
     text = "\n".join(lines) + "\n"
