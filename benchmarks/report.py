@@ -64,6 +64,7 @@ from typing import Any
 import numpy as np
 
 from benchmarks import stats
+from benchmarks.runner import siblings
 from benchmarks.suites import CONSTANT_GRID, METHODS, comparisons, reference
 
 __all__ = ["load_summaries", "build_report", "summary_table", "analyse", "Analysis", "TaskStats", "Test"]
@@ -102,16 +103,9 @@ def load_summaries(results: str | Path) -> tuple[dict[str, Any], list[dict[str, 
     # a sibling directory of the same suite and scale whose runs this one is read together with
     # (suite.json's "read_with", names relative to this directory's parent)
     seen = {(r["task"], r["method"], r["seed"]) for r in rows}
-    for name in manifest.get("read_with", []):
-        other = results.parent / name
-        if not (other / "suite.json").is_file():
-            raise FileNotFoundError(f"{manifest_path} reads {other} with its own runs (read_with), and "
-                                    f"{other} is not a results directory (no suite.json)")
-        theirs = json.loads((other / "suite.json").read_text())
-        if (theirs.get("suite"), theirs.get("scale")) != (manifest.get("suite"), manifest.get("scale")):
-            raise ValueError(f"{manifest_path} reads {other} (read_with), whose runs are of suite "
-                             f"{theirs.get('suite')!r} at scale {theirs.get('scale')!r}, not "
-                             f"{manifest.get('suite')!r} at {manifest.get('scale')!r}")
+    for name, other in zip(manifest.get("read_with", []),
+                           siblings(results, manifest.get("read_with", []), manifest.get("suite"),
+                                    manifest.get("scale"))):
         for p in sorted((other / "summaries").glob("*.json")):
             row = json.loads(p.read_text())
             key = (row["task"], row["method"], row["seed"])
@@ -119,6 +113,7 @@ def load_summaries(results: str | Path) -> tuple[dict[str, Any], list[dict[str, 
                 raise ValueError(f"{key[0]} / {key[1]} seed {key[2]} is in both {results} and {other}; "
                                  "a run belongs to one results directory")
             seen.add(key)
+            row["read_from"] = name  # ran elsewhere: its steps/s are another machine's and load's
             rows.append(row)
     return manifest, rows
 
@@ -244,6 +239,8 @@ class TaskStats:
             "convs": convs,
             "conv_reached": reached,
             "sps": statistics.median(r["steps_per_second"] for r in runs) if runs else None,
+            # the results directories the runs come from (None: this one); steps/s compare only within one
+            "dirs": sorted({r.get("read_from") or "" for r in runs}),
             # share of training time in the threshold rule's own code, timed inside each run;
             # None unless every run recorded it (runs from before the trainers timed it do not)
             "share": (statistics.median(r["schedule_share"] for r in runs)
@@ -1133,7 +1130,9 @@ def build_report(results: str | Path, out: str | Path | None = None) -> Path:
             row = base_rows[m]
             base = base_rows.get(_baseline(m) or "", None)
             overhead = "–"
-            if base and base["sps"] and row["sps"]:
+            if base and base["sps"] and row["sps"] and base["dirs"] != row["dirs"]:
+                overhead = "– (ran in another directory)"
+            elif base and base["sps"] and row["sps"]:
                 overhead = f"{(base['sps'] / row['sps'] - 1) * 100:+.1f}%"
             est = "*" if row["detr_estimated"] else ""
             lines.append(

@@ -443,18 +443,23 @@ def _run_local(groups: list[list[RunSpec]], results: Path, jobs: int, timeout: f
                     record(spec, _finish_member(spec, cmd, run_dir, rc, now - t0, len(group), log))
 
 
-def _siblings(results: Path, names: Sequence[str], suite: str, scale: str) -> list[Path]:
-    """The results directories ``names`` (beside ``results``) that it is read together with."""
+def siblings(results: str | os.PathLike[str], names: Sequence[str], suite: str, scale: str) -> list[Path]:
+    """The results directories ``names`` (beside ``results``, as in ``suite.json``'s
+    ``read_with``) that ``results`` is read together with; each must hold the same suite and scale."""
+    results = Path(results)
     out = []
     for name in names:
         other = results.parent / name
-        manifest = other / "suite.json"
-        if other.resolve() == results.resolve() or not manifest.is_file():
-            raise ValueError(f"--read-with {name}: {other} is not another results directory (no suite.json)")
-        theirs = json.loads(manifest.read_text())
+        if other.resolve() == results.resolve():
+            raise ValueError(f"{results} cannot be read with itself (read_with {name!r})")
+        if not (other / "suite.json").is_file():
+            raise FileNotFoundError(f"{results} reads {other} with its own runs (read_with {name!r}), and "
+                                    f"{other} is not a results directory (no suite.json)")
+        theirs = json.loads((other / "suite.json").read_text())
         if (theirs.get("suite"), theirs.get("scale")) != (suite, scale):
-            raise ResultsMismatchError(f"--read-with {name}: {other} holds suite {theirs.get('suite')!r} at "
-                                       f"scale {theirs.get('scale')!r}, not {suite!r} at {scale!r}")
+            raise ResultsMismatchError(f"{results} reads {other} (read_with {name!r}), which holds suite "
+                                       f"{theirs.get('suite')!r} at scale {theirs.get('scale')!r}, not "
+                                       f"{suite!r} at {scale!r}")
         out.append(other)
     return out
 
@@ -506,13 +511,14 @@ def run_specs(specs: list[RunSpec], results: str | os.PathLike[str], *, jobs: in
     results = Path(results)
     if not specs:
         raise ValueError("nothing to run: the selection of tasks and methods is empty")
+    siblings(results, read_with, specs[0].suite, specs[0].scale)  # a bad --read-with records nothing
     _check_manifest(results, specs[0].suite, specs[0].scale, read_with)
     recorded = json.loads((results / "suite.json").read_text()).get("read_with", [])
-    siblings = _siblings(results, recorded, specs[0].suite, specs[0].scale)
+    siblings_ = siblings(results, recorded, specs[0].suite, specs[0].scale)
     (results / "summaries").mkdir(parents=True, exist_ok=True)
     todo, done = [], []
     for spec in specs:
-        there = [summary_path(o, spec) for o in siblings if summary_path(o, spec).exists()]
+        there = [summary_path(o, spec) for o in siblings_ if summary_path(o, spec).exists()]
         if there:  # finished in a directory read with this one: its run, not ours
             done.append(json.loads(there[0].read_text()))
             continue

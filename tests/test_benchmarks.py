@@ -561,7 +561,14 @@ def test_a_results_directory_reads_a_sibling_with_its_own_runs(tmp_path):
     a = analyse(rules)
     assert a.task_stats["A"].scale_from == "ppo"  # the sibling's reference fixes the scale
     assert any(t.method == "kl-target" and t.baseline == "best constant" for t in a.tests)
-    assert "## Against the best constant clip" in build_report(rules).read_text()
+    text = build_report(rules).read_text()
+    assert "## Against the best constant clip" in text
+    # steps/s of runs from another directory (machine, load) are not compared unpaired
+    row = next(line for line in text.splitlines() if line.startswith("| kl-target |"))
+    assert "– (ran in another directory)" in row
+    same = next(line for line in text.splitlines() if line.startswith("| ppo-wide |"))
+    assert "another directory" not in same and "%" in same  # both from base: compared
+    assert {r.get("read_from") for r in rows} == {None, "base"}
     # a run in both directories, a sibling that is not there, or one of another suite: clear errors
     dup = write("dup", _row_runs("A", "ppo", [1]), read_with=["base"])
     with pytest.raises(ValueError, match="seed 1 is in both"):
@@ -574,6 +581,10 @@ def test_a_results_directory_reads_a_sibling_with_its_own_runs(tmp_path):
     odd = write("odd", _row_runs("A", "kl-target", [1]), read_with=["other"])
     with pytest.raises(ValueError, match="suite 'control' at scale 'small'"):
         load_summaries(odd)
+    (tmp_path / "self").mkdir()
+    selfish = write("self/x", _row_runs("A", "kl-target", [1]), read_with=["x"])
+    with pytest.raises(ValueError, match="cannot be read with itself"):
+        load_summaries(selfish)
 
 
 def test_the_runner_reads_a_sibling_and_does_not_run_its_runs_again(tmp_path):
@@ -595,9 +606,10 @@ def test_the_runner_reads_a_sibling_and_does_not_run_its_runs_again(tmp_path):
     # resumed without the flag, the manifest still reads the sibling
     run_specs([spec("kl-target")], rules, jobs=1)
     assert json.loads((rules / "suite.json").read_text())["read_with"] == ["base"]
-    with pytest.raises(ValueError, match="not another results directory"):
+    with pytest.raises(FileNotFoundError, match="not a results directory"):
         run_specs([spec("ppo")], tmp_path / "x", jobs=1, read_with=["nowhere"])
+    assert not (tmp_path / "x" / "suite.json").exists()  # nothing recorded that would fail its report
     other = suites.expand("control", "smoke", tasks=["CartPole-v1"], methods=["ppo"])[0]
     run_specs([other], tmp_path / "control", jobs=1)
-    with pytest.raises(ResultsMismatchError, match="holds suite 'control'"):
+    with pytest.raises(ResultsMismatchError, match="which holds suite 'control'"):
         run_specs([spec("ppo")], tmp_path / "y", jobs=1, read_with=["control"])
