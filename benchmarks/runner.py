@@ -464,15 +464,24 @@ def siblings(results: str | os.PathLike[str], names: Sequence[str], suite: str, 
     return out
 
 
+def _existing_manifest(results: Path, suite: str, scale: str) -> dict[str, Any] | None:
+    """``results``' suite.json (None if there is none yet), checked to hold ``suite`` at ``scale``."""
+    manifest = results / "suite.json"
+    if not manifest.exists():
+        return None
+    old = json.loads(manifest.read_text())
+    if (old.get("suite"), old.get("scale")) != (suite, scale):
+        raise ResultsMismatchError(
+            f"{results} holds results of suite {old.get('suite')!r} at scale {old.get('scale')!r}, "
+            f"not {suite!r} at {scale!r}; use another --results directory"
+        )
+    return old
+
+
 def _check_manifest(results: Path, suite: str, scale: str, read_with: Sequence[str] = ()) -> None:
     manifest = results / "suite.json"
-    if manifest.exists():
-        old = json.loads(manifest.read_text())
-        if (old.get("suite"), old.get("scale")) != (suite, scale):
-            raise ResultsMismatchError(
-                f"{results} holds results of suite {old.get('suite')!r} at scale {old.get('scale')!r}, "
-                f"not {suite!r} at {scale!r}; use another --results directory"
-            )
+    old = _existing_manifest(results, suite, scale)
+    if old is not None:
         if read_with:
             old["read_with"] = list(dict.fromkeys([*old.get("read_with", []), *read_with]))
         # a resumed suite may run on newer code: keep every (commit, time) it ran under
@@ -511,11 +520,11 @@ def run_specs(specs: list[RunSpec], results: str | os.PathLike[str], *, jobs: in
     results = Path(results)
     if not specs:
         raise ValueError("nothing to run: the selection of tasks and methods is empty")
-    siblings(results, read_with, specs[0].suite, specs[0].scale)  # a bad --read-with records nothing
-    _check_manifest(results, specs[0].suite, specs[0].scale, read_with)
-    recorded = json.loads((results / "suite.json").read_text()).get("read_with", [])
-    siblings_ = siblings(results, recorded, specs[0].suite, specs[0].scale)
-    (results / "summaries").mkdir(parents=True, exist_ok=True)
+    suite, scale = specs[0].suite, specs[0].scale
+    siblings(results, read_with, suite, scale)  # a bad --read-with records nothing
+    old = _existing_manifest(results, suite, scale)
+    recorded = list(dict.fromkeys([*(old or {}).get("read_with", []), *read_with]))
+    siblings_ = siblings(results, recorded, suite, scale)
     todo, done = [], []
     for spec in specs:
         there = [summary_path(o, spec) for o in siblings_ if summary_path(o, spec).exists()]
@@ -529,6 +538,10 @@ def run_specs(specs: list[RunSpec], results: str | os.PathLike[str], *, jobs: in
                 done.append(s)
                 continue
         todo.append(spec)
+    # a resume that runs nothing and reads nothing new leaves suite.json as it was
+    if old is None or todo or recorded != old.get("read_with", []):
+        _check_manifest(results, suite, scale, read_with)
+    (results / "summaries").mkdir(parents=True, exist_ok=True)
     groups = group_specs(todo, population)
     commit = git_commit()  # the code every run launched from here trains with
     print(f"{len(done)} runs already finished, {len(todo)} to run in {len(groups)} processes "

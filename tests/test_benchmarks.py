@@ -603,9 +603,14 @@ def test_the_runner_reads_a_sibling_and_does_not_run_its_runs_again(tmp_path):
     assert json.loads((rules / "suite.json").read_text())["read_with"] == ["base"]
     _, rows = load_summaries(rules)
     assert sorted(r["method"] for r in rows) == ["kl-target", "ppo"]
-    # resumed without the flag, the manifest still reads the sibling
+    # resumed without the flag, the manifest still reads the sibling; a resume with nothing to
+    # run leaves suite.json (and so the report's header) as it was, one with a run records itself
+    before = (rules / "suite.json").read_text()
     run_specs([spec("kl-target")], rules, jobs=1)
-    assert json.loads((rules / "suite.json").read_text())["read_with"] == ["base"]
+    assert (rules / "suite.json").read_text() == before
+    run_specs([spec("kl-target", seed=2)], rules, jobs=1)
+    manifest = json.loads((rules / "suite.json").read_text())
+    assert manifest["read_with"] == ["base"] and len(manifest.get("resumed", [])) == 1
     with pytest.raises(FileNotFoundError, match="not a results directory"):
         run_specs([spec("ppo")], tmp_path / "x", jobs=1, read_with=["nowhere"])
     assert not (tmp_path / "x" / "suite.json").exists()  # nothing recorded that would fail its report
