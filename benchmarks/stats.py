@@ -53,10 +53,19 @@ def stratified_bootstrap_ci(scores: dict[str, Sequence[float]], stat=iqm, reps: 
     tasks = [np.asarray(v, float) for v in scores.values() if len(v)]
     if not tasks:
         return float("nan"), float("nan"), float("nan")
-    point = stat(np.concatenate(tasks))
-    boots = np.empty(reps)
-    for b in range(reps):
-        boots[b] = stat(np.concatenate([t[rng.integers(0, len(t), len(t))] for t in tasks]))
+    pooled = np.concatenate(tasks)
+    point = stat(pooled)
+    # all resamples at once: row b holds, task after task, len(t) draws in [0, len(t)) offset to
+    # task t's runs in the pooled array (the same draws, in the same order, as one task at a time)
+    sizes = np.array([len(t) for t in tasks])
+    draws = rng.integers(0, np.broadcast_to(np.repeat(sizes, sizes), (reps, len(pooled))))
+    samples = pooled[np.repeat(np.cumsum(sizes) - sizes, sizes) + draws]
+    if stat is iqm:  # row-wise, as iqm trims one sample
+        ordered = np.sort(samples, axis=1)
+        k = len(pooled) // 4
+        boots = ordered[:, k:len(pooled) - k].mean(axis=1)
+    else:
+        boots = np.array([stat(row) for row in samples])
     return point, float(np.quantile(boots, alpha / 2)), float(np.quantile(boots, 1 - alpha / 2))
 
 

@@ -152,6 +152,19 @@ def test_iqm_and_bootstrap():
     assert lo <= point <= hi
 
 
+@pytest.mark.parametrize("stat", [stats.iqm, np.median])
+def test_the_bootstrap_is_the_resample_at_a_time_definition(stat):
+    # all resamples drawn at once give exactly what one resample at a time (within each task,
+    # tasks of different sizes, then pooled) gives from the same seed
+    rng = np.random.default_rng(3)
+    scores = {"a": list(rng.normal(size=7)), "b": list(rng.normal(size=3) * 100), "c": [], "d": [2.5]}
+    tasks = [np.asarray(v, float) for v in scores.values() if len(v)]
+    draw = np.random.default_rng(11)
+    boots = [stat(np.concatenate([t[draw.integers(0, len(t), len(t))] for t in tasks])) for _ in range(300)]
+    want = (stat(np.concatenate(tasks)), np.quantile(boots, 0.05), np.quantile(boots, 0.95))
+    assert stats.stratified_bootstrap_ci(scores, stat=stat, reps=300, alpha=0.1, seed=11) == want
+
+
 def test_probability_of_improvement_and_profiles():
     assert stats.probability_of_improvement({"t": [2, 3]}, {"t": [0, 1]}) == 1.0
     assert stats.probability_of_improvement({"t": [1]}, {"t": [1]}) == 0.5
