@@ -101,7 +101,7 @@ def run(method: str, iterations: int, seed: int, run_dir: str, torch_threads: in
     train = problems(min(pool, iterations * per_batch), seed=seed, split="train", low=LOW, high=HIGH)
     before = _held_out(model, tok, test, seed)
     schedule, token_level = method_schedule(method)
-    t0 = time.time()
+    t0, c0 = time.time(), time.process_time()  # wall and this process's CPU time (a pause adds no CPU)
     with tempfile.TemporaryDirectory() as tmp:
         if grpo:
             from trl import GRPOConfig
@@ -146,7 +146,7 @@ def run(method: str, iterations: int, seed: int, run_dir: str, torch_threads: in
                 value_model=value_model_for(model), train_dataset=ds, epsilon=schedule, token_level=token_level)
         trainer.remove_callback(transformers.PrinterCallback)
         trainer.train()
-        wall = time.time() - t0
+        wall, cpu = time.time() - t0, time.process_time() - c0
         policy = trainer.accelerator.unwrap_model(trainer.model)
         after = _held_out(policy if grpo else policy.policy, tok, test, seed)
     logs = trainer.state.log_history
@@ -181,7 +181,7 @@ def run(method: str, iterations: int, seed: int, run_dir: str, torch_threads: in
     high_max = [r["epsilon_high_max"] if r.get("epsilon_high_max") is not None else r["epsilon_high"] for r in rows
                 if r.get("epsilon_high") is not None]
     result = {"method": method, "seed": seed, "task": "pretrained", "model": config["model"],
-              "before": before, "after": after, "wall_s": wall, "iterations": len(rows),
+              "before": before, "after": after, "wall_s": wall, "cpu_s": cpu, "iterations": len(rows),
               "tokens": sum(r["tokens"] or 0.0 for r in rows),
               "clip_fraction_off_policy": statistics.fmean(off) if off else None,
               "epsilon_range": [min(eps_lo), max(eps_hi)] if eps_lo else None,
@@ -213,6 +213,12 @@ def _ms(xs: list[float]) -> str:
     if not xs:
         return "–"
     return f"{statistics.fmean(xs):.3f} ± {statistics.stdev(xs):.3f}" if len(xs) > 1 else f"{xs[0]:.3f}"
+
+
+def _cpu(runs: list[dict[str, Any]]) -> str:
+    """Mean CPU seconds of the runs that recorded it (runs from before ``cpu_s`` existed did not)."""
+    cpu = [r["cpu_s"] for r in runs if r.get("cpu_s") is not None]
+    return "–" if not cpu else f"{statistics.fmean(cpu):.0f}" + ("" if len(cpu) == len(runs) else f" ({len(cpu)} of {len(runs)})")
 
 
 def _forms(runs: list[dict[str, Any]]) -> str:
@@ -260,7 +266,7 @@ def report(results: Path) -> str:
              "time and tokens generated per run. Regenerate: "
              "`python -m benchmarks.lm_pretrained collect|report benchmarks/results/lm-pretrained`.", "",
              "| method | seeds | greedy before → after | sampled before → after | gain > 0 (greedy) | "
-             "off-policy clip fraction | threshold range | run time (s) | tokens | greedy answer forms after: "
+             "off-policy clip fraction | threshold range | run time (s): wall / CPU | tokens | greedy answer forms after: "
              "number alone / a + b = c / other |",
              "|---|---|---|---|---|---|---|---|---|---|"]
     for m in METHODS:
@@ -279,7 +285,7 @@ def report(results: Path) -> str:
         if highs:  # an asymmetric clip: its upper threshold's range too
             span += f" (upper {min(x[0] for x in highs):.3f}–{max(x[1] for x in highs):.3f})"
         lines.append(f"| {m} | {len(runs)} | {_ms(g0)} → {_ms(g1)} | {_ms(s0)} → {_ms(s1)} | {up}/{len(runs)} | "
-                     f"{_ms(clip)} | {span} | {statistics.fmean(r['wall_s'] for r in runs):.0f} | "
+                     f"{_ms(clip)} | {span} | {statistics.fmean(r['wall_s'] for r in runs):.0f} / {_cpu(runs)} | "
                      f"{statistics.fmean(r['tokens'] for r in runs):.0f} | {_forms(runs)} |")
     paired = []
     for m, base in BASELINES.items():

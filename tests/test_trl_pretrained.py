@@ -243,13 +243,14 @@ def test_lm_pretrained_report_reads_every_finished_run(tmp_path):
 
     from benchmarks import lm_pretrained
 
-    def write(method, seed, before, after, clip):
+    def write(method, seed, before, after, clip, cpu=None):
         d = tmp_path / "runs" / "lm-pretrained" / method / f"seed{seed}"
         d.mkdir(parents=True)
         (d / "result.json").write_text(json.dumps({
             "method": method, "seed": seed, "before": {"greedy": before, "sampled": 0.1, "format": 0.0},
             "after": {"greedy": after, "sampled": 0.2, "format": 0.5}, "wall_s": 100.0, "tokens": 1000.0,
-            "clip_fraction_off_policy": clip, "epsilon_range": [0.2, 0.276]}))
+            "clip_fraction_off_policy": clip, "epsilon_range": [0.2, 0.276],
+            **({"cpu_s": cpu} if cpu is not None else {})}))
 
     for seed, (a, b) in enumerate([(0.3, 0.4), (0.3, 0.35), (0.3, 0.25)], start=1):
         write("grpo", seed, a, b, 0.01)
@@ -260,14 +261,15 @@ def test_lm_pretrained_report_reads_every_finished_run(tmp_path):
     text = lm_pretrained.report(tmp_path)
     assert "| grpo | 3 | 0.300 ± 0.000 → 0.333 ± 0.076 |" in text
     assert "| 2/3 |" in text  # greedy rose on 2 of 3 seeds
-    assert "| 100 | 1000 | – |" in text  # runs that recorded no answer forms
+    assert "| 100 / – | 1000 | – |" in text  # runs that recorded no answer forms, nor CPU time
     assert "grpo-ppobr − grpo, greedy after, paired over 3 seeds: +0.050 (3/3 higher)" in text
     assert "cannot reach p < 0.05 (its smallest p is 0.100)" in text  # 3 seeds: descriptive only
     assert "Against the best constant" not in text  # one constant is no grid
     for seed, (a, b) in enumerate([(0.3, 0.5), (0.3, 0.45), (0.3, 0.4)], start=1):
-        write("grpo-wide", seed, a, b, 0.01)  # the wider constant is the better one
+        write("grpo-wide", seed, a, b, 0.01, cpu=[80.0, 100.0, None][seed - 1])  # the better constant
     lm_pretrained.collect(tmp_path)
     text = lm_pretrained.report(tmp_path)
+    assert "| 100 / 90 (2 of 3) | 1000 |" in text  # wall of all 3, CPU of the 2 that recorded it
     assert "the best, grpo-wide, is chosen on these same runs" in text
     assert "grpo-ppobr − grpo-wide, greedy after, paired over 3 seeds: -0.067 (0/3 higher)" in text
 
