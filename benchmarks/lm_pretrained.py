@@ -218,7 +218,9 @@ def _ms(xs: list[float]) -> str:
 def _cpu(runs: list[dict[str, Any]]) -> str:
     """Mean CPU seconds of the runs that recorded it (runs from before ``cpu_s`` existed did not)."""
     cpu = [r["cpu_s"] for r in runs if r.get("cpu_s") is not None]
-    return "–" if not cpu else f"{statistics.fmean(cpu):.0f}" + ("" if len(cpu) == len(runs) else f" ({len(cpu)} of {len(runs)})")
+    if not cpu:
+        return "–"
+    return f"{statistics.fmean(cpu):.0f}" + ("" if len(cpu) == len(runs) else f" ({len(cpu)} of {len(runs)})")
 
 
 def _forms(runs: list[dict[str, Any]]) -> str:
@@ -266,8 +268,8 @@ def report(results: Path) -> str:
              "time and tokens generated per run. Regenerate: "
              "`python -m benchmarks.lm_pretrained collect|report benchmarks/results/lm-pretrained`.", "",
              "| method | seeds | greedy before → after | sampled before → after | gain > 0 (greedy) | "
-             "off-policy clip fraction | threshold range | run time (s): wall / CPU | tokens | greedy answer forms after: "
-             "number alone / a + b = c / other |",
+             "off-policy clip fraction | threshold range | run time (s): wall / CPU | tokens | "
+             "greedy answer forms after: number alone / a + b = c / other |",
              "|---|---|---|---|---|---|---|---|---|---|"]
     for m in METHODS:
         runs = list(data["methods"].get(m, {}).values())
@@ -324,7 +326,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.cmd == "collect":
         collect(args.results)
     else:
-        print(report(args.results))
+        print(report(args.results), end="")  # the text report() writes, so `> pretrained.md` gives the same file
     return 0
 
 
