@@ -1130,10 +1130,9 @@ def build_report(results: str | Path, out: str | Path | None = None) -> Path:
             row = base_rows[m]
             base = base_rows.get(_baseline(m) or "", None)
             overhead = "–"
-            if base and base["sps"] and row["sps"] and base["dirs"] != row["dirs"]:
-                overhead = "– (ran in another directory)"
-            elif base and base["sps"] and row["sps"]:
-                overhead = f"{(base['sps'] / row['sps'] - 1) * 100:+.1f}%"
+            if base and base["sps"] and row["sps"]:
+                overhead = (f"{(base['sps'] / row['sps'] - 1) * 100:+.1f}%" if base["dirs"] == row["dirs"]
+                            else "– (ran in another directory)")
             est = "*" if row["detr_estimated"] else ""
             lines.append(
                 f"| {m} | {row['n']} | {_fmt(row['final_mean'], dg)} ± {_fmt(row['final_std'], dg)} | "

@@ -521,10 +521,9 @@ def run_specs(specs: list[RunSpec], results: str | os.PathLike[str], *, jobs: in
     if not specs:
         raise ValueError("nothing to run: the selection of tasks and methods is empty")
     suite, scale = specs[0].suite, specs[0].scale
-    siblings(results, read_with, suite, scale)  # a bad --read-with records nothing
     old = _existing_manifest(results, suite, scale)
     recorded = list(dict.fromkeys([*(old or {}).get("read_with", []), *read_with]))
-    siblings_ = siblings(results, recorded, suite, scale)
+    siblings_ = siblings(results, recorded, suite, scale)  # checked before anything is written
     todo, done = [], []
     for spec in specs:
         there = [summary_path(o, spec) for o in siblings_ if summary_path(o, spec).exists()]
