@@ -286,6 +286,8 @@ def report(results: Path) -> str:
         highs = [r["epsilon_high_range"] for r in runs if r.get("epsilon_high_range")]
         if highs:  # an asymmetric clip: its upper threshold's range too
             span += f" (upper {min(x[0] for x in highs):.3f}–{max(x[1] for x in highs):.3f})"
+        elif "epsilon_high" in GRPO_SETTINGS.get(m, {}):  # runs from before the trainer logged it
+            span += f" (upper {GRPO_SETTINGS[m]['epsilon_high']:.3f}, as configured)"
         lines.append(f"| {m} | {len(runs)} | {_ms(g0)} → {_ms(g1)} | {_ms(s0)} → {_ms(s1)} | {up}/{len(runs)} | "
                      f"{_ms(clip)} | {span} | {statistics.fmean(r['wall_s'] for r in runs):.0f} / {_cpu(runs)} | "
                      f"{statistics.fmean(r['tokens'] for r in runs):.0f} | {_forms(runs)} |")

@@ -121,10 +121,21 @@ def test_clip_used_by_the_loss_is_the_schedules_output(parts, tmp_path, monkeypa
 def test_asymmetric_clip_keeps_the_configured_ratio(parts, tmp_path, monkeypatch):
     spy = ClampSpy(monkeypatch)
     sched = TracedSchedule(window=1)
-    make(GRPOBRTrainer, parts, tmp_path / "r", epsilon=sched, epsilon_high=0.28).train()
+    t = make(GRPOBRTrainer, parts, tmp_path / "r", epsilon=sched, epsilon_high=0.28)
+    t.train()
     for step, (lo, hi) in enumerate(spy.bounds):
         eps = sched.outputs[step // 2]
         assert lo == pytest.approx(1 - eps) and hi == pytest.approx(1 + 1.4 * eps)
+    # the logs carry the upper threshold too, as they do for a symmetric clip's one
+    logged = [(h["epsilon"], h["epsilon_high"]) for h in t.state.log_history if "epsilon" in h]
+    assert len(logged) == 6 and all(hi == pytest.approx(1.4 * lo) for lo, hi in logged)
+
+
+def test_a_symmetric_clip_logs_no_upper_threshold(parts, tmp_path):
+    t = make(GRPOBRTrainer, parts, tmp_path / "r", epsilon=TracedSchedule(window=1))
+    t.train()
+    assert [h for h in t.state.log_history if "epsilon" in h]
+    assert not [h for h in t.state.log_history if "epsilon_high" in h]
 
 
 def test_token_mode_clamps_each_token_with_its_own_threshold(parts, tmp_path, monkeypatch):
@@ -142,6 +153,17 @@ def test_token_mode_clamps_each_token_with_its_own_threshold(parts, tmp_path, mo
     assert any(float(e.max() - e.min()) > 1e-4 for e in sched.token_outputs)
     assert isinstance(t.epsilon_low, float)  # scalars again outside the loss
     assert all({"epsilon_mean", "epsilon_min", "epsilon_max"} <= h.keys() for h in t.state.log_history[:-1])
+    assert not [h for h in t.state.log_history if "epsilon_high_mean" in h]  # symmetric: no upper
+
+
+def test_token_mode_with_clip_higher_logs_the_upper_thresholds(parts, tmp_path, monkeypatch):
+    spy = ClampSpy(monkeypatch)
+    t = make(GRPOBRTrainer, parts, tmp_path / "r", epsilon=TracedSchedule(window=1), token_level=True,
+             epsilon_high=0.28)
+    t.train()
+    assert len(spy.bounds) == 6 and all(torch.allclose(hi - 1, 1.4 * (1 - lo)) for lo, hi in spy.bounds)
+    logged = [h for h in t.state.log_history if "epsilon_mean" in h]
+    assert logged and all(h["epsilon_high_mean"] == pytest.approx(1.4 * h["epsilon_mean"], rel=1e-5) for h in logged)
 
 
 def test_on_policy_token_mode_updates_once_per_generation(parts, tmp_path, monkeypatch):

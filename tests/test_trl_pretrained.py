@@ -243,14 +243,14 @@ def test_lm_pretrained_report_reads_every_finished_run(tmp_path):
 
     from benchmarks import lm_pretrained
 
-    def write(method, seed, before, after, clip, cpu=None):
+    def write(method, seed, before, after, clip, cpu=None, **extra):
         d = tmp_path / "runs" / "lm-pretrained" / method / f"seed{seed}"
         d.mkdir(parents=True)
         (d / "result.json").write_text(json.dumps({
             "method": method, "seed": seed, "before": {"greedy": before, "sampled": 0.1, "format": 0.0},
             "after": {"greedy": after, "sampled": 0.2, "format": 0.5}, "wall_s": 100.0, "tokens": 1000.0,
             "clip_fraction_off_policy": clip, "epsilon_range": [0.2, 0.276],
-            **({"cpu_s": cpu} if cpu is not None else {})}))
+            **({"cpu_s": cpu} if cpu is not None else {}), **extra}))
 
     for seed, (a, b) in enumerate([(0.3, 0.4), (0.3, 0.35), (0.3, 0.25)], start=1):
         write("grpo", seed, a, b, 0.01)
@@ -272,6 +272,14 @@ def test_lm_pretrained_report_reads_every_finished_run(tmp_path):
     assert "| 100 / 90 (2 of 3) | 1000 |" in text  # wall of all 3, CPU of the 2 that recorded it
     assert "the best, grpo-wide, is chosen on these same runs" in text
     assert "grpo-ppobr − grpo-wide, greedy after, paired over 3 seeds: -0.067 (0/3 higher)" in text
+    # DAPO's upper clip: as logged, or (runs whose trainer did not log it) as configured
+    write("dapo", 2, 0.3, 0.4, 0.01, epsilon_high_range=[0.28, 0.28])
+    lm_pretrained.collect(tmp_path)
+    assert "| 0.200–0.276 (upper 0.280–0.280) |" in lm_pretrained.report(tmp_path)
+    (tmp_path / "runs" / "lm-pretrained" / "dapo" / "seed2" / "result.json").unlink()
+    write("dapo", 3, 0.3, 0.4, 0.01)
+    lm_pretrained.collect(tmp_path)
+    assert "| 0.200–0.276 (upper 0.280, as configured) |" in lm_pretrained.report(tmp_path)
 
 
 # ------------------------------------------------------------------------------ the examples, end to end

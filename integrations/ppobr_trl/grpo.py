@@ -284,7 +284,8 @@ class GRPOBRTrainer(GRPOTrainer):  # type: ignore[misc,valid-type]
         eps = self.schedule.elementwise(entropy.float(), max_entropy=self._entropy_scale)
         self.epsilon_low = eps
         self.epsilon_high = eps * self._high_ratio
-        self._log_token_eps(mask, epsilon=eps)
+        upper = {"epsilon_high": self.epsilon_high} if self._high_ratio != 1.0 else {}  # DAPO's ratio
+        self._log_token_eps(mask, epsilon=eps, **upper)
         self.ppobr_seconds += time.perf_counter() - t0
 
     def _install_logp_eps(self, old_logp: torch.Tensor, mask: torch.Tensor) -> None:
@@ -333,6 +334,8 @@ class GRPOBRTrainer(GRPOTrainer):  # type: ignore[misc,valid-type]
                 self._set_scalar(self.schedule.value)
         if training and not self.token_level:
             self._metrics["train"]["epsilon"].append(float(self.epsilon_low))
+            if float(self.epsilon_high) != float(self.epsilon_low):  # asymmetric (DAPO, clip-higher)
+                self._metrics["train"]["epsilon_high"].append(float(self.epsilon_high))
         region = self._metrics["train"].get("clip_ratio/region_mean") if training else None
         if region is not None and len(region) > seen:
             # The same number TRL just logged, filed by whether the clip could act on it.
