@@ -170,6 +170,8 @@ class GRPOBRTrainer(GRPOTrainer):  # type: ignore[misc,valid-type]
         if thresholds(self.schedule)[1] is not None and config.epsilon_high not in (None, config.epsilon):
             raise ValueError(f"{type(self.schedule).__name__} sets the upper clip itself (value_high); leave "
                              f"args.epsilon_high unset (it is {config.epsilon_high})")
+        self._asymmetric = self._high_ratio != 1.0 or thresholds(self.schedule)[1] is not None
+        """DAPO's ratio or a schedule's own upper clip: the logs carry ``epsilon_high`` too."""
         self._from_logp = token_level and hasattr(self.schedule, "elementwise_from_logp")
         """token_level with a rule that reads the old policy's token probabilities (token-prob)."""
         self.ppobr_iteration = 0
@@ -284,7 +286,7 @@ class GRPOBRTrainer(GRPOTrainer):  # type: ignore[misc,valid-type]
         eps = self.schedule.elementwise(entropy.float(), max_entropy=self._entropy_scale)
         self.epsilon_low = eps
         self.epsilon_high = eps * self._high_ratio
-        upper = {"epsilon_high": self.epsilon_high} if self._high_ratio != 1.0 else {}  # DAPO's ratio
+        upper = {"epsilon_high": self.epsilon_high} if self._asymmetric else {}
         self._log_token_eps(mask, epsilon=eps, **upper)
         self.ppobr_seconds += time.perf_counter() - t0
 
@@ -334,7 +336,7 @@ class GRPOBRTrainer(GRPOTrainer):  # type: ignore[misc,valid-type]
                 self._set_scalar(self.schedule.value)
         if training and not self.token_level:
             self._metrics["train"]["epsilon"].append(float(self.epsilon_low))
-            if float(self.epsilon_high) != float(self.epsilon_low):  # asymmetric (DAPO, clip-higher)
+            if self._asymmetric:
                 self._metrics["train"]["epsilon_high"].append(float(self.epsilon_high))
         region = self._metrics["train"].get("clip_ratio/region_mean") if training else None
         if region is not None and len(region) > seen:
