@@ -39,6 +39,8 @@ def test_committed_report_regenerates_from_its_summaries(tmp_path, name):
     for sibling in json.loads((src / "suite.json").read_text()).get("read_with", []):  # read with it
         shutil.copytree(RESULTS / sibling / "summaries", tmp_path / sibling / "summaries")
         shutil.copy(RESULTS / sibling / "suite.json", tmp_path / sibling / "suite.json")
+        if (RESULTS / sibling / "retests.json").is_file():  # its re-tests' held-out runs stay out
+            shutil.copy(RESULTS / sibling / "retests.json", tmp_path / sibling / "retests.json")
     for extra in ("retests.json", "configs"):  # a re-test's registration; the runs' configs
         if (src / extra).is_file():
             shutil.copy(src / extra, dst / extra)
