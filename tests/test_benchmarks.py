@@ -631,3 +631,41 @@ def test_the_runner_reads_a_sibling_and_does_not_run_its_runs_again(tmp_path):
     run_specs([other], tmp_path / "control", jobs=1)
     with pytest.raises(ResultsMismatchError, match="which holds suite 'control'"):
         run_specs([spec("ppo")], tmp_path / "y", jobs=1, read_with=["control"])
+
+
+def test_widening_finds_the_last_rise_and_measures_the_return_inside_it(tmp_path):
+    from benchmarks import widening
+
+    # falls to 0.05, rises, falls again, then widens for good from step 700
+    eps = [[0, 0.2], [100, 0.1], [200, 0.05], [300, 0.075], [400, 0.05], [500, 0.05], [600, 0.05],
+           [700, 0.05], [800, 0.075], [900, 0.11], [1000, 0.11]]
+    assert widening.widening_start(eps) == 700.0
+    assert widening.widening_start([[0, 0.2], [100, 0.3], [200, 0.5]]) == 0.0
+    assert widening.widening_start([[0, 0.2], [100, 0.2], [200, 0.1]]) is None
+    assert widening.value_at([[0, 1.0], [100, 2.0], [200, 3.0]], 150) == 3.0
+    with pytest.raises(ValueError, match="empty curve"):
+        widening.value_at([], 0)
+
+    (tmp_path / "summaries").mkdir()
+    (tmp_path / "suite.json").write_text(json.dumps({"suite": "s", "scale": "paper"}))
+    for seed in range(1, 7):
+        base = _fake_run("T", "ppo", seed, 100.0, 500, 1.0)
+        rule = _fake_run("T", "kl-target", seed, 100.0, 500, 1.0)
+        # level with ppo until its widening at step 700, then it loses 10 + seed while ppo holds
+        rule["curve"] = [[s, v if s <= 700 else v - (10 + seed) * (s - 700) / 300] for s, v in rule["curve"]]
+        rule["epsilon"] = {"epsilon": eps}
+        for r in (base, rule):
+            (tmp_path / "summaries" / f"T__{r['method']}__seed{seed}.json").write_text(json.dumps(r))
+    out = widening.table(tmp_path, "kl-target")
+    row = next(line for line in out.splitlines() if line.startswith("| T |"))
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    assert cells[1:4] == ["6", "700", "30%"]
+    assert cells[5] == "100.0 → 86.5" and cells[6] == "100.0 → 100.0"
+    assert cells[7] == "-13.5" and cells[8] == "0/6"
+    assert cells[9] == "0.031"  # all six pairs worse: the smallest exact p of 6, 2 / 2**6
+    # a method whose epsilon never rises has no window, and one that did not run is an error
+    with pytest.raises(ValueError, match="no runs of method 'dual-clip'"):
+        widening.table(tmp_path, "dual-clip")
+    assert "| T | 0 |" in widening.table(tmp_path, "ppo")
+    with pytest.raises(SystemExit, match="no suite.json"):
+        widening.main([str(tmp_path / "summaries")])
