@@ -30,7 +30,7 @@ from pathlib import Path
 from typing import Any
 
 from benchmarks import stats
-from benchmarks.report import load_summaries
+from benchmarks.report import _pv, load_summaries
 
 _TOL = 1e-12
 
@@ -88,39 +88,31 @@ def table(results: str | Path, method: str, baseline: str = "ppo",
     names = list(tasks) if tasks else sorted({r["task"] for r in rows if r["method"] == method})
     if not names:
         raise ValueError(f"{results} holds no runs of method {method!r}")
-    per_task = []
+    per_task = []  # (task, windows, method's changes, baseline's changes, p)
     for task in names:
         w = task_windows(rows, task, method, baseline)
-        if not w:
-            per_task.append((task, w, None))
-            continue
         dm = [x["method_end"] - x["method_start"] for x in w]
         db = [x["baseline_end"] - x["baseline_start"] for x in w]
-        p, _ = stats.paired_wilcoxon(dm, db)
-        per_task.append((task, w, p))
-    adjusted = stats.holm([p for _, _, p in per_task])
+        per_task.append((task, w, dm, db, stats.paired_wilcoxon(dm, db)[0] if w else None))
+    adjusted = stats.holm([p for *_, p in per_task])
     lines = [f"{method} against {baseline} over {method}'s last widening of epsilon ({results})", "",
              f"| task | runs | window starts (median step) | share of run | epsilon | {method} at start → end "
              f"| {baseline} at start → end | change, {method} − {baseline} (mean) | {method} better | "
              "p (Wilcoxon) | Holm |",
              "|---|---|---|---|---|---|---|---|---|---|---|"]
-    for (task, w, p), ph in zip(per_task, adjusted):
+    mean, median = statistics.fmean, statistics.median
+    for (task, w, dm, db, p), ph in zip(per_task, adjusted):
         if not w:
             lines.append(f"| {task} | 0 | – | – | – | – | – | – | – | – | – |")
             continue
-        mean = statistics.fmean
-        dm = [x["method_end"] - x["method_start"] for x in w]
-        db = [x["baseline_end"] - x["baseline_start"] for x in w]
         better = sum(a > b for a, b in zip(dm, db))
         lines.append(
-            f"| {task} | {len(w)} | {statistics.median(x['start'] for x in w):,.0f} "
-            f"| {100 * statistics.median(x['share'] for x in w):.0f}% "
-            f"| {statistics.median(x['epsilon_start'] for x in w):.3g} → "
-            f"{statistics.median(x['epsilon_end'] for x in w):.3g} "
+            f"| {task} | {len(w)} | {median(x['start'] for x in w):,.0f} "
+            f"| {100 * median(x['share'] for x in w):.0f}% "
+            f"| {median(x['epsilon_start'] for x in w):.3g} → {median(x['epsilon_end'] for x in w):.3g} "
             f"| {mean(x['method_start'] for x in w):.1f} → {mean(x['method_end'] for x in w):.1f} "
             f"| {mean(x['baseline_start'] for x in w):.1f} → {mean(x['baseline_end'] for x in w):.1f} "
-            f"| {mean(dm) - mean(db):+.1f} | {better}/{len(w)} "
-            f"| {'–' if p is None else f'{p:.3f}'} | {'–' if ph is None else f'{ph:.3f}'} |")
+            f"| {mean(dm) - mean(db):+.1f} | {better}/{len(w)} | {_pv(p)} | {_pv(ph)} |")
     return "\n".join(lines)
 
 
