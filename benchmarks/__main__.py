@@ -4,6 +4,7 @@
                              [--tasks T ...] [--methods M ...] [--seeds N] [--seed-start N]
                              [--backend local|ray] [--address ray://host:10001]
     python -m benchmarks report RESULTS_DIR
+    python -m benchmarks park RESULTS_DIR
     python -m benchmarks summary RESULTS_DIR [RESULTS_DIR ...]
     python -m benchmarks list
 """
@@ -46,6 +47,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     sm = sub.add_parser("summary",
                         help="one Markdown table: each method vs what it is compared against, over results dirs")
     sm.add_argument("results", nargs="+")
+    pk = sub.add_parser("park", help="pack RESULTS' unfinished, checkpointed runs into RESULTS/parked/ "
+                                     "(committed), so a run in a fresh clone resumes them")
+    pk.add_argument("results")
     sub.add_parser("list", help="suites, tasks and methods")
     args = p.parse_args(list(sys.argv[1:] if argv is None else argv))
 
@@ -85,6 +89,14 @@ def main(argv: Sequence[str] | None = None) -> int:
             from benchmarks.report import summary_table
 
             print(summary_table(args.results), end="")
+            return 0
+        if args.cmd == "park":
+            from benchmarks.runner import park
+
+            parked = park(args.results)
+            for path in parked:
+                print(f"parked {path}")
+            print(f"{len(parked)} unfinished runs parked in {args.results}/parked")
             return 0
         if args.cmd == "report":
             from benchmarks.report import build_report

@@ -1082,6 +1082,16 @@ def _clip_binding(by_task: dict[str, list[dict]], order: list[str]) -> list[str]
 
 
 
+def _parked_lines(results: Path) -> list[str]:
+    """The unfinished runs parked in ``results/parked/`` (``python -m benchmarks park``): in
+    flight, not in any table until they finish."""
+    names = sorted(p.name.removesuffix(".tar.gz") for p in (results / "parked").glob("*.tar.gz"))
+    if not names:
+        return []
+    return [f"- in flight (parked, resumed by the next `run`; in no table yet): {len(names)} runs, "
+            + ", ".join(f"`{n}`" for n in names)]
+
+
 def build_report(results: str | Path, out: str | Path | None = None) -> Path:
     results = Path(results)
     a = analyse(results)
@@ -1107,6 +1117,7 @@ def build_report(results: str | Path, out: str | Path | None = None) -> Path:
         f"- runs: {sum(r['status'] == 'ok' for r in rows)} finished, "
         f"{sum(r['status'] != 'ok' for r in rows)} crashed, over {len(by_task)} tasks",
         *([f"- note: {manifest['note']}"] if manifest.get("note") else []),
+        *_parked_lines(results),
         "",
     ]
     lines += _scale_lines(a)

@@ -12,6 +12,12 @@ A run whose summary says ``ok`` is skipped, so an interrupted suite resumes; a r
 with a checkpoint but no summary is continued with ``--resume``. A run that fails is recorded
 with ``status: crashed`` and its error, and the report lists it; it is never silently dropped.
 
+Run directories are not committed. To carry an unfinished run to another machine or a fresh
+clone, :func:`park` packs each checkpointed run without a summary into
+``RESULTS/parked/<task>__<method>__seed<k>.tar.gz`` (committed with the results); a later
+``run`` in a checkout that has the archive but not the run directory unpacks it and resumes
+from its checkpoint, and deletes the archive once the run has finished.
+
 Single-agent MLP runs of one task whose commands differ only in seed and schedule train as a
 population (:class:`ppobr.ppo.PPOPopulation`: one process, stacked parameters, batched
 updates), up to ``population`` members to a process; each member still has its own run
@@ -38,13 +44,17 @@ from benchmarks.suites import RunSpec
 from ppobr.versions import package_versions
 
 __all__ = ["run_specs", "summarize_run", "summary_path", "config_path", "keep_config", "machine_info",
-           "ResultsMismatchError"]
+           "park", "parked_path", "ResultsMismatchError", "ParkedRunError"]
 
 CURVE_POINTS = 200
 
 
 class ResultsMismatchError(ValueError):
     """The results directory belongs to another suite or scale."""
+
+
+class ParkedRunError(ValueError):
+    """A parked run's archive cannot be unpacked into a run directory to resume."""
 
 
 def git_commit() -> str:
@@ -94,6 +104,63 @@ def summary_path(results: Path, spec: RunSpec) -> Path:
 
 def run_dir_of(results: Path, spec: RunSpec) -> Path:
     return results / "runs" / spec.task.name / spec.method.name / f"seed{spec.seed}"
+
+
+def parked_path(results: Path, spec: RunSpec) -> Path:
+    """Where :func:`park` puts the run's unfinished run directory (an archive that is committed)."""
+    return results / "parked" / f"{spec.task.name}__{spec.method.name}__seed{spec.seed}.tar.gz"
+
+
+def park(results: str | os.PathLike[str]) -> list[Path]:
+    """Pack every run of ``results`` that has a checkpoint but no finished summary into
+    ``results/parked/`` (config, metrics, TensorBoard events, output log and the last
+    checkpoint), so that committing ``results`` carries it to a fresh clone, where ``run``
+    resumes it. Archives of runs that have since finished are removed. Returns the archives
+    written. Safe while the runs train: each archive holds a checkpoint and the metrics up
+    to it or beyond (a resume drops the rows written after its checkpoint)."""
+    import tarfile
+
+    results = Path(results)
+    if not (results / "suite.json").is_file():
+        raise FileNotFoundError(f"{results} is not a results directory (no suite.json)")
+    written = []
+    for ckpt in sorted(results.glob("runs/*/*/seed*/checkpoints/latest.pt")):
+        run_dir = ckpt.parent.parent
+        task, method, seed = run_dir.parent.parent.name, run_dir.parent.name, run_dir.name
+        name = f"{task}__{method}__{seed}"
+        summary = results / "summaries" / f"{name}.json"
+        target = results / "parked" / f"{name}.tar.gz"
+        if summary.is_file() and json.loads(summary.read_text()).get("status") == "ok":
+            target.unlink(missing_ok=True)
+            continue
+        target.parent.mkdir(parents=True, exist_ok=True)
+        tmp = target.with_suffix(".tmp")
+        with tarfile.open(tmp, "w:gz") as tar:
+            for f in sorted(run_dir.rglob("*")):
+                inside = f.relative_to(run_dir)
+                # the last checkpoint only (it is written atomically, so it is whole), no temporaries
+                if f.is_file() and (inside.parts[0] != "checkpoints" or f == ckpt):
+                    tar.add(f, arcname=str(inside))
+        os.replace(tmp, target)
+        written.append(target)
+    return written
+
+
+def _unpark(archive: Path, run_dir: Path) -> None:
+    """Unpack a parked run into ``run_dir`` (which must not exist) to resume it."""
+    import tarfile
+
+    try:
+        with tarfile.open(archive, "r:gz") as tar:
+            tar.extractall(run_dir, filter="data")
+    except (tarfile.TarError, OSError, EOFError) as exc:
+        shutil.rmtree(run_dir, ignore_errors=True)
+        raise ParkedRunError(f"cannot unpack the parked run {archive} ({exc}); delete it to start "
+                             f"that run over") from None
+    if not (run_dir / "checkpoints" / "latest.pt").is_file():
+        shutil.rmtree(run_dir, ignore_errors=True)
+        raise ParkedRunError(f"the parked run {archive} holds no checkpoints/latest.pt; delete it to "
+                             f"start that run over")
 
 
 def config_path(results: Path, spec: RunSpec) -> Path:
@@ -537,6 +604,11 @@ def run_specs(specs: list[RunSpec], results: str | os.PathLike[str], *, jobs: in
                 done.append(s)
                 continue
         todo.append(spec)
+    for spec in todo:  # parked elsewhere (and not started here): unpacked before anything starts
+        run_dir = run_dir_of(results, spec)
+        if parked_path(results, spec).is_file() and not (run_dir / "checkpoints" / "latest.pt").exists():
+            shutil.rmtree(run_dir, ignore_errors=True)
+            _unpark(parked_path(results, spec), run_dir)
     # a resume that runs nothing and reads nothing new leaves suite.json as it was
     if old is None or todo or recorded != old.get("read_with", []):
         _check_manifest(results, suite, scale, read_with)
@@ -552,6 +624,8 @@ def run_specs(specs: list[RunSpec], results: str | os.PathLike[str], *, jobs: in
         tmp.write_text(json.dumps(summary) + "\n")
         os.replace(tmp, summary_path(results, spec))
         keep_config(results, spec)
+        if summary["status"] == "ok":  # finished: its parked copy is spent
+            parked_path(results, spec).unlink(missing_ok=True)
         fr = summary.get("final_return")
         shown = f"final return {fr:.2f}" if isinstance(fr, (int, float)) else summary.get("error", "")[:120]
         print(f"[{summary['status']}] {spec.run_id}  {shown}  ({summary['wall_s']:.0f}s)", flush=True)

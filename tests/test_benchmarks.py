@@ -669,3 +669,48 @@ def test_widening_finds_the_last_rise_and_measures_the_return_inside_it(tmp_path
     assert "| T | 0 |" in widening.table(tmp_path, "ppo")
     with pytest.raises(SystemExit, match="no suite.json"):
         widening.main([str(tmp_path / "summaries")])
+
+
+def test_a_parked_run_resumes_in_a_fresh_checkout_exactly_and_its_archive_goes(tmp_path):
+    from benchmarks import runner
+    from ppobr.config import cli_config
+    from ppobr.ppo import PPOConfig, PPOTrainer
+    from ppobr.runlog import read_metrics
+
+    spec = suites.expand("control", "smoke", tasks=["CartPole-v1"], methods=["ppobr-plateau"])[0]
+    run_specs([spec], tmp_path / "whole")  # the uninterrupted run
+    # the same run, stopped after its second iteration (checkpointed), on "another machine"
+    there = tmp_path / "there"
+    run_specs([suites.expand("control", "smoke", tasks=["CartPole-v1"], methods=["ppo"])[0]], there)
+    cmd = spec.command(str(runner.run_dir_of(there, spec)))
+    trainer = PPOTrainer(cli_config(PPOConfig, cmd[2:], prog="ppobr train"))
+    trainer.train(until_step=trainer.cfg.batch_size * 2)
+    trainer.close()
+    before = read_metrics(runner.run_dir_of(there, spec))
+    parked = runner.park(there)
+    assert parked == [runner.parked_path(there, spec)]  # the finished ppo run is not parked
+    assert "in flight (parked, resumed by the next `run`; in no table yet): 1 runs, " \
+        "`CartPole-v1__ppobr-plateau__seed1`" in build_report(there).read_text()
+    # a fresh clone holds what was committed: suite.json, summaries, configs, parked/ (no runs/)
+    here = tmp_path / "here"
+    shutil.copytree(there, here, ignore=shutil.ignore_patterns("runs"))
+    out = run_specs([spec], here)
+    assert [s["status"] for s in out if s["method"] == "ppobr-plateau"] == ["ok"]
+    assert not runner.parked_path(here, spec).exists()  # spent once the run finished
+    rows = read_metrics(runner.run_dir_of(here, spec))
+    whole = read_metrics(runner.run_dir_of(tmp_path / "whole", spec))
+    time_keys = ("time_s", "steps_per_second", "schedule_time_s")
+    assert len(rows) == len(whole) > 2
+    assert rows[:2] == before  # continued from the archive (its timings too), not started over
+    assert [{k: v for k, v in r.items() if k not in time_keys} for r in rows] == \
+        [{k: v for k, v in r.items() if k not in time_keys} for r in whole]
+    # nothing left unfinished: park writes nothing, and a corrupt archive is a clear error
+    assert runner.park(here) == []
+    bad = runner.parked_path(here, spec).parent / "CartPole-v1__ppo-wide__seed1.tar.gz"
+    bad.parent.mkdir(exist_ok=True)
+    bad.write_bytes(b"not a tar archive")
+    wide = suites.expand("control", "smoke", tasks=["CartPole-v1"], methods=["ppo-wide"])[0]
+    with pytest.raises(runner.ParkedRunError, match="cannot unpack the parked run .*ppo-wide.*delete it"):
+        run_specs([wide], here)
+    with pytest.raises(FileNotFoundError, match="not a results directory"):
+        runner.park(tmp_path / "nothing")
