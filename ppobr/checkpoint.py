@@ -43,9 +43,12 @@ class CheckpointError(RuntimeError):
 
 
 def _on_cpu(x: Any) -> Any:
-    """Every tensor of a payload on the CPU, so a checkpoint loads on any device."""
+    """Every tensor of a payload on the CPU, so a checkpoint loads on any device, and each in
+    storage of its own: ``torch.save`` writes a view's whole storage, so a population member's
+    weights (views of the population's stacked tensor) would otherwise carry every member's."""
     if isinstance(x, torch.Tensor):
-        return x.detach().cpu() if x.device.type != "cpu" else x
+        x = x.detach().cpu() if x.device.type != "cpu" else x
+        return x.clone() if x.untyped_storage().nbytes() > x.numel() * x.element_size() else x
     if isinstance(x, dict):
         return {k: _on_cpu(v) for k, v in x.items()}
     if isinstance(x, (list, tuple)):

@@ -132,6 +132,20 @@ def test_population_resumes_exactly(tmp_path):
         assert strip(read_metrics(tmp_path / f"r{s}" / "metrics.jsonl")) == strip(rows)
 
 
+def test_a_members_checkpoint_holds_its_own_weights_only(tmp_path):
+    # a member's parameters are views of the population's stacked tensor: its checkpoint must
+    # not carry the other members' weights (the size of a run trained alone, not K times it)
+    alone = PPOTrainer(cfg(tmp_path, "alone", seed=1, hidden_sizes=(256, 256)))
+    alone.train(until_step=alone.cfg.batch_size * 2)
+    alone.close()
+    pop = PPOPopulation([cfg(tmp_path, f"m{s}", seed=s, hidden_sizes=(256, 256)) for s in range(1, 9)])
+    pop.train(max_iterations=2)
+    pop.close()
+    size = (tmp_path / "alone" / "checkpoints" / "latest.pt").stat().st_size
+    for s in range(1, 9):
+        assert (tmp_path / f"m{s}" / "checkpoints" / "latest.pt").stat().st_size < 1.2 * size
+
+
 def test_a_member_that_diverges_stops_and_the_others_go_on(tmp_path):
     pop = PPOPopulation([cfg(tmp_path, f"m{s}", seed=s) for s in (1, 2, 3)])
     bad = pop.members[1]
