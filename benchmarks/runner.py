@@ -135,12 +135,14 @@ def park(results: str | os.PathLike[str]) -> list[Path]:
             continue
         target.parent.mkdir(parents=True, exist_ok=True)
         tmp = target.with_suffix(".tmp")
+        # the checkpoint first, then the rest (so the metrics reach at least its iteration); of
+        # checkpoints/ only the last (written atomically, so whole), no temporaries
+        files = [ckpt] + [f for f in sorted(run_dir.rglob("*"))
+                          if f.is_file() and f.relative_to(run_dir).parts[0] != "checkpoints"]
         with tarfile.open(tmp, "w:gz") as tar:
-            for f in sorted(run_dir.rglob("*")):
-                inside = f.relative_to(run_dir)
-                # the last checkpoint only (it is written atomically, so it is whole), no temporaries
-                if f.is_file() and (inside.parts[0] != "checkpoints" or f == ckpt):
-                    tar.add(f, arcname=str(inside))
+            for f in files:
+                with open(f, "rb") as fh:  # the file as opened, even if the run replaces it meanwhile
+                    tar.addfile(tar.gettarinfo(arcname=str(f.relative_to(run_dir)), fileobj=fh), fh)
         os.replace(tmp, target)
         written.append(target)
     return written
