@@ -41,7 +41,7 @@ def test_committed_report_regenerates_from_its_summaries(tmp_path, name):
         shutil.copy(RESULTS / sibling / "suite.json", tmp_path / sibling / "suite.json")
         if (RESULTS / sibling / "retests.json").is_file():  # its re-tests' held-out runs stay out
             shutil.copy(RESULTS / sibling / "retests.json", tmp_path / sibling / "retests.json")
-    for extra in ("retests.json", "configs"):  # a re-test's registration; the runs' configs
+    for extra in ("retests.json", "configs", "parked"):  # a re-test's registration; the runs' configs; runs in flight
         if (src / extra).is_file():
             shutil.copy(src / extra, dst / extra)
         elif (src / extra).is_dir():
