@@ -98,8 +98,13 @@ def machine_info() -> dict[str, Any]:
     return info
 
 
+def _stem(task: str, method: str, seed: int | str) -> str:
+    """A run's file name in ``summaries/``, ``configs/`` and ``parked/`` (without the suffix)."""
+    return f"{task}__{method}__seed{seed}"
+
+
 def summary_path(results: Path, spec: RunSpec) -> Path:
-    return results / "summaries" / f"{spec.task.name}__{spec.method.name}__seed{spec.seed}.json"
+    return results / "summaries" / f"{_stem(spec.task.name, spec.method.name, spec.seed)}.json"
 
 
 def run_dir_of(results: Path, spec: RunSpec) -> Path:
@@ -108,7 +113,7 @@ def run_dir_of(results: Path, spec: RunSpec) -> Path:
 
 def parked_path(results: Path, spec: RunSpec) -> Path:
     """Where :func:`park` puts the run's unfinished run directory (an archive that is committed)."""
-    return results / "parked" / f"{spec.task.name}__{spec.method.name}__seed{spec.seed}.tar.gz"
+    return results / "parked" / f"{_stem(spec.task.name, spec.method.name, spec.seed)}.tar.gz"
 
 
 def park(results: str | os.PathLike[str]) -> list[Path]:
@@ -126,8 +131,7 @@ def park(results: str | os.PathLike[str]) -> list[Path]:
     written = []
     for ckpt in sorted(results.glob("runs/*/*/seed*/checkpoints/latest.pt")):
         run_dir = ckpt.parent.parent
-        task, method, seed = run_dir.parent.parent.name, run_dir.parent.name, run_dir.name
-        name = f"{task}__{method}__{seed}"
+        name = _stem(run_dir.parent.parent.name, run_dir.parent.name, run_dir.name.removeprefix("seed"))
         summary = results / "summaries" / f"{name}.json"
         target = results / "parked" / f"{name}.tar.gz"
         if summary.is_file() and json.loads(summary.read_text()).get("status") == "ok":
@@ -168,7 +172,7 @@ def _unpark(archive: Path, run_dir: Path) -> None:
 def config_path(results: Path, spec: RunSpec) -> Path:
     """Where the run's resolved config is committed: ``configs/`` beside ``summaries/`` (run
     directories are not committed, so without this copy the config would go with them)."""
-    return results / "configs" / f"{spec.task.name}__{spec.method.name}__seed{spec.seed}.json"
+    return results / "configs" / f"{_stem(spec.task.name, spec.method.name, spec.seed)}.json"
 
 
 def keep_config(results: Path, spec: RunSpec) -> Path | None:
