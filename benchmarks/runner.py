@@ -103,8 +103,17 @@ def _stem(task: str, method: str, seed: int | str) -> str:
     return f"{task}__{method}__seed{seed}"
 
 
+def _results_file(results: Path, folder: str, stem: str, suffix: str) -> Path:
+    """``results/<folder>/<stem><suffix>``: where summaries, configs and parked runs live."""
+    return results / folder / f"{stem}{suffix}"
+
+
+def _spec_stem(spec: RunSpec) -> str:
+    return _stem(spec.task.name, spec.method.name, spec.seed)
+
+
 def summary_path(results: Path, spec: RunSpec) -> Path:
-    return results / "summaries" / f"{_stem(spec.task.name, spec.method.name, spec.seed)}.json"
+    return _results_file(results, "summaries", _spec_stem(spec), ".json")
 
 
 def run_dir_of(results: Path, spec: RunSpec) -> Path:
@@ -113,7 +122,7 @@ def run_dir_of(results: Path, spec: RunSpec) -> Path:
 
 def parked_path(results: Path, spec: RunSpec) -> Path:
     """Where :func:`park` puts the run's unfinished run directory (an archive that is committed)."""
-    return results / "parked" / f"{_stem(spec.task.name, spec.method.name, spec.seed)}.tar.gz"
+    return _results_file(results, "parked", _spec_stem(spec), ".tar.gz")
 
 
 def park(results: str | os.PathLike[str]) -> list[Path]:
@@ -132,8 +141,8 @@ def park(results: str | os.PathLike[str]) -> list[Path]:
     for ckpt in sorted(results.glob("runs/*/*/seed*/checkpoints/latest.pt")):
         run_dir = ckpt.parent.parent
         name = _stem(run_dir.parent.parent.name, run_dir.parent.name, run_dir.name.removeprefix("seed"))
-        summary = results / "summaries" / f"{name}.json"
-        target = results / "parked" / f"{name}.tar.gz"
+        summary = _results_file(results, "summaries", name, ".json")
+        target = _results_file(results, "parked", name, ".tar.gz")
         if summary.is_file() and json.loads(summary.read_text()).get("status") == "ok":
             target.unlink(missing_ok=True)
             continue
@@ -172,7 +181,7 @@ def _unpark(archive: Path, run_dir: Path) -> None:
 def config_path(results: Path, spec: RunSpec) -> Path:
     """Where the run's resolved config is committed: ``configs/`` beside ``summaries/`` (run
     directories are not committed, so without this copy the config would go with them)."""
-    return results / "configs" / f"{_stem(spec.task.name, spec.method.name, spec.seed)}.json"
+    return _results_file(results, "configs", _spec_stem(spec), ".json")
 
 
 def keep_config(results: Path, spec: RunSpec) -> Path | None:
