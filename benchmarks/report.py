@@ -735,6 +735,10 @@ def _aggregate_table(task_stats: dict[str, TaskStats], norm_scores: dict[str, di
              if b != _baseline(m)]
     for m, b, label in rows:
         sc = norm_scores[m]
+        if label != m and b in norm_scores:  # a further comparison: only the tasks both ran
+            sc = {task: v for task, v in sc.items() if task in norm_scores[b]}
+            if not sc:
+                continue
         point, lo, hi = stats.stratified_bootstrap_ci(sc)
         poi, wil = "–", "–"
         if b in norm_scores:
@@ -823,10 +827,17 @@ def _best_constant_lines(a: Analysis) -> list[str]:
                 if sc:
                     single.append((stats.iqm([v for vs in sc.values() for v in vs]), m, len(sc)))
         if single:
-            lines += ["", "One constant for every task instead, each constant's IQM of normalised final "
-                         "return over the tasks it ran: " + ", ".join(
-                             f"{m} {v:.2f} ({n} tasks)" for v, m, n in single) + "; the best single "
-                         f"constant is {max(single)[1]}."]
+            # only constants that ran every task compete (an IQM over fewer tasks is not comparable)
+            n_all = max(n for _, _, n in single)
+            full = [c for c in single if c[2] == n_all]
+            partial = [c for c in single if c[2] < n_all]
+            text = ("One constant for every task instead, each constant's IQM of normalised final "
+                    "return over the tasks it ran: " + ", ".join(
+                        f"{m} {v:.2f} ({n} tasks)" for v, m, n in full))
+            if partial:
+                text += "; not yet on every task, so not compared: " + ", ".join(
+                    f"{m} {v:.2f} ({n} of {n_all} tasks)" for v, m, n in partial)
+            lines += ["", text + f"; the best single constant over the {n_all} tasks is {max(full)[1]}."]
     return lines + [""]
 
 

@@ -556,6 +556,30 @@ def test_every_rule_meets_the_best_constant_per_task_and_pooled():
     assert best_constant(lone["A"]) is None and best_constant_tests(lone, ["ppo", "kl-target"]) == []
 
 
+def test_a_constant_on_fewer_tasks_is_neither_the_best_single_constant_nor_pooled_over_absent_tasks(tmp_path):
+    from benchmarks.report import build_report
+
+    d = tmp_path / "res"
+    (d / "summaries").mkdir(parents=True)
+    (d / "suite.json").write_text(json.dumps({"suite": "paper-mujoco", "scale": "paper"}))
+    runs = []
+    for t in ("A", "B"):
+        runs += _row_runs(t, "ppo", [1, 2, 3, 4, 5]) + _row_runs(t, "ppo-wide", [2, 3, 4, 5, 6])
+        runs += _row_runs(t, "kl-target", [2, 3, 4, 5, 7])
+    runs += _row_runs("A", "ppo-0.3", [8, 9, 10, 11, 12])  # far ahead, but on one task of two
+    for r in runs:
+        (d / "summaries" / f"{r['task']}__{r['method']}__seed{r['seed']}.json").write_text(json.dumps(r))
+    text = build_report(d).read_text()
+    single = next(line for line in text.splitlines() if line.startswith("One constant for every task"))
+    assert "not yet on every task, so not compared: ppo-0.3" in single and "(1 of 2 tasks)" in single
+    assert single.endswith("the best single constant over the 2 tasks is ppo-wide.")
+    # the aggregate row against ppo-0.3 pools only the task both ran
+    row = next(line for line in text.splitlines() if line.startswith("| kl-target vs ppo-0.3 |"))
+    assert row.split("|")[2:4] == [" 1 ", " 5 "], row
+    own = next(line for line in text.splitlines() if line.startswith("| kl-target | 2 | 10 |"))
+    assert own
+
+
 def test_a_results_directory_reads_a_sibling_with_its_own_runs(tmp_path):
     from benchmarks.report import analyse, build_report, load_summaries
 
