@@ -103,17 +103,20 @@ def _stem(task: str, method: str, seed: int | str) -> str:
     return f"{task}__{method}__seed{seed}"
 
 
-def _results_file(results: Path, folder: str, stem: str, suffix: str) -> Path:
-    """``results/<folder>/<stem><suffix>``: where summaries, configs and parked runs live."""
-    return results / folder / f"{stem}{suffix}"
-
-
 def _spec_stem(spec: RunSpec) -> str:
     return _stem(spec.task.name, spec.method.name, spec.seed)
 
 
+def _summary_file(results: Path, stem: str) -> Path:
+    return results / "summaries" / f"{stem}.json"
+
+
+def _parked_file(results: Path, stem: str) -> Path:
+    return results / "parked" / f"{stem}.tar.gz"
+
+
 def summary_path(results: Path, spec: RunSpec) -> Path:
-    return _results_file(results, "summaries", _spec_stem(spec), ".json")
+    return _summary_file(results, _spec_stem(spec))
 
 
 def run_dir_of(results: Path, spec: RunSpec) -> Path:
@@ -122,7 +125,7 @@ def run_dir_of(results: Path, spec: RunSpec) -> Path:
 
 def parked_path(results: Path, spec: RunSpec) -> Path:
     """Where :func:`park` puts the run's unfinished run directory (an archive that is committed)."""
-    return _results_file(results, "parked", _spec_stem(spec), ".tar.gz")
+    return _parked_file(results, _spec_stem(spec))
 
 
 def park(results: str | os.PathLike[str]) -> list[Path]:
@@ -141,8 +144,8 @@ def park(results: str | os.PathLike[str]) -> list[Path]:
     for ckpt in sorted(results.glob("runs/*/*/seed*/checkpoints/latest.pt")):
         run_dir = ckpt.parent.parent
         name = _stem(run_dir.parent.parent.name, run_dir.parent.name, run_dir.name.removeprefix("seed"))
-        summary = _results_file(results, "summaries", name, ".json")
-        target = _results_file(results, "parked", name, ".tar.gz")
+        summary = _summary_file(results, name)
+        target = _parked_file(results, name)
         if summary.is_file() and json.loads(summary.read_text()).get("status") == "ok":
             target.unlink(missing_ok=True)
             continue
@@ -181,7 +184,7 @@ def _unpark(archive: Path, run_dir: Path) -> None:
 def config_path(results: Path, spec: RunSpec) -> Path:
     """Where the run's resolved config is committed: ``configs/`` beside ``summaries/`` (run
     directories are not committed, so without this copy the config would go with them)."""
-    return _results_file(results, "configs", _spec_stem(spec), ".json")
+    return results / "configs" / f"{_spec_stem(spec)}.json"
 
 
 def keep_config(results: Path, spec: RunSpec) -> Path | None:
