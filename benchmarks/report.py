@@ -393,6 +393,24 @@ class PooledTest(Test):
     n_pairs: int = 0
 
 
+def _norm_finals(ts: TaskStats, method: str) -> dict[int, float]:
+    """The method's normalised final returns on the task, by seed."""
+    return {r["seed"]: ts.norm(r["final_return"]) for r in ts.by_method.get(method, [])}
+
+
+def _paired_by_seed(xs: dict[str, dict[int, float]], ys: dict[str, dict[int, float]]
+                    ) -> tuple[list[float], list[float]]:
+    """Two methods' values, by task and seed, paired for the Wilcoxon: the tasks both ran and,
+    on each, the seeds both ran, in a fixed order."""
+    a: list[float] = []
+    c: list[float] = []
+    for t in sorted(set(xs) & set(ys)):
+        for s in sorted(set(xs[t]) & set(ys[t])):
+            a.append(xs[t][s])
+            c.append(ys[t][s])
+    return a, c
+
+
 def pooled_tests(task_stats: dict[str, TaskStats], method_order: list[str]) -> list[PooledTest]:
     """The four claims pooled over every task: per method and baseline, IQM with stratified
     bootstrap CI each side, the effect, P(method better) and the paired Wilcoxon."""
@@ -420,9 +438,7 @@ def pooled_tests(task_stats: dict[str, TaskStats], method_order: list[str]) -> l
             raw_y = {t: list(ys[t].values()) for t in tasks}
             (px, lx, hx), (py, ly, hy) = stats.stratified_bootstrap_ci(raw_x), stats.stratified_bootstrap_ci(raw_y)
             poi = stats.probability_of_improvement(sx, sy)
-            a = [xs[t][s] for t in tasks for s in sorted(set(xs[t]) & set(ys[t]))]
-            c = [ys[t][s] for t in tasks for s in sorted(set(xs[t]) & set(ys[t]))]
-            p, n = stats.paired_wilcoxon(a, c)
+            p, n = stats.paired_wilcoxon(*_paired_by_seed(xs, ys))
             why = "" if p is not None else f"{n} pairs: too few for the paired test"
             test = "Wilcoxon"
             digits, unit, full = 2, "", False
@@ -506,8 +522,7 @@ def best_constant_tests(task_stats: dict[str, TaskStats], order: list[str]) -> l
                 f"{r['final_mean'] - br['final_mean']:+.{dg}f}", p, r["final_mean"] > br["final_mean"], why=why,
                 tasks=1, runs=f"{r['n']} vs {br['n']}", best=best, grid=grid))
             xs, ys = pooled.setdefault(m, ({}, {}))
-            xs[task] = {run["seed"]: ts.norm(run["final_return"]) for run in ts.by_method[m]}
-            ys[task] = {run["seed"]: ts.norm(run["final_return"]) for run in ts.by_method[best]}
+            xs[task], ys[task] = _norm_finals(ts, m), _norm_finals(ts, best)
     for m, (xs, ys) in pooled.items():
         if len(xs) < 2:
             continue  # one task: its row above is the whole comparison
@@ -516,9 +531,7 @@ def best_constant_tests(task_stats: dict[str, TaskStats], order: list[str]) -> l
         (py, ly, hy) = stats.stratified_bootstrap_ci({t: list(ys[t].values()) for t in tasks})
         poi = stats.probability_of_improvement({t: list(xs[t].values()) for t in tasks},
                                                {t: list(ys[t].values()) for t in tasks})
-        a = [xs[t][s] for t in tasks for s in sorted(set(xs[t]) & set(ys[t]))]
-        c = [ys[t][s] for t in tasks for s in sorted(set(xs[t]) & set(ys[t]))]
-        p, n = stats.paired_wilcoxon(a, c)
+        p, n = stats.paired_wilcoxon(*_paired_by_seed(xs, ys))
         out.append(BestConstantTest(
             RETURN, "pooled", m, BEST_CONSTANT, f"{px - py:+.2f}", f"{px - py:+.2f}", p, px > py,
             why="" if p is not None else f"{n} pairs: too few for the paired test", test="Wilcoxon",
@@ -743,15 +756,8 @@ def _aggregate_table(task_stats: dict[str, TaskStats], norm_scores: dict[str, di
         poi, wil = "–", "–"
         if b in norm_scores:
             poi = _fmt(stats.probability_of_improvement(sc, norm_scores[b]), 2)
-            pairs_x, pairs_y = [], []
-            for task in sc:
-                ts = task_stats[task]
-                xs = {r["seed"]: ts.norm(r["final_return"]) for r in ts.by_method.get(m, [])}
-                ys = {r["seed"]: ts.norm(r["final_return"]) for r in ts.by_method.get(b, [])}
-                for seed in sorted(set(xs) & set(ys)):
-                    pairs_x.append(xs[seed])
-                    pairs_y.append(ys[seed])
-            p, n = stats.paired_wilcoxon(pairs_x, pairs_y)
+            p, n = stats.paired_wilcoxon(*_paired_by_seed(
+                {t: _norm_finals(task_stats[t], m) for t in sc}, {t: _norm_finals(task_stats[t], b) for t in sc}))
             wil = f"{_p(p)} (n={n})" if p is not None else f"n={n} too small"
         lines.append(f"| {label} | {len(sc)} | {sum(len(v) for v in sc.values())} | "
                      f"{_fmt(point, 2)} [{_fmt(lo, 2)}, {_fmt(hi, 2)}] | {poi} | {wil} |")
