@@ -27,6 +27,7 @@ directory and summary, so the layout is the same as for separate runs. The summa
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import platform
@@ -38,6 +39,11 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
+
+try:
+    import fcntl
+except ImportError:  # Windows has no fcntl
+    fcntl = None
 
 from benchmarks import stats
 from benchmarks.suites import RunSpec
@@ -563,9 +569,37 @@ def _existing_manifest(results: Path, suite: str, scale: str) -> dict[str, Any] 
     return old
 
 
+@contextlib.contextmanager
+def _locked(directory: Path):
+    """Hold an exclusive lock on ``directory`` (flock on the folder itself, so nothing is
+    added to it): two runs that start on one results directory at once both record their
+    invocation instead of one overwriting the other's."""
+    directory.mkdir(parents=True, exist_ok=True)
+    if fcntl is None:  # no flock on this platform: one run per results directory at a time
+        yield
+        return
+    fd = os.open(directory, os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)  # closing the descriptor releases the lock
+
+
+def _write_manifest(manifest: Path, content: dict[str, Any]) -> None:
+    tmp = manifest.with_suffix(".tmp")
+    tmp.write_text(json.dumps(content, indent=2) + "\n")
+    os.replace(tmp, manifest)  # a reader never sees half a suite.json
+
+
 def _check_manifest(results: Path, suite: str, scale: str, read_with: Sequence[str] = ()) -> None:
+    with _locked(results):
+        _record_invocation(results, suite, scale, read_with)
+
+
+def _record_invocation(results: Path, suite: str, scale: str, read_with: Sequence[str]) -> None:
     manifest = results / "suite.json"
-    old = _existing_manifest(results, suite, scale)
+    old = _existing_manifest(results, suite, scale)  # read under the lock: every entry so far
     if old is not None:
         if read_with:
             old["read_with"] = list(dict.fromkeys([*old.get("read_with", []), *read_with]))
@@ -578,15 +612,14 @@ def _check_manifest(results: Path, suite: str, scale: str, read_with: Sequence[s
         if machine.get("cpu_model") != old.get("machine", {}).get("cpu_model"):
             entry["machine"] = machine  # another CPU: its float rounding differs
         old.setdefault("resumed", []).append(entry)
-        manifest.write_text(json.dumps(old, indent=2) + "\n")
+        _write_manifest(manifest, old)
     else:
-        results.mkdir(parents=True, exist_ok=True)
-        manifest.write_text(json.dumps({
+        _write_manifest(manifest, {
             "suite": suite, "scale": scale, "started": time.strftime("%Y-%m-%d %H:%M:%S"),
             "commit": git_commit(), "machine": machine_info(),
             "packages": package_versions(), "command": _command(),
             **({"read_with": list(dict.fromkeys(read_with))} if read_with else {}),
-        }, indent=2) + "\n")
+        })
 
 
 def _command() -> str:

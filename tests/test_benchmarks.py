@@ -8,6 +8,7 @@ import re
 import shutil
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -523,6 +524,37 @@ def test_a_resumed_suite_records_the_machine_when_the_cpu_changes(tmp_path, monk
     monkeypatch.setattr(runner, "machine_info", lambda: {"cpu_model": "Some Other CPU"})
     runner._check_manifest(tmp_path, "paper", "smoke")
     assert "machine" not in json.loads((tmp_path / "suite.json").read_text())["resumed"][-1]
+
+
+def test_runs_that_start_on_one_results_directory_at_once_each_record_their_invocation(tmp_path, monkeypatch):
+    import threading
+
+    from benchmarks import runner
+
+    (tmp_path / "suite.json").write_text(json.dumps({"suite": "paper", "scale": "smoke"}))
+    started = threading.Barrier(8)
+    slow_machine = runner.machine_info
+
+    def machine_info():  # every run has read suite.json before any has written it, unless locked
+        time.sleep(0.05)
+        return slow_machine()
+
+    monkeypatch.setattr(runner, "machine_info", machine_info)
+    monkeypatch.setattr(runner, "_command", lambda: threading.current_thread().name)
+
+    def start():
+        started.wait()
+        runner._check_manifest(tmp_path, "paper", "smoke", read_with=[threading.current_thread().name])
+
+    threads = [threading.Thread(target=start, name=f"run{i}") for i in range(8)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    manifest = json.loads((tmp_path / "suite.json").read_text())
+    assert sorted(r["command"] for r in manifest["resumed"]) == [f"run{i}" for i in range(8)]
+    assert sorted(manifest["read_with"]) == [f"run{i}" for i in range(8)]
+    assert not list(tmp_path.glob("*.tmp"))
 
 
 def test_every_rule_meets_the_best_constant_per_task_and_pooled():
