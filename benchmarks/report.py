@@ -619,6 +619,14 @@ def analyse(results: str | Path) -> Analysis:
     return Analysis(results, manifest, all_rows, held, task_stats, order, tests, retests)
 
 
+def _binding_label(key: str, everyone: str) -> str:
+    """What a summary's binding key counts: ``everyone`` (the clip fraction over all samples),
+    dual-clip's floor, or the agent of a ``clip_fraction/<agent>``."""
+    if key == "clip_fraction":
+        return everyone
+    return "dual-clip floor" if key == "dual_clip_fraction" else key.split("/", 1)[1]
+
+
 def _plot_task(ts: TaskStats, methods: list[str], fig_dir: Path) -> list[str]:
     import matplotlib
 
@@ -694,7 +702,7 @@ def _plot_task(ts: TaskStats, methods: list[str], fig_dir: Path) -> list[str]:
                 grid = np.linspace(0, min(c[-1][0] for c in curves), 100)
                 ys = np.array([np.interp(grid, [p[0] for p in c], [p[1] for p in c]) for c in curves])
                 ax.plot(grid, ys.mean(0), label=f"{m} (n={len(curves)})")
-            who = "all samples" if k == "clip_fraction" else k.split("/", 1)[1]
+            who = _binding_label(k, "all samples")
             ax.set(title=f"{ts.task}: clip fraction, {who}", xlabel="env steps", ylabel="share clipped")
             ax.grid(alpha=0.3)
             ax.legend(fontsize=6)
@@ -1077,12 +1085,15 @@ def _clip_binding(by_task: dict[str, list[dict]], order: list[str]) -> list[str]
         return []
     lines = ["## How often the clip binds", "",
              "Clip fraction: the share of samples whose ratio left [1 - eps, 1 + eps], mean over the "
-             "run / over its last 20%, averaged over seeds; per agent where the trainer logs it.", ""]
+             "run / over its last 20%, averaged over seeds; per agent where the trainer logs it."
+             + (" *dual-clip floor*: the share of samples whose objective dual-clip's floor c A bounds "
+                "(a ratio above c on a negative advantage)."
+                if any("dual_clip_fraction" in r["clip_fraction"] for rs in ok.values() for r in rs) else ""), ""]
     for task, rs in ok.items():
         if not rs:
             continue
         keys = sorted({k for r in rs for k in r["clip_fraction"]}, key=lambda k: (k != "clip_fraction", k))
-        names = ["all" if k == "clip_fraction" else k.split("/", 1)[1] for k in keys]
+        names = [_binding_label(k, "all") for k in keys]
         lines += [f"### {task}", "", "| method | n | " + " | ".join(names) + " |",
                   "|---|---|" + "---|" * len(keys)]
         for m in [m for m in order if any(r["method"] == m for r in rs)]:

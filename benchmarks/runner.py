@@ -229,6 +229,13 @@ def reward_term_stats(rho: list[float | None]) -> dict[str, float] | None:
             "mean": statistics.fmean(act)}
 
 
+def _binding_keys(rows: list[dict[str, Any]]) -> list[str]:
+    """The metrics that say how often a bound binds: the clip fraction (per agent too, as
+    ``clip_fraction/<agent>``) and dual-clip's floor (``dual_clip_fraction``)."""
+    return sorted({k for r in rows for k in r
+                   if k in ("clip_fraction", "dual_clip_fraction") or k.startswith("clip_fraction/")})
+
+
 def summarize_run(run_dir: Path) -> dict[str, Any]:
     """The numbers the report needs, computed from metrics.jsonl (curves downsampled)."""
     from ppobr.runlog import read_metrics
@@ -286,12 +293,9 @@ def summarize_run(run_dir: Path) -> dict[str, Any]:
                     for k in eps_keys},
         # how often the clip binds: the mean over the run and over its last 20% (per agent too)
         "clip_fraction": {k: {"mean": statistics.fmean(v), "final": statistics.fmean(v[-max(1, len(v) // 5):])}
-                          for k in sorted({k for r in rows for k in r if k == "clip_fraction"
-                                           or k.startswith("clip_fraction/")})
-                          if (v := [r[k] for r in rows if r.get(k) is not None])},
+                          for k in _binding_keys(rows) if (v := [r[k] for r in rows if r.get(k) is not None])},
         "clip_fraction_curve": {k: _downsample([[r["global_step"], r[k]] for r in rows if r.get(k) is not None])
-                                for k in sorted({k for r in rows for k in r if k == "clip_fraction"
-                                                 or k.startswith("clip_fraction/")})},
+                                for k in _binding_keys(rows)},
         "approx_kl": _downsample([[r["global_step"], r["approx_kl"]] for r in rows if r.get("approx_kl") is not None]),
     }
 

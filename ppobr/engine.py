@@ -107,14 +107,15 @@ def autograd_terms(learner: Learner, part: dict[str, torch.Tensor], adv: torch.T
                    coef: torch.Tensor, objective: Objective, settings: LossSettings,
                    mask: torch.Tensor | None, coef_high: torch.Tensor | None = None):
     """One minibatch's loss terms through autograd and the reference math: (loss, policy loss,
-    value loss, entropy, approx KL, clip fraction) per member, and the new log-probs."""
+    value loss, entropy, approx KL, clip fraction, then the objective's ``extra_stats``) per
+    member, and the new log-probs."""
     new_logp, entropy, new_value = learner.forward(part)
-    pg, clip_frac, approx_kl = objective.member_loss(new_logp, part["logp"], adv, coef, mask, coef_high)
+    pg, clip_frac, approx_kl, *extras = objective.member_loss(new_logp, part["logp"], adv, coef, mask, coef_high)
     err = value_error(new_value, part["ret"], part.get("value"), settings.value_clip)
     v_loss = 0.5 * member_mean(err, part.get("value_mask", mask))
     ent = member_mean(entropy, mask)
     loss = pg - settings.ent_coef * ent + settings.vf_coef * v_loss
-    return (loss, pg, v_loss, ent, approx_kl, clip_frac), new_logp
+    return (loss, pg, v_loss, ent, approx_kl, clip_frac, *extras), new_logp
 
 
 class _Tally:
@@ -122,8 +123,10 @@ class _Tally:
     epoch (for ``target_kl``), and, with a trailing sample axis, the clip fraction per entry.
     Elementwise adds round the same for every K; a reduction over a stacked axis would not."""
 
-    def __init__(self, K: int, entries: tuple[int, ...] | None, device: torch.device) -> None:
-        self.total = torch.zeros(len(_STATS), K, device=device)
+    def __init__(self, K: int, entries: tuple[int, ...] | None, device: torch.device,
+                 names: tuple[str, ...] = _STATS) -> None:
+        self.names = names  # _STATS, then the objective's extra_stats
+        self.total = torch.zeros(len(names), K, device=device)
         self.count = torch.zeros(K, device=device)
         self.epoch_kl = torch.zeros(K, device=device)
         self.epoch_steps = torch.zeros(K, device=device)
@@ -175,7 +178,7 @@ class _Tally:
             per = (self.total_per / n).reshape(K, -1).tolist()
             kl = (self.kl_per / n).reshape(K, -1).tolist()
         return [failed[k] if failed[k] is not None else MemberUpdate(
-            {name: means[i][k] if counts[k] else None for i, name in enumerate(_STATS)},
+            {name: means[i][k] if counts[k] else None for i, name in enumerate(self.names)},
             clip_fraction_per=per[k] if per is not None and counts[k] else None,
             approx_kl_per=kl[k] if kl is not None and counts[k] else None) for k in range(K)]
 
@@ -222,7 +225,7 @@ def update_members(
     has_mask = "mask" in batch
     rows = torch.arange(K, device=dev).unsqueeze(1)
     per_entry = batch["logp"].dim() > 2 and objective.uses_epsilon
-    tally = _Tally(K, tuple(batch["logp"].shape[2:]) if per_entry else None, dev)
+    tally = _Tally(K, tuple(batch["logp"].shape[2:]) if per_entry else None, dev, _STATS + objective.extra_stats)
     live_all = bool(live.all())
     # stacked MLPs with an objective the fast update covers skip autograd altogether
     use_fast = (learner.fast and fast.covers(objective) and not has_mask and not per_entry
@@ -249,7 +252,7 @@ def update_members(
                 new_logp = None
             else:
                 terms, new_logp = autograd_terms(learner, part, adv, coef, objective, settings, mask, coef_high)
-            loss, pg, v_loss, ent, approx_kl, clip_frac = terms
+            loss, pg, v_loss, ent, approx_kl, clip_frac, *extras = terms
             total_loss = (loss if all_step else torch.where(step, loss, 0.0)).sum()
             if not bool(torch.isfinite(total_loss)):  # one check for all members; then who
                 finite = torch.isfinite(loss)
@@ -269,7 +272,8 @@ def update_members(
                 total_loss.backward()
             learner.clip_and_step(step, settings.max_grad_norm, all_step)
             w = None if all_step else step.to(loss.dtype)
-            tally.add(torch.stack([pg.detach(), v_loss.detach(), ent.detach(), approx_kl, clip_frac]), approx_kl, w)
+            tally.add(torch.stack([pg.detach(), v_loss.detach(), ent.detach(), approx_kl, clip_frac, *extras]),
+                      approx_kl, w)
             if per_entry:
                 tally.add_per_entry(new_logp, part["logp"], coef, coef if coef_high is None else coef_high, mask, w)
         live = tally.end_epoch(live, settings.target_kl)

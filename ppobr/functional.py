@@ -24,7 +24,8 @@ from collections.abc import Sequence
 import torch
 
 __all__ = [
-    "LOG_2PI", "masked_mean", "member_mean", "clipped_objective", "dual_clipped_objective", "clip_outside",
+    "LOG_2PI", "masked_mean", "member_mean", "clipped_objective", "dual_clipped_objective", "dual_clip_floor_binds",
+    "clip_outside",
     "kl_estimate",
     "value_error", "gaussian_log_prob", "gaussian_log_prob_z", "gaussian_entropy",
     "categorical_log_prob_entropy", "stacked_mlp",
@@ -71,6 +72,13 @@ def dual_clipped_objective(ratio: torch.Tensor, adv: torch.Tensor, low: Bound, h
     least ``c * A`` (c > 1), so that a ratio far above the clip cannot drive the loss without bound."""
     obj = clipped_objective(ratio, adv, low, high)
     return torch.where(adv < 0, torch.maximum(obj, c * adv), obj)
+
+
+def dual_clip_floor_binds(clipped: torch.Tensor, adv: torch.Tensor, c: float) -> torch.Tensor:
+    """Where dual-clip's floor ``c * A`` is the objective: a negative advantage whose clipped
+    objective (:func:`clipped_objective`) is below it, i.e. a ratio above ``c``. Its mean is the
+    share of samples the floor bounds (verl logs it as ``pg_clipfrac_lower``)."""
+    return (adv < 0) & (c * adv > clipped)
 
 
 def clip_outside(ratio: torch.Tensor, low: Bound, high: Bound) -> torch.Tensor:

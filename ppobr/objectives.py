@@ -24,6 +24,7 @@ from ppobr.checkpoint import CheckpointError
 from ppobr.functional import (
     clip_outside,
     clipped_objective,
+    dual_clip_floor_binds,
     dual_clipped_objective,
     kl_estimate,
     masked_mean,
@@ -43,6 +44,9 @@ class Objective:
     """False: the clip threshold plays no part (KL-PPO); trainers log epsilon as null."""
     needs_kl_after_update: ClassVar[bool] = False
     """True: :meth:`after_update` wants the batch KL once the epochs are done (KL-PPO)."""
+    extra_stats: ClassVar[tuple[str, ...]] = ()
+    """The names of the further diagnostics :meth:`member_loss` returns, one ``[K]`` tensor each
+    after the approx KL (dual-clip: ``dual_clip_fraction``); trainers log them as metrics."""
 
     def coefficient(self, epsilon: float | torch.Tensor) -> float | torch.Tensor:
         """What :meth:`member_loss` takes per member: the clip threshold here (a number, or a
@@ -54,7 +58,8 @@ class Objective:
                     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """The loss of each member of ``[K, mb, ...]`` tensors, ``coef [K, 1, ...]`` (and, for an
         asymmetric clip, the upper threshold ``coef_high`` of the same shape; None: ``coef``):
-        (loss [K], clip fraction [K], approx KL [K])."""
+        (loss [K], clip fraction [K], approx KL [K]), then one ``[K]`` tensor per name in
+        :attr:`extra_stats`."""
         raise NotImplementedError
 
     def after_update(self, kl: float) -> dict[str, float]:
@@ -94,6 +99,8 @@ class DualClipObjective(ClipObjective):
     bound. ``c = 3`` is verl's default (``clip_ratio_c``). Composes with any schedule."""
 
     name = "dual-clip"
+    extra_stats = ("dual_clip_fraction",)
+    """The share of samples the floor bounds (a ratio above ``c`` on a negative advantage)."""
 
     def __init__(self, c: float = 3.0) -> None:
         if not (isinstance(c, (int, float)) and c > 1):
@@ -102,6 +109,15 @@ class DualClipObjective(ClipObjective):
 
     def surrogate(self, ratio, adv, lo, hi):
         return dual_clipped_objective(ratio, adv, lo, hi, self.c)
+
+    def member_loss(self, new_logp, old_logp, adv, coef, mask, coef_high=None):
+        loss, clip_frac, approx_kl = super().member_loss(new_logp, old_logp, adv, coef, mask, coef_high)
+        with torch.no_grad():
+            ratio = (new_logp - old_logp).exp()
+            lo, hi = 1.0 - coef, 1.0 + (coef if coef_high is None else coef_high)
+            binds = dual_clip_floor_binds(clipped_objective(ratio, adv, lo, hi), adv, self.c)
+            floor_frac = member_mean(binds.to(ratio.dtype), mask)
+        return loss, clip_frac, approx_kl, floor_frac
 
 
 class KLPenaltyObjective(Objective):

@@ -770,3 +770,20 @@ def test_a_parked_run_resumes_in_a_fresh_checkout_exactly_and_its_archive_goes(t
         run_specs([wide], here)
     with pytest.raises(FileNotFoundError, match="not a results directory"):
         runner.park(tmp_path / "nothing")
+
+
+def test_dual_clip_floor_share_reaches_the_summary_and_the_report(tmp_path):
+    from benchmarks.report import _clip_binding
+    from benchmarks.runner import summarize_run
+    from ppobr.ppo import PPOConfig, PPOTrainer
+
+    tr = PPOTrainer(PPOConfig(env="CartPole-v1", objective="dual-clip", dual_clip_c=1.05, total_timesteps=2 * 512,
+                              update_epochs=8, run_dir=str(tmp_path / "run"), progress=False, tensorboard=False))
+    tr.train()
+    tr.close()
+    summary = summarize_run(tmp_path / "run")
+    floor = summary["clip_fraction"]["dual_clip_fraction"]
+    assert 0 < floor["mean"] < 1 and len(summary["clip_fraction_curve"]["dual_clip_fraction"]) == 2
+    lines = _clip_binding({"CartPole-v1": [{**summary, "status": "ok", "method": "dual-clip"}]}, ["dual-clip"])
+    assert "| method | n | all | dual-clip floor |" in lines and "*dual-clip floor*" in lines[2]
+    assert lines[-2].startswith("| dual-clip | 1 | ") and f"{floor['mean']:.3f} / " in lines[-2]

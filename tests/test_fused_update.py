@@ -68,7 +68,9 @@ def test_loss_and_grad_match_autograd(discrete, K, value_clip, ent_coef, objecti
 
     if isinstance(objective, ClipObjective):
         assert 0.05 < float(ref[5].mean()) < 0.95, "the test should make the clip bind on some samples"
-    for name, got, exp in zip(("loss", "policy", "value", "entropy", "approx_kl", "clip_fraction"), terms, ref):
+    names = ("loss", "policy", "value", "entropy", "approx_kl", "clip_fraction", *objective.extra_stats)
+    assert len(terms) == len(ref) == len(names)
+    for name, got, exp in zip(names, terms, ref):
         torch.testing.assert_close(got, exp.detach(), rtol=1e-6, atol=1e-7, msg=name)
     assert grad.shape == want.shape
     # the same gradient up to float rounding: every entry, relative to the row's largest

@@ -131,6 +131,21 @@ def test_dual_clip_bounds_negative_advantages_by_c_times_a():
         PPOConfig(objective="dual-clip", dual_clip_c=0.5)
 
 
+def test_dual_clip_reports_the_share_of_samples_its_floor_bounds():
+    # ratios 4, 4, 2, 0.5 with advantages -1, +1, -1, -1 and c = 3: only the first is past c on
+    # a negative advantage, so the floor bounds 1 sample of 4; a mask that drops it: none
+    old = torch.zeros(1, 4)
+    new = torch.log(torch.tensor([[4.0, 4.0, 2.0, 0.5]]))
+    adv = torch.tensor([[-1.0, 1.0, -1.0, -1.0]])
+    coef = torch.full((1, 1), 0.2)
+    loss, clip_frac, kl, floor = DualClipObjective(3.0).member_loss(new, old, adv, coef, None)
+    assert floor.tolist() == pytest.approx([0.25])
+    assert clip_frac.tolist() == pytest.approx([1.0])  # every ratio left [0.8, 1.2]
+    mask = torch.tensor([[False, True, True, True]])
+    assert DualClipObjective(3.0).member_loss(new, old, adv, coef, mask)[3].tolist() == [0.0]
+    assert len(ClipObjective().member_loss(new, old, adv, coef, None)) == 3  # PPO has no floor
+
+
 def test_dual_clip_changes_training_and_composes_with_any_schedule():
     def run(objective, schedule="constant"):
         tr = PPOTrainer(PPOConfig(env="CartPole-v1", objective=objective, schedule=schedule, dual_clip_c=1.05,
@@ -142,11 +157,15 @@ def test_dual_clip_changes_training_and_composes_with_any_schedule():
 
     clip, dual = run("clip"), run("dual-clip")
     assert clip[0]["policy_loss"] == pytest.approx(dual[0]["policy_loss"], abs=0.5)  # same neighbourhood
+    # with c = 1.05 the floor binds: the metrics say how often, and PPO's carry no such key
+    floors = [r["dual_clip_fraction"] for r in dual]
+    assert all(0 <= f < 1 for f in floors) and max(floors) > 0 and "dual_clip_fraction" not in clip[0]
     assert [r["policy_loss"] for r in clip] != [r["policy_loss"] for r in dual]     # the rule acts
     assert run("dual-clip", "ppobr")[-1]["epsilon"] is not None
     m = MARLTrainer(MARLConfig(env="mpe2.simple_spread", objective="dual-clip", total_timesteps=128, num_envs=2,
                                num_steps=32, num_minibatches=2, update_epochs=1, **QUIET))
-    assert math.isfinite(m.train()[-1]["policy_loss"])
+    last = m.train()[-1]
+    assert math.isfinite(last["policy_loss"]) and 0 <= last["dual_clip_fraction"] <= 1
     m.close()
 
 

@@ -7,7 +7,7 @@ from typing import Any
 
 import torch
 
-from ppobr.functional import clip_outside, gaussian_entropy, gaussian_log_prob_z, kl_estimate
+from ppobr.functional import clip_outside, dual_clip_floor_binds, gaussian_entropy, gaussian_log_prob_z, kl_estimate
 from ppobr.objectives import ClipObjective, DualClipObjective, KLPenaltyObjective, Objective
 
 __all__ = ["GRADIENTS", "covers", "loss_and_grad"]
@@ -18,7 +18,8 @@ _MINUS_ONE = -torch.ones(())
 ObjectiveGrad = Callable[[Any, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None],
                          tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]]
 """(objective, new log-probs, old log-probs, advantages, coef, coef_high) of ``[K, mb]`` -> (loss
-[K], d loss / d new log-probs [K, mb], clip fraction [K], approx KL [K]), without a mask."""
+[K], d loss / d new log-probs [K, mb], clip fraction [K], approx KL [K], then the objective's
+``extra_stats``), without a mask."""
 
 
 def _clip_grad(objective, new_logp, old_logp, adv, coef, coef_high=None):
@@ -34,12 +35,14 @@ def _clip_grad(objective, new_logp, old_logp, adv, coef, coef_high=None):
     taken = unclipped <= obj
     if isinstance(objective, DualClipObjective):
         # functional.dual_clipped_objective: where c A is the larger, the objective is constant
-        floor = objective.c * adv
-        binds = (adv < 0) & (floor > obj)
-        obj = torch.where(binds, floor, obj)
+        binds = dual_clip_floor_binds(obj, adv, objective.c)
+        obj = torch.where(binds, objective.c * adv, obj)
         taken = taken & ~binds
+        extras = (binds.to(ratio.dtype).mean(1),)
+    else:
+        extras = ()
     g = torch.where(taken, unclipped, 0.0) * (-1.0 / n)
-    return -obj.mean(1), g, clip_outside(ratio, lo, hi).mean(1), kl_estimate(ratio, log_ratio).mean(1)
+    return -obj.mean(1), g, clip_outside(ratio, lo, hi).mean(1), kl_estimate(ratio, log_ratio).mean(1), *extras
 
 
 def _kl_grad(objective, new_logp, old_logp, adv, coef, coef_high=None):
@@ -160,13 +163,14 @@ def loss_and_grad(net: Any, part: dict[str, torch.Tensor], adv: torch.Tensor, co
     """One minibatch's PPO loss of a :class:`~ppobr.learners.StackedActorCritic` ``net`` and its
     gradient: the forward, the objective's own gradient with respect to the new log-probs
     (:data:`GRADIENTS`), the value and entropy terms, then the backward through the MLPs.
-    Returns (loss, policy loss, value loss, entropy, approx KL, clip fraction), each ``[K]``,
+    Returns (loss, policy loss, value loss, entropy, approx KL, clip fraction, then the
+    objective's ``extra_stats``), each ``[K]``,
     and the gradient ``[K, P]``: the terms equal the engine's autograd path's, the gradient up
     to float rounding (tested)."""
     pieces, saved, logp, entropy, value = _forward_keep(net, part["obs"], part["act"])
     n = logp.shape[1]
-    pg, g_logp, clip_frac, approx_kl = GRADIENTS[type(objective)](objective, logp, part["logp"], adv, coef,
-                                                                  coef_high)
+    pg, g_logp, clip_frac, approx_kl, *extras = GRADIENTS[type(objective)](objective, logp, part["logp"], adv,
+                                                                           coef, coef_high)
     # functional.value_error, written out once more to keep the pieces its gradient needs
     d = value - part["ret"]
     err = d * d
@@ -186,4 +190,4 @@ def loss_and_grad(net: Any, part: dict[str, torch.Tensor], adv: torch.Tensor, co
     g_value = g_err * (settings.vf_coef / n)
     g_entropy = torch.full_like(entropy, -settings.ent_coef / n) if settings.ent_coef else None
     grad = _grad(net, pieces, saved, g_logp, g_entropy, g_value)
-    return (loss, pg, v_loss, ent, approx_kl, clip_frac), grad
+    return (loss, pg, v_loss, ent, approx_kl, clip_frac, *extras), grad
