@@ -1021,6 +1021,38 @@ def _version_lines(manifest: dict[str, Any], rows: list[dict[str, Any]]) -> list
     return lines
 
 
+def _commit_header(manifest: dict) -> str:
+    """The header's commit line: the commit that started the directory, and, when later ``run``
+    invocations resumed it or added populations, how many and the last (each one is listed in
+    the report's last section, :func:`_invocation_lines`)."""
+    line = f"- commit: `{manifest.get('commit', 'unknown')}`"
+    later = manifest.get("resumed", [])
+    if later:
+        line += (f"; {len(later)} later `run` invocation{'s' if len(later) != 1 else ''} (resumes and "
+                 f"further populations), the last at `{later[-1]['commit']}`: see "
+                 f"[Invocations](#invocations)")
+    return line
+
+
+def _invocation_lines(manifest: dict) -> list[str]:
+    """Every ``run`` that wrote into the directory, in order (suite.json's ``command`` and
+    ``resumed``): when, the commit it ran at, its command, and the CPU where it changed."""
+    later = manifest.get("resumed", [])
+    if not later:
+        return []
+    rows = [{"time": manifest.get("started", ""), "commit": manifest.get("commit", "unknown"),
+             "command": manifest.get("command", "")}, *later]
+    lines = ["## Invocations", "",
+             "Every `python -m benchmarks run` into this directory, in order; a later one resumes "
+             "unfinished runs and adds those its command names (suite.json keeps the same record).", "",
+             "| # | time | commit | command | machine (where the CPU changed) |", "|---|---|---|---|---|"]
+    for i, r in enumerate(rows, 1):
+        machine = r["machine"].get("cpu_model", r["machine"]) if r.get("machine") else ""
+        command = f"`{r['command']}`" if r.get("command") else ""
+        lines.append(f"| {i} | {r.get('time', '')} | `{r['commit'][:12]}` | {command} | {machine} |")
+    return lines + [""]
+
+
 def _commit_lines(rows: list[dict]) -> list[str]:
     """Which commit trained how many runs, from the summaries that record it (a suite resumed
     on newer code mixes commits; summaries written before runs recorded theirs say nothing)."""
@@ -1135,10 +1167,7 @@ def build_report(results: str | Path, out: str | Path | None = None) -> Path:
         f"# Benchmark report: suite `{manifest['suite']}`, scale `{manifest['scale']}`",
         "",
         f"- command: `{manifest.get('command', '')}`",
-        f"- commit: `{manifest.get('commit', 'unknown')}`"
-        + "".join(f", resumed at `{r['commit']}`" + (f" with `{r['command']}`" if r.get("command") else "")
-                  + (f" on {r['machine'].get('cpu_model', r['machine'])}" if r.get("machine") else "")
-                  for r in manifest.get("resumed", [])),
+        _commit_header(manifest),
         f"- machine: {manifest.get('machine', {})}",
         *_commit_lines(rows),
         *_version_lines(manifest, rows),
@@ -1212,6 +1241,7 @@ def build_report(results: str | Path, out: str | Path | None = None) -> Path:
     lines += ["", f"![performance profiles](figures/{prof})", ""]
     lines += _pooled_lines(a.tests)
     lines += _best_constant_lines(a)
+    lines += _invocation_lines(manifest)
     out_path = Path(out) if out else results / "report.md"
     out_path.write_text("\n".join(lines) + "\n")
     return out_path

@@ -526,6 +526,31 @@ def test_a_resumed_suite_records_the_machine_when_the_cpu_changes(tmp_path, monk
     assert "machine" not in json.loads((tmp_path / "suite.json").read_text())["resumed"][-1]
 
 
+def test_the_report_lists_every_later_invocation_once_in_its_own_section(tmp_path):
+    src = ROOT / "benchmarks" / "results" / "marl-paper"
+    (tmp_path / "summaries").mkdir()
+    for p in (src / "summaries").glob("simple_speaker_listener__ippo__seed*.json"):
+        shutil.copy(p, tmp_path / "summaries" / p.name)
+    manifest = json.loads((src / "suite.json").read_text())
+    manifest.pop("resumed", None)
+    (tmp_path / "suite.json").write_text(json.dumps(manifest))
+    text = build_report(tmp_path).read_text()
+    assert "## Invocations" not in text and "later `run`" not in text  # run once: nothing more to say
+    manifest["resumed"] = [{"time": f"2026-01-0{i} 00:00:00", "commit": f"{i}" * 40, "command": f"resume {i}"}
+                           for i in range(1, 4)]
+    manifest["resumed"][1]["machine"] = {"cpu_model": "Another CPU"}
+    (tmp_path / "suite.json").write_text(json.dumps(manifest))
+    text = build_report(tmp_path).read_text()
+    header = next(line for line in text.splitlines() if line.startswith("- commit:"))
+    assert "3 later `run` invocations" in header and "3" * 40 in header and "`resume" not in header
+    section = text.split("## Invocations", 1)[1].splitlines()
+    rows = [line for line in section if line.startswith("| ") and not line.startswith("| #")]
+    assert [r.split(" | ")[0] for r in rows] == ["| 1", "| 2", "| 3", "| 4"]
+    assert f"`{manifest['command']}`" in rows[0] and "`resume 1`" in rows[1] and "`resume 3`" in rows[3]
+    assert "Another CPU" in rows[2] and "Another CPU" not in rows[1] + rows[3]
+    assert text.count("`resume 2`") == 1
+
+
 def test_runs_that_start_on_one_results_directory_at_once_each_record_their_invocation(tmp_path, monkeypatch):
     import threading
 
