@@ -16,7 +16,7 @@ _ONE = torch.ones(())
 _MINUS_ONE = -torch.ones(())
 
 ObjectiveGrad = Callable[[Any, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None],
-                         tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]]
+                         tuple[torch.Tensor, ...]]
 """(objective, new log-probs, old log-probs, advantages, coef, coef_high) of ``[K, mb]`` -> (loss
 [K], d loss / d new log-probs [K, mb], clip fraction [K], approx KL [K], then the objective's
 ``extra_stats``), without a mask."""
