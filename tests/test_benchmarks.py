@@ -812,3 +812,7 @@ def test_dual_clip_floor_share_reaches_the_summary_and_the_report(tmp_path):
     lines = _clip_binding({"CartPole-v1": [{**summary, "status": "ok", "method": "dual-clip"}]}, ["dual-clip"])
     assert "| method | n | all | dual-clip floor |" in lines and "*dual-clip floor*" in lines[2]
     assert lines[-2].startswith("| dual-clip | 1 | ") and f"{floor['mean']:.3f} / " in lines[-2]
+    # a floor that bounded a handful of samples is not shown as one that never acted
+    rare = {**summary, "status": "ok", "method": "dual-clip",
+            "clip_fraction": {**summary["clip_fraction"], "dual_clip_fraction": {"mean": 7.7e-7, "final": 0.0}}}
+    assert _clip_binding({"Hopper-v5": [rare]}, ["dual-clip"])[-2].endswith("| <0.001 / 0.000 |")
