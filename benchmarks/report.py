@@ -1110,7 +1110,7 @@ def _rho_cells(runs: list[dict]) -> str:
                    f" {statistics.fmean(t[k] for t in terms):.3f} |" for k in ("graded", "flip_rate", "mean"))
 
 
-def _share(v: float) -> str:
+def _sample_share(v: float) -> str:
     """A share of samples to three places; one that rounds to 0 but is not 0 reads ``<0.001``, so
     that a rule which acted on a handful of samples is not reported as one that never acted."""
     return "<0.001" if 0 < v < 0.0005 else f"{v:.3f}"
@@ -1139,8 +1139,8 @@ def _clip_binding(by_task: dict[str, list[dict]], order: list[str]) -> list[str]
             cells = []
             for k in keys:
                 vals = [r["clip_fraction"][k] for r in mr if k in r["clip_fraction"]]
-                cells.append(f"{_share(statistics.fmean(v['mean'] for v in vals))} / "
-                             f"{_share(statistics.fmean(v['final'] for v in vals))}" if vals else "–")
+                cells.append(f"{_sample_share(statistics.fmean(v['mean'] for v in vals))} / "
+                             f"{_sample_share(statistics.fmean(v['final'] for v in vals))}" if vals else "–")
             lines.append(f"| {m} | {len(mr)} | " + " | ".join(cells) + " |")
         lines.append("")
     return lines
