@@ -258,7 +258,7 @@ def _best_constant_lines(data: dict[str, Any]) -> list[str]:
 
 
 def report(results: Path) -> str:
-    from benchmarks import stats
+    from ppobr.experiments import stats
 
     data = json.loads((results / "pretrained.json").read_text())
     lines = ["# lm-pretrained: SmolLM2-135M-Instruct, chat arithmetic (operands 10-30)", "",

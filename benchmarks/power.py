@@ -7,9 +7,10 @@ The report compares two methods per task with a two-sided Mann-Whitney U test ov
 pools tasks with a Wilcoxon signed-rank test over (task, seed) pairs. This script draws final
 returns from normal distributions whose means differ by ``d`` seed standard deviations (the
 effect size; the seed std of a task is what its runs measure) and counts how often each test
-rejects at ``alpha``. At alpha = 0.05 and 4,000 draws (the table in docs/results.md), 10 seeds
-find a difference of 1.45 seed stds on one task 80% of the time, or 0.7 pooled over 4 tasks;
-5 seeds need 2.35 on one task; 3 seeds never reject (the smallest p of 3 vs 3 is 0.1).
+rejects at ``alpha`` (the power functions are ``ppobr.experiments.stats``'s). At alpha = 0.05
+and 4,000 draws (the table in docs/results.md), 10 seeds find a difference of 1.45 seed stds on
+one task 80% of the time, or 0.7 pooled over 4 tasks; 5 seeds need 2.35 on one task; 3 seeds
+never reject (the smallest p of 3 vs 3 is 0.1).
 
 The report's verdicts use Holm-adjusted p over a family of tens of tests, so a single test
 must clear roughly ``0.05 / m`` for the smallest p: ``--alpha`` gives the power there.
@@ -29,43 +30,15 @@ from __future__ import annotations
 import argparse
 
 import numpy as np
-from scipy import stats
+
+from ppobr.experiments.stats import (
+    empirical_mann_whitney_power,
+    mann_whitney_power,
+    pooled_wilcoxon_power,
+    smallest_effect,
+)
 
 EFFECTS = (0.25, 0.5, 0.75, 1.0, 1.25, 1.5, 2.0)
-
-
-def mann_whitney_power(n: int, d: float, reps: int, rng: np.random.Generator, alpha: float = 0.05) -> float:
-    a = rng.standard_normal((reps, n))
-    b = rng.standard_normal((reps, n)) + d
-    p = stats.mannwhitneyu(b, a, alternative="two-sided", axis=1).pvalue
-    return float(np.mean(p < alpha))
-
-
-def empirical_mann_whitney_power(sample, n: int, d: float, reps: int, rng: np.random.Generator,
-                                 alpha: float = 0.05) -> float:
-    """Mann-Whitney power with both arms resampled from ``sample`` (standardised by its sample
-    std), one arm shifted by ``d``."""
-    z = (np.asarray(sample, float) - np.mean(sample)) / np.std(sample, ddof=1)
-    a = rng.choice(z, (reps, n))
-    b = rng.choice(z, (reps, n)) + d
-    p = stats.mannwhitneyu(b, a, alternative="two-sided", axis=1).pvalue
-    return float(np.mean(p < alpha))
-
-
-def pooled_wilcoxon_power(n: int, tasks: int, d: float, reps: int, rng: np.random.Generator,
-                          alpha: float = 0.05) -> float:
-    # per pair: (method - baseline) / seed std, the same effect on every task
-    diff = rng.standard_normal((reps, n * tasks)) + d - rng.standard_normal((reps, n * tasks))
-    p = stats.wilcoxon(diff, alternative="two-sided", axis=1).pvalue
-    return float(np.mean(p < alpha))
-
-
-def smallest_effect(power_of, target: float = 0.8) -> float | None:
-    """The smallest effect on a 0.05 grid up to 3 seed stds that reaches ``target`` power."""
-    for d in np.arange(0.05, 3.0001, 0.05):
-        if power_of(float(d)) >= target:
-            return float(round(d, 2))
-    return None
 
 
 def _d80(d: float | None) -> str:

@@ -63,9 +63,9 @@ from typing import Any
 
 import numpy as np
 
-from benchmarks import stats
 from benchmarks.runner import siblings
 from benchmarks.suites import CONSTANT_GRID, METHODS, comparisons, reference
+from ppobr.experiments import stats
 
 __all__ = ["load_summaries", "build_report", "summary_table", "analyse", "Analysis", "TaskStats", "Test"]
 

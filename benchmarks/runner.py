@@ -45,8 +45,8 @@ try:
 except ImportError:  # Windows has no fcntl
     fcntl = None
 
-from benchmarks import stats
 from benchmarks.suites import RunSpec
+from ppobr.experiments import stats
 from ppobr.versions import package_versions
 
 __all__ = ["run_specs", "summarize_run", "summary_path", "config_path", "keep_config", "machine_info",

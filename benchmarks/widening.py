@@ -29,8 +29,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from benchmarks import stats
 from benchmarks.report import _pv, load_summaries
+from ppobr.experiments import stats
 
 _TOL = 1e-12
 

@@ -14,9 +14,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from benchmarks import stats, suites
+from benchmarks import suites
 from benchmarks.report import build_report
 from benchmarks.runner import ResultsMismatchError, run_specs
+from ppobr.experiments import stats
 
 ROOT = Path(__file__).resolve().parent.parent
 RESULTS = ROOT / "benchmarks" / "results"
@@ -410,19 +411,17 @@ def test_comparisons_stay_inside_a_family_with_one_reference():
 
 
 def test_power_of_the_report_tests():
-    import numpy as np
-
     from benchmarks import power
 
     rng = np.random.default_rng(0)
     # 3 seeds against 3 can never reach p < 0.05 two-sided (the smallest p is 0.1)
-    assert power.mann_whitney_power(3, 3.0, 200, rng) == 0.0
+    assert stats.mann_whitney_power(3, 3.0, 200, rng) == 0.0
     # under no effect the tests reject about alpha of the time; power rises with the effect
-    assert power.mann_whitney_power(10, 0.0, 2000, rng) < 0.08
-    assert power.pooled_wilcoxon_power(10, 4, 0.0, 2000, rng) < 0.08
-    low, high = power.mann_whitney_power(10, 0.5, 1000, rng), power.mann_whitney_power(10, 1.5, 1000, rng)
+    assert stats.mann_whitney_power(10, 0.0, 2000, rng) < 0.08
+    assert stats.pooled_wilcoxon_power(10, 4, 0.0, 2000, rng) < 0.08
+    low, high = stats.mann_whitney_power(10, 0.5, 1000, rng), stats.mann_whitney_power(10, 1.5, 1000, rng)
     assert low < 0.3 < 0.75 < high
-    assert power.pooled_wilcoxon_power(10, 4, 0.75, 1000, rng) > power.mann_whitney_power(10, 0.75, 1000, rng)
+    assert stats.pooled_wilcoxon_power(10, 4, 0.75, 1000, rng) > stats.mann_whitney_power(10, 0.75, 1000, rng)
     out = power.table([5, 10], 4, 200)
     assert "| Mann-Whitney, one task | 10 |" in out and "Wilcoxon, 4 tasks pooled" in out
 

@@ -1,6 +1,6 @@
-"""ppobr's benchmark statistics (``benchmarks/stats.py``) give rliable's numbers, on the committed
-results: IQM, probability of improvement and performance profiles exactly, the stratified
-bootstrap 95% CI within Monte-Carlo error.
+"""ppobr's statistics (``ppobr/experiments/stats.py``, which the benchmark report uses) give
+rliable's numbers, on the committed results: IQM, probability of improvement and performance
+profiles exactly, the stratified bootstrap 95% CI within Monte-Carlo error.
 
 The scores are the normalised final returns per task, built as ``benchmarks/report.py`` builds
 them for its aggregate table. ``small-control`` and ``small-mujoco`` have 3 or 5 runs per task
@@ -35,8 +35,8 @@ except TypeError as e:  # arch<8 (rliable's bound) against pandas>=3: an environ
                 'install it with `pip install -e ".[rliable,test]"`, which bounds pandas<3',
                 allow_module_level=True)
 
-from benchmarks import stats  # noqa: E402
 from benchmarks.report import TaskStats, load_summaries  # noqa: E402
+from ppobr.experiments import stats  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent.parent / "benchmarks" / "results"
 DIRS = ["small-control", "small-mujoco", "learning", "small-lm"]
