@@ -21,7 +21,7 @@ import torch
 
 from ppobr import fast
 from ppobr.errors import TrainingDivergedError
-from ppobr.functional import clip_outside, kl_estimate, member_mean, value_error
+from ppobr.functional import clip_bounds, clip_outside, kl_estimate, member_mean, value_error
 from ppobr.learners import EagerLearner
 from ppobr.objectives import Objective
 
@@ -148,10 +148,10 @@ class _Tally:
 
     @torch.no_grad()
     def add_per_entry(self, new_logp: torch.Tensor, old_logp: torch.Tensor, coef: torch.Tensor,
-                      coef_high: torch.Tensor, mask: torch.Tensor | None, w: torch.Tensor | None) -> None:
+                      coef_high: torch.Tensor | None, mask: torch.Tensor | None, w: torch.Tensor | None) -> None:
         log_ratio = new_logp.detach() - old_logp
         ratio = log_ratio.exp()
-        outside = clip_outside(ratio, 1.0 - coef, 1.0 + coef_high)
+        outside = clip_outside(ratio, *clip_bounds(coef, coef_high))
         m = torch.ones_like(outside) if mask is None else mask.to(outside.dtype)
         if w is not None:
             m = m * w.view(-1, *([1] * (m.dim() - 1)))
@@ -275,7 +275,7 @@ def update_members(
             tally.add(torch.stack([pg.detach(), v_loss.detach(), ent.detach(), approx_kl, clip_frac, *extras]),
                       approx_kl, w)
             if per_entry:
-                tally.add_per_entry(new_logp, part["logp"], coef, coef if coef_high is None else coef_high, mask, w)
+                tally.add_per_entry(new_logp, part["logp"], coef, coef_high, mask, w)
         live = tally.end_epoch(live, settings.target_kl)
         live_all = bool(live.all())
     return tally.results(failed)

@@ -17,7 +17,16 @@ from typing import Any
 
 import torch
 
-from ppobr.functional import clip_outside, clipped_objective, kl_estimate, masked_mean, value_error
+from ppobr.functional import (
+    clip_bounds,
+    clip_outside,
+    clipped_objective,
+    kl_estimate,
+    kl_penalty_objective,
+    masked_mean,
+    upper_threshold,
+    value_error,
+)
 
 __all__ = [
     "SurrogateOutput",
@@ -89,11 +98,10 @@ def clipped_surrogate(
     elements that count (response tokens, alive agents).
     """
     _check_epsilon("epsilon", epsilon)
-    eps_high = epsilon if epsilon_high is None else epsilon_high
-    _check_epsilon("epsilon_high", eps_high)
+    _check_epsilon("epsilon_high", upper_threshold(epsilon, epsilon_high))
     log_ratio = new_logprob - old_logprob
     ratio = log_ratio.exp()
-    lo, hi = 1.0 - epsilon, 1.0 + eps_high
+    lo, hi = clip_bounds(epsilon, epsilon_high)
     loss = -masked_mean(clipped_objective(ratio, advantages, lo, hi), mask)
     with torch.no_grad():
         clip_fraction = masked_mean(clip_outside(ratio, lo, hi), mask)
@@ -129,7 +137,7 @@ def kl_penalty_surrogate(
     """
     log_ratio = new_logprob - old_logprob
     ratio = log_ratio.exp()
-    loss = -masked_mean(ratio * advantages - beta * kl_estimate(ratio, log_ratio), mask)
+    loss = -masked_mean(kl_penalty_objective(ratio, log_ratio, advantages, beta)[0], mask)
     approx_kl, rmean, rmin, rmax = _ratio_stats(ratio, log_ratio, mask)
     return SurrogateOutput(loss, torch.zeros(()), approx_kl, rmean, rmin, rmax)
 

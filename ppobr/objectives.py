@@ -7,11 +7,12 @@
 * :class:`KLPenaltyObjective` (``kl``) — KL-PPO: no clipping, the PPO paper's adaptive KL
   penalty (section 4), stepped once per iteration from the batch KL after the epochs.
 
-An objective is written once, as :meth:`Objective.member_loss` over ``[K, mb, ...]`` tensors
-(K population members, one for a single run), from the reference math of
-:mod:`ppobr.functional`. The update engine differentiates it with autograd; the fast update
-(:mod:`ppobr.fast`) adds a hand-written gradient for the built-in ones only, and every other
-objective takes autograd without more code.
+An objective is written once, as :meth:`Objective.terms` (elementwise, from the reference math
+of :mod:`ppobr.functional`, with the derivative the functions give beside it). The update engine
+reduces it in :meth:`Objective.member_loss` and differentiates that with autograd; the fast
+update (:mod:`ppobr.fast`) reduces the same terms and takes their derivative, for the built-in
+objectives only (a subclass may change the loss): every other objective takes autograd without
+more code.
 """
 
 from __future__ import annotations
@@ -22,11 +23,12 @@ import torch
 
 from ppobr.checkpoint import CheckpointError
 from ppobr.functional import (
+    clip_bounds,
     clip_outside,
     clipped_objective,
-    dual_clip_floor_binds,
     dual_clipped_objective,
     kl_estimate,
+    kl_penalty_objective,
     masked_mean,
     member_mean,
 )
@@ -35,9 +37,14 @@ from ppobr.losses import AdaptiveKLPenalty
 __all__ = ["Objective", "ClipObjective", "DualClipObjective", "KLPenaltyObjective", "OBJECTIVES", "make_objective",
            "batch_kl"]
 
+Terms = tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None, tuple[torch.Tensor, ...]]
+
 
 class Objective:
-    """The policy-gradient term of the PPO loss, and what it does after an update."""
+    """The policy-gradient term of the PPO loss, and what it does after an update.
+
+    An objective is :meth:`terms`, elementwise; :meth:`member_loss` (what the autograd update
+    calls) and the fast update (:mod:`ppobr.fast`) both reduce it, so neither re-types it."""
 
     name: ClassVar[str] = ""
     uses_epsilon: ClassVar[bool] = True
@@ -53,14 +60,30 @@ class Objective:
         tensor that broadcasts against one member's samples, e.g. one threshold per agent)."""
         return epsilon
 
+    def terms(self, ratio: torch.Tensor, log_ratio: torch.Tensor, adv: torch.Tensor, coef: torch.Tensor,
+              coef_high: torch.Tensor | None = None, *, grad: bool = False) -> Terms:
+        """The objective elementwise: ``(objective to maximise, d objective / d log r`` (with
+        ``grad``; else None), ``1 where the clip binds`` (None: the objective does not clip),
+        ``one elementwise tensor per name in`` :attr:`extra_stats` ``)``. ``coef`` is
+        :meth:`coefficient`'s value, ``coef_high`` an asymmetric clip's upper threshold (None:
+        ``coef``). An objective that gives no derivative takes the autograd update."""
+        raise NotImplementedError
+
     def member_loss(self, new_logp: torch.Tensor, old_logp: torch.Tensor, adv: torch.Tensor,
                     coef: torch.Tensor, mask: torch.Tensor | None, coef_high: torch.Tensor | None = None
-                    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+                    ) -> tuple[torch.Tensor, ...]:
         """The loss of each member of ``[K, mb, ...]`` tensors, ``coef [K, 1, ...]`` (and, for an
         asymmetric clip, the upper threshold ``coef_high`` of the same shape; None: ``coef``):
         (loss [K], clip fraction [K], approx KL [K]), then one ``[K]`` tensor per name in
         :attr:`extra_stats`."""
-        raise NotImplementedError
+        log_ratio = new_logp - old_logp
+        ratio = log_ratio.exp()
+        obj, _, outside, extras = self.terms(ratio, log_ratio, adv, coef, coef_high)
+        with torch.no_grad():
+            approx_kl = member_mean(kl_estimate(ratio, log_ratio), mask)
+            clip_frac = torch.zeros_like(approx_kl) if outside is None else member_mean(outside, mask)
+            stats = tuple(member_mean(e.to(ratio.dtype), mask) for e in extras)
+        return (-member_mean(obj, mask), clip_frac, approx_kl, *stats)
 
     def after_update(self, kl: float) -> dict[str, float]:
         """Called with the batch KL after the epochs when ``needs_kl_after_update``."""
@@ -78,19 +101,11 @@ class ClipObjective(Objective):
 
     name = "clip"
 
-    def surrogate(self, ratio: torch.Tensor, adv: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor) -> torch.Tensor:
-        """The elementwise objective to maximise."""
-        return clipped_objective(ratio, adv, lo, hi)
-
-    def member_loss(self, new_logp, old_logp, adv, coef, mask, coef_high=None):
-        log_ratio = new_logp - old_logp
-        ratio = log_ratio.exp()
-        lo, hi = 1.0 - coef, 1.0 + (coef if coef_high is None else coef_high)
-        objective = self.surrogate(ratio, adv, lo, hi)
-        with torch.no_grad():
-            clip_frac = member_mean(clip_outside(ratio, lo, hi), mask)
-            approx_kl = member_mean(kl_estimate(ratio, log_ratio), mask)
-        return -member_mean(objective, mask), clip_frac, approx_kl
+    def terms(self, ratio, log_ratio, adv, coef, coef_high=None, *, grad=False):
+        lo, hi = clip_bounds(coef, coef_high)
+        out = clipped_objective(ratio, adv, lo, hi, grad=grad)
+        obj, g = out if grad else (out, None)
+        return obj, g, clip_outside(ratio, lo, hi), ()
 
 
 class DualClipObjective(ClipObjective):
@@ -107,17 +122,11 @@ class DualClipObjective(ClipObjective):
             raise ValueError(f"dual_clip_c={c!r} is invalid: use a number > 1 (3 is verl's default)")
         self.c = float(c)
 
-    def surrogate(self, ratio, adv, lo, hi):
-        return dual_clipped_objective(ratio, adv, lo, hi, self.c)
-
-    def member_loss(self, new_logp, old_logp, adv, coef, mask, coef_high=None):
-        loss, clip_frac, approx_kl = super().member_loss(new_logp, old_logp, adv, coef, mask, coef_high)
-        with torch.no_grad():
-            ratio = (new_logp - old_logp).exp()
-            lo, hi = 1.0 - coef, 1.0 + (coef if coef_high is None else coef_high)
-            binds = dual_clip_floor_binds(clipped_objective(ratio, adv, lo, hi), adv, self.c)
-            floor_frac = member_mean(binds.to(ratio.dtype), mask)
-        return loss, clip_frac, approx_kl, floor_frac
+    def terms(self, ratio, log_ratio, adv, coef, coef_high=None, *, grad=False):
+        lo, hi = clip_bounds(coef, coef_high)
+        out = dual_clipped_objective(ratio, adv, lo, hi, self.c, grad=grad)
+        obj, g, floor = out if grad else (out[0], None, out[1])
+        return obj, g, clip_outside(ratio, lo, hi), (floor,)
 
 
 class KLPenaltyObjective(Objective):
@@ -133,14 +142,10 @@ class KLPenaltyObjective(Objective):
     def coefficient(self, epsilon: float | torch.Tensor) -> float:
         return self.penalty.beta
 
-    def member_loss(self, new_logp, old_logp, adv, coef, mask, coef_high=None):
-        log_ratio = new_logp - old_logp
-        ratio = log_ratio.exp()
-        kl = kl_estimate(ratio, log_ratio)
-        loss = -member_mean(ratio * adv - coef * kl, mask)
-        with torch.no_grad():
-            approx_kl = member_mean(kl, mask)
-        return loss, torch.zeros_like(approx_kl), approx_kl
+    def terms(self, ratio, log_ratio, adv, coef, coef_high=None, *, grad=False):
+        out = kl_penalty_objective(ratio, log_ratio, adv, coef, grad=grad)
+        obj, g = (out[0], out[1]) if grad else (out[0], None)
+        return obj, g, None, ()
 
     def after_update(self, kl: float) -> dict[str, float]:
         self.penalty.update(kl)

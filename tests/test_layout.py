@@ -129,3 +129,73 @@ def test_the_readme_is_a_doorway():
     end = next(i for i in range(start + 1, len(lines)) if lines[i].startswith("## "))
     assert end - start <= 40, f"the Results section has {end - start} lines; at most 40, the rest in docs/"
     assert "docs/results.md" in "\n".join(lines[start:end])
+
+
+# ---------------------------------------------------------------------------- one formula, one place
+FORMULAS = {
+    "the symmetric-by-default upper threshold (functional.upper_threshold)":
+        r"\b(?!None\b)[\w.\[\]]+ if ([\w.\[\]]*high\w*) is None else \1\b",
+    "the clip bounds (functional.clip_bounds)":
+        r"\b1(\.0)? [-+] \(?((self|args|config|w)\.)?(eps|epsilon|coef|cliprange)\w*\b(?! \*)",
+    "the k3 KL estimate (functional.kl_estimate)": r"\( \w*ratio\w* - 1(\.0)? \) - \w*log_ratio",
+    "the KL-penalty objective (functional.kl_penalty_objective)": r"- \w*(beta|coef)\w* \* (\w*kl\b|\( \w*ratio)",
+    "the Gaussian log-density or entropy (functional.gaussian_*)": r"LOG_2PI|log \( 2 \* (math\.|np\.|torch\.)?pi",
+    "the categorical entropy (functional.categorical_*, np_categorical_entropy)":
+        r"\* \w*logp\w* \)\.sum|\(\s*\w*p\w* \* \w*log_?p\w* \)",
+    "the clipped surrogate (functional.clipped_objective)": r"minimum \( \w*ratio\w* \* \w*adv",
+    "the value clip (functional.value_error)": r"\.clamp \( - [\w.]*clip\w* , [\w.]*clip\w* \)",
+}
+"""A formula of :mod:`ppobr.functional` written out again: a regex over the code with comments
+and strings dropped and tokens joined by one space (``.`` unspaced)."""
+
+FORMULA_HOMES = {"ppobr/functional.py"}
+
+
+def _code(f: Path) -> str:
+    import io
+    import tokenize
+
+    keep = [t.string for t in tokenize.generate_tokens(io.StringIO(f.read_text()).readline)
+            if t.type not in (tokenize.COMMENT, tokenize.STRING, tokenize.NL, tokenize.NEWLINE,
+                              tokenize.INDENT, tokenize.DEDENT)]
+    return re.sub(r" ?\. ?", ".", " ".join(keep))
+
+
+def _second_definitions(files) -> list[str]:
+    found = []
+    for f in files:
+        code = _code(f)
+        for what, rx in FORMULAS.items():
+            for m in re.finditer(rx, code):
+                found.append(f"{f.relative_to(ROOT)}: {what}: {m.group(0)!r}")
+    return found
+
+
+def _code_files() -> list[Path]:
+    files = [*LIB.rglob("*.py"), *(ROOT / "integrations").rglob("*.py"), *(ROOT / "benchmarks").glob("*.py")]
+    return [f for f in files if str(f.relative_to(ROOT)) not in FORMULA_HOMES]
+
+
+def test_each_formula_is_written_once():
+    """The fast path, the trainers, the integrations and the benchmarks call ppobr.functional;
+    none re-types one of its formulas (docs/architecture.md: one formula, one place)."""
+    found = _second_definitions(_code_files())
+    assert not found, "a formula of ppobr/functional.py written a second time:\n" + "\n".join(found)
+
+
+@pytest.mark.parametrize("line", [
+    "lo, hi = 1.0 - coef, 1.0 + (coef if coef_high is None else coef_high)",
+    "high = w.epsilon if w.epsilon_high is None else w.epsilon_high",
+    "kl = (ratio - 1.0) - log_ratio",
+    "loss = -(ratio * adv - beta * kl).mean()",
+    "logp = (-0.5 * z * z - logstd - 0.5 * LOG_2PI).sum(-1)",
+    "entropy = -(p * logp_all).sum(-1)",
+    "obj = torch.minimum(ratio * adv, clipped * adv)",
+    "dc = old + (v - old).clamp(-settings.value_clip, settings.value_clip) - ret",
+])
+def test_a_second_definition_is_caught(tmp_path, line):
+    f = tmp_path / "copy.py"
+    f.write_text(f"def f(ratio, adv, coef, coef_high, log_ratio, beta, kl, z, logstd, p, logp_all, clipped, w):\n"
+                 f"    {line}\n")
+    code = _code(f)
+    assert any(re.search(rx, code) for rx in FORMULAS.values()), f"the layout test does not see {line!r}"

@@ -122,8 +122,9 @@ def test_dual_clip_bounds_negative_advantages_by_c_times_a():
     ratio = torch.tensor([3.0, 3.0, 0.5, 1.0])
     adv = torch.tensor([-1.0, 1.0, -1.0, -2.0])
     # PPO's clipped objective: min(rA, clip(r, 0.8, 1.2) A) = -3, 1.2, -0.8, -2
-    got = dual_clipped_objective(ratio, adv, 0.8, 1.2, 2.0)
+    got, floor = dual_clipped_objective(ratio, adv, 0.8, 1.2, 2.0)
     assert got.tolist() == pytest.approx([-2.0, 1.2, -0.8, -2.0])
+    assert floor.tolist() == [True, False, False, False]  # only the first is past c = 2
     with pytest.raises(ValueError, match="dual_clip_c"):
         DualClipObjective(1.0)
     assert isinstance(make_objective("dual-clip", dual_clip_c=3.0), DualClipObjective)

@@ -14,6 +14,8 @@ from typing import Any
 
 import torch
 
+from ppobr.functional import categorical_entropy
+
 __all__ = ["SCHEDULE_FILE", "NORMALISERS", "TokenEntropyNormaliser", "token_entropy",
            "restore_schedule", "write_schedule", "save_schedule_with_checkpoint", "check_threshold"]
 
@@ -28,9 +30,7 @@ def token_entropy(logits: torch.Tensor) -> torch.Tensor:
 
     Logits of ``-inf`` (tokens a logits processor suppressed) count as probability 0, not NaN.
     """
-    logp = torch.log_softmax(logits.float(), dim=-1)
-    p = logp.exp()
-    return -torch.where(p > 0, p * logp, torch.zeros_like(p)).sum(-1)
+    return categorical_entropy(logits.float())
 
 
 class TokenEntropyNormaliser:

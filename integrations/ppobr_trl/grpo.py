@@ -61,6 +61,7 @@ from typing import Any
 
 import torch
 
+from ppobr.functional import upper_threshold
 from ppobr.schedules import (
     ElementwiseSchedule,
     EpsilonSchedule,
@@ -165,7 +166,7 @@ class GRPOBRTrainer(GRPOTrainer):  # type: ignore[misc,valid-type]
                 f"GRPOBRTrainer: the schedule starts at clip {start:g} but args.epsilon is "
                 f"{config.epsilon:g} (GSPO uses about 3e-4); give the schedule that scale, e.g. "
                 f"PPOBRSchedule(eps0={config.epsilon:g})", UserWarning, stacklevel=2)
-        high = config.epsilon if config.epsilon_high is None else config.epsilon_high
+        high = upper_threshold(config.epsilon, config.epsilon_high)
         self._high_ratio = float(high) / float(config.epsilon)
         if thresholds(self.schedule)[1] is not None and config.epsilon_high not in (None, config.epsilon):
             raise ValueError(f"{type(self.schedule).__name__} sets the upper clip itself (value_high); leave "

@@ -48,6 +48,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from ppobr.functional import clip_bounds, value_clip_binds
 from ppobr.gae import compute_gae
 from ppobr.losses import clipped_surrogate, masked_mean, value_loss
 from ppobr.schedules import (
@@ -398,14 +399,12 @@ class PPOBRTrainer(PPOTrainer):  # type: ignore[misc,valid-type]
                     with torch.no_grad():
                         ratio = (new_lp - r.logprobs[idx]).exp()
                         adv = advantages[idx]
-                        lo = 1.0 - eps
-                        hi = 1.0 + (eps if eps_high is None else eps_high)
+                        lo, hi = clip_bounds(eps, eps_high)
                         # TRL's clip fraction: tokens where the clipped term is the active one.
                         active = -adv * torch.minimum(torch.maximum(ratio, torch.as_tensor(lo)),
                                                       torch.as_tensor(hi)) > -adv * ratio
                         old_v = r.values[idx]
-                        v_clip = old_v + (vpred - old_v).clamp(-args.cliprange_value, args.cliprange_value)
-                        v_clipped = (v_clip - returns[idx]) ** 2 > (vpred - returns[idx]) ** 2
+                        v_clipped = value_clip_binds(vpred, returns[idx], old_v, args.cliprange_value)
                         at = (epoch, mb, ga)
                         stats["approxkl"][at] = 0.5 * ((new_lp - r.logprobs[idx]) ** 2).mean()
                         stats["pg_clipfrac"][at] = masked_mean(active.float(), resp_mask)

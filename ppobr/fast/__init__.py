@@ -12,6 +12,6 @@ turns it off, and the update engine takes autograd through the reference math
 masked batches). Its tests compare it with autograd through the reference functions.
 """
 
-from ppobr.fast.update import GRADIENTS, covers, loss_and_grad
+from ppobr.fast.update import COVERED, covers, loss_and_grad, objective_grad
 
-__all__ = ["GRADIENTS", "covers", "loss_and_grad"]
+__all__ = ["COVERED", "covers", "loss_and_grad", "objective_grad"]

@@ -23,13 +23,20 @@ import numpy as np
 import torch
 from torch import nn
 
-from ppobr.functional import LOG_2PI, categorical_log_prob_entropy, gaussian_entropy, gaussian_log_prob
+from ppobr.functional import (
+    MASKED_LOGIT,
+    categorical_log_prob_entropy,
+    gaussian_entropy,
+    gaussian_log_prob,
+    gaussian_log_prob_z,
+    np_categorical_entropy,
+    np_log_softmax,
+)
 from ppobr.marl.envs import EnvSpec
 from ppobr.normalize import RunningMeanStd
 
 __all__ = ["MultiAgentMLP", "ActorCritic", "NumpyActorCritic", "ValueNorm"]
 
-_MASKED_LOGIT = -1e8
 
 
 def _mlp(inp: int, out: int, hidden: int, out_gain: float) -> nn.Sequential:
@@ -118,7 +125,7 @@ class ActorCritic(nn.Module):
 
     def _logits(self, obs: torch.Tensor) -> torch.Tensor:
         out = self.actor(obs)
-        return out if self._all_valid else out.masked_fill(~self.action_valid, _MASKED_LOGIT)
+        return out if self._all_valid else out.masked_fill(~self.action_valid, MASKED_LOGIT)
 
     def _log_prob_entropy(self, out: torch.Tensor, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         if self.discrete:
@@ -229,26 +236,23 @@ class NumpyActorCritic:
         """Sample every agent's action for ``obs`` [E, A, obs]: ``(action, log_prob, entropy)``."""
         out = self._forward(self.actor, obs)
         if self.discrete:
-            logits = out if self.all_valid else np.where(self.valid, out, np.float32(_MASKED_LOGIT))
-            z = logits - logits.max(-1, keepdims=True)
-            ez = np.exp(z)
-            total = ez.sum(-1, keepdims=True)
-            logp_all = z - np.log(total)
+            logits = out if self.all_valid else np.where(self.valid, out, np.float32(MASKED_LOGIT))
+            logp_all = np_log_softmax(logits)
             # Gumbel-max: one uniform draw per logit, no loop over envs or agents
             gumbel = -np.log(-np.log(rng.random(logits.shape)))
             action = np.argmax(logp_all + gumbel, axis=-1)
             if self._index is None or self._index[0].shape != action.shape:
                 self._index = np.indices(action.shape, sparse=True)
             logp = logp_all[(*self._index, action)]
-            ent = -((ez / total) * logp_all).sum(-1)
+            ent = np_categorical_entropy(logp_all)
             return action, logp, ent
         assert self.log_std is not None
         mask = self.valid.astype(np.float32)
         noise = rng.standard_normal(out.shape, np.float32)
         action = (out + np.exp(self.log_std) * noise) * mask
         z = (action - out) * np.exp(-self.log_std)
-        logp = ((-0.5 * z * z - self.log_std - 0.5 * LOG_2PI) * mask).sum(-1)
-        ent = np.broadcast_to(((0.5 + 0.5 * LOG_2PI + self.log_std) * mask).sum(-1), logp.shape)
+        logp = gaussian_log_prob_z(z, self.log_std, mask)
+        ent = np.broadcast_to(gaussian_entropy(self.log_std, mask), logp.shape)
         return action, logp, ent
 
 

@@ -30,6 +30,7 @@ import torch
 from ppobr.base import BaseTrainer
 from ppobr.devices import resolve_device
 from ppobr.engine import LossSettings, explained_variance, update_epochs
+from ppobr.functional import upper_threshold
 from ppobr.gae import compute_gae
 from ppobr.learners import compiled
 from ppobr.marl.config import RESUME_IGNORED, MARLConfig
@@ -237,7 +238,7 @@ class MARLTrainer(BaseTrainer):
         pairs = [thresholds(s) for s in self.schedules]
         if all(high is None for _, high in pairs):
             return None
-        vals = [low if high is None else high for low, high in pairs]
+        vals = [upper_threshold(low, high) for low, high in pairs]
         if len(vals) == 1:
             vals = vals * self.spec.num_agents
         return torch.tensor(vals, dtype=torch.float32)

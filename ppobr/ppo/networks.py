@@ -23,7 +23,14 @@ import torch
 from gymnasium import spaces
 from torch import nn
 
-from ppobr.functional import LOG_2PI, categorical_log_prob_entropy, gaussian_entropy, gaussian_log_prob
+from ppobr.functional import (
+    categorical_log_prob_entropy,
+    gaussian_entropy,
+    gaussian_log_prob,
+    gaussian_log_prob_z,
+    np_categorical_entropy,
+    np_log_softmax,
+)
 
 __all__ = ["MLPActorCritic", "NatureCNNActorCritic", "build_actor_critic", "NumpyStackedPolicy", "stackable"]
 
@@ -143,18 +150,17 @@ class NumpyStackedPolicy:
         for k, rng in enumerate(rngs):
             h = head[k]
             if self.discrete:
-                z = h - h.max(-1, keepdims=True)
-                logp_all = z - np.log(np.exp(z).sum(-1, keepdims=True))
+                logp_all = np_log_softmax(h)
                 g = -np.log(-np.log(rng.random(h.shape)))  # Gumbel-max sampling
                 actions = np.argmax(logp_all + g, axis=-1)
                 logp = np.take_along_axis(logp_all, actions[:, None], -1)[:, 0]
-                entropy = -(np.exp(logp_all) * logp_all).sum(-1)
+                entropy = np_categorical_entropy(logp_all)
             else:
                 logstd = self.logstd[k]
                 noise = rng.standard_normal(h.shape)
                 actions = h + noise * np.exp(logstd)
-                logp = (-0.5 * noise * noise - logstd - 0.5 * LOG_2PI).sum(-1)
-                entropy = np.full(h.shape[0], (logstd + 0.5 * (1.0 + LOG_2PI)).sum())
+                logp = gaussian_log_prob_z(noise, logstd)
+                entropy = np.full(h.shape[0], gaussian_entropy(logstd))
             out.append((actions, logp, values[k], entropy))
         return out
 

@@ -26,6 +26,7 @@ from ppobr.config import RESUME_IGNORED as _SHARED_IGNORED
 from ppobr.devices import resolve_device
 from ppobr.engine import LossSettings, MemberUpdate, explained_variance, update_members
 from ppobr.errors import TrainingDivergedError
+from ppobr.functional import upper_threshold
 from ppobr.gae import compute_gae
 from ppobr.learners import EagerLearner, StackedLearner, compiled
 from ppobr.normalize import ObsNormalizer, RewardScaler
@@ -305,8 +306,7 @@ class PPOTrainer(BaseTrainer):
         (a member without work, or a symmetric one, gets its lower threshold); else None."""
         if not self.objective.uses_epsilon or all(w is None or w.epsilon_high is None for w in works):
             return None
-        return torch.tensor([0.0 if w is None else w.epsilon if w.epsilon_high is None else w.epsilon_high
-                             for w in works])
+        return torch.tensor([0.0 if w is None else upper_threshold(w.epsilon, w.epsilon_high) for w in works])
 
     def loss_settings(self) -> LossSettings:
         return LossSettings.from_config(self.cfg, self.cfg.minibatch_size)
