@@ -2,6 +2,9 @@
 
 * :func:`token_entropy` — the entropy of a categorical distribution at every position;
 * :class:`TokenEntropyNormaliser` — what a token's entropy is divided by to give PPO-BR's phi;
+* :func:`clip_sides` — where the low bound, the high bound and dual-clip's floor are the active
+  term of the clipped objective (the ``clip_fraction_low|high`` and ``dual_clip_fraction`` logs);
+* :class:`ClipSteps` — those fractions at every optimizer step, filed on- or off-policy;
 * checkpoint helpers for the schedule state (``SCHEDULE_FILE``).
 """
 
@@ -14,10 +17,14 @@ from typing import Any
 
 import torch
 
-from ppobr.functional import categorical_entropy
+from ppobr.functional import categorical_entropy, clipped_objective, dual_clip_floor_binds
 
 __all__ = ["SCHEDULE_FILE", "NORMALISERS", "TokenEntropyNormaliser", "token_entropy",
-           "restore_schedule", "write_schedule", "save_schedule_with_checkpoint", "check_threshold"]
+           "restore_schedule", "write_schedule", "save_schedule_with_checkpoint", "check_threshold",
+           "clip_sides", "ClipSteps", "CLIP_SIDES", "check_dual_clip"]
+
+CLIP_SIDES = ("clip_fraction_low", "clip_fraction_high", "dual_clip_fraction")
+"""The names of :func:`clip_sides`' three shares, as logged and as kept per optimizer step."""
 
 SCHEDULE_FILE = "ppobr_schedule.json"
 """Name of the schedule-state file inside each TRL checkpoint folder."""
@@ -77,6 +84,72 @@ class TokenEntropyNormaliser:
                              f"this trainer has {self.kind!r}; construct it with the same one")
         ref = state.get("reference")
         self.reference = None if ref is None else float(ref)
+
+
+def clip_sides(ratio: torch.Tensor, adv: torch.Tensor, low: float | torch.Tensor,
+               high: float | torch.Tensor, dual_clip_c: float | None = None
+               ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Boolean masks of where each bound of PPO's clipped objective is the active term.
+
+    ``low`` and ``high`` are the ratio's bounds (``1 - eps_low``, ``1 + eps_high``; numbers or
+    tensors that broadcast). The three masks are disjoint:
+
+    * low: ``ratio < low`` on a negative advantage (the clip stops the ratio falling further);
+    * high: ``ratio > high`` on a positive advantage (clip-higher's side);
+    * floor: dual-clip's ``c * A`` bound is the objective (a negative advantage with
+      ``ratio > c``; :func:`ppobr.functional.dual_clip_floor_binds`); all false without ``c``.
+
+    ``low | high`` is TRL's clip fraction (PPO's ``pg_clipfrac``, GRPO's
+    ``clip_ratio/region_mean``); low and high are GRPO's ``clip_ratio/low_mean|high_mean``.
+    """
+    low_side = (ratio < low) & (adv < 0)
+    high_side = (ratio > high) & (adv > 0)
+    if dual_clip_c is None:
+        floor = torch.zeros_like(low_side)
+    else:
+        floor = dual_clip_floor_binds(clipped_objective(ratio, adv, low, high), adv, dual_clip_c)
+    return low_side, high_side, floor
+
+
+def check_dual_clip(c: float | None) -> float | None:
+    """``dual_clip_c`` as given, or a ValueError naming the fix (dual-clip needs ``c > 1``)."""
+    if c is None:
+        return None
+    if isinstance(c, bool) or not isinstance(c, (int, float)) or not math.isfinite(c) or c <= 1:
+        raise ValueError(f"dual_clip_c={c!r} is invalid: use a number > 1 (3 is verl's default), "
+                         "or None for PPO's clip alone")
+    return float(c)
+
+
+class ClipSteps:
+    """The clip fractions at every optimizer step, in order (:attr:`steps`, one dict a step).
+
+    Each step holds ``iteration`` (the PPO iteration / GRPO generation batch, from 0),
+    ``step_in_iteration`` (0 is the first optimizer step on that batch), ``on_policy`` (the step
+    ran on the parameters that generated the batch: the ratio is 1 and nothing can clip, so these
+    steps are kept apart from the rest), ``clip_fraction`` (low or high) and the three shares of
+    :data:`CLIP_SIDES`, each the mean over the step's micro-batches. This process's steps only: a
+    resumed run starts a new record.
+    """
+
+    def __init__(self) -> None:
+        self.steps: list[dict[str, Any]] = []
+        self._key: Any = None
+        self._n = 0
+
+    def add(self, iteration: int, step_key: Any, on_policy: bool, fractions: dict[str, float]) -> None:
+        """File one micro-batch's fractions; consecutive micro-batches with the same
+        ``(iteration, step_key)`` belong to one optimizer step and are averaged."""
+        last = self.steps[-1] if self.steps else None
+        if last is not None and (last["iteration"], self._key) == (iteration, step_key):
+            self._n += 1
+            for k, v in fractions.items():
+                last[k] += (v - last[k]) / self._n
+            return
+        within = last["step_in_iteration"] + 1 if last is not None and last["iteration"] == iteration else 0
+        self.steps.append({"iteration": int(iteration), "step_in_iteration": within,
+                           "on_policy": bool(on_policy), **{k: float(v) for k, v in fractions.items()}})
+        self._key, self._n = step_key, 1
 
 
 def check_threshold(eps: float) -> float:

@@ -47,7 +47,11 @@ outside it. Metrics: ``epsilon`` (scalar) or ``epsilon_mean|min|max`` (token), r
 was measured: ``clip_fraction/on_policy`` (optimizer steps taken before any update since the
 batch was generated, where the ratio is 1 without dropout, so nothing can clip) and
 ``clip_fraction/off_policy`` (every later step: the only ones where the clip can act). TRL's
-own ``clip_ratio/*`` average the two together over the logging window. Schedule state lives in each checkpoint as
+own ``clip_ratio/*`` average the two together over the logging window. Which bound clipped:
+``clip_fraction_low/...`` and ``clip_fraction_high/...`` (TRL's ``clip_ratio/low_mean`` and
+``high_mean``, filed the same way) and, when TRL's ``delta`` is set (dual-clip's ``c``),
+``dual_clip_fraction/...``, the share where that floor is the objective; ``clip_steps.steps``
+keeps them for every optimizer step (``ppobr_trl._common.clip_sides``). Schedule state lives in each checkpoint as
 ``ppobr_schedule.json`` and is restored by ``train(resume_from_checkpoint=...)``.
 """
 
@@ -61,7 +65,7 @@ from typing import Any
 
 import torch
 
-from ppobr.functional import upper_threshold
+from ppobr.functional import clip_bounds, upper_threshold
 from ppobr.schedules import (
     ElementwiseSchedule,
     EpsilonSchedule,
@@ -71,9 +75,12 @@ from ppobr.schedules import (
     thresholds,
 )
 from ppobr_trl._common import (  # noqa: F401  (SCHEDULE_FILE, token_entropy re-exported)
+    CLIP_SIDES,
     SCHEDULE_FILE,
+    ClipSteps,
     TokenEntropyNormaliser,
     check_threshold,
+    clip_sides,
     restore_schedule,
     save_schedule_with_checkpoint,
     token_entropy,
@@ -183,6 +190,10 @@ class GRPOBRTrainer(GRPOTrainer):  # type: ignore[misc,valid-type]
         self._old_entropy: torch.Tensor | None = None
         self._pending_update = False
         self._rewards: torch.Tensor | None = None
+        self.clip_steps = ClipSteps()
+        """The clip fractions (low, high, dual-clip's floor) at every optimizer step."""
+        self._loss_logps: torch.Tensor | None = None
+        self._capture_loss_logps = False
         self._generated_at_step = -1
         """``state.global_step`` when the current batch was generated: a loss call at the same
         step runs on the generating policy's parameters (on-policy)."""
@@ -273,6 +284,9 @@ class GRPOBRTrainer(GRPOTrainer):  # type: ignore[misc,valid-type]
         logps, ent, aux = super()._get_per_token_logps_and_entropies(
             model, input_ids, attention_mask, logits_to_keep, batch_size,
             compute_entropy=compute_entropy, **kwargs)
+        if self._capture_loss_logps:  # the loss's own forward: keep its log-probs for clip_sides
+            self._capture_loss_logps = False
+            self._loss_logps = logps.detach()
         if compute_entropy and ent is not None and self.model.training:
             mask = attention_mask[:, -logits_to_keep:]
             if self._pending_update:
@@ -328,9 +342,15 @@ class GRPOBRTrainer(GRPOTrainer):  # type: ignore[misc,valid-type]
             self._install_token_eps(self._token_source, inputs["completion_mask"])
         region = self._metrics["train" if training else "eval"].get("clip_ratio/region_mean")
         seen = len(region) if region is not None else 0
+        self._capture_loss_logps = training
+        self._loss_logps = None
         try:
             loss = super()._compute_loss(model, inputs)
+            # before the finally below: token mode's per-token bounds are still installed
+            sides = self._clip_sides(inputs) if training and self._loss_logps is not None else None
         finally:
+            self._capture_loss_logps = False
+            self._loss_logps = None
             self._token_source = None
             if isinstance(self.epsilon_low, torch.Tensor):
                 # Scalars outside the loss call (logging, saving, the next update).
@@ -344,7 +364,46 @@ class GRPOBRTrainer(GRPOTrainer):  # type: ignore[misc,valid-type]
             # The same number TRL just logged, filed by whether the clip could act on it.
             where = "on_policy" if int(self.state.global_step) == self._generated_at_step else "off_policy"
             self._metrics["train"][f"clip_fraction/{where}"].append(float(region[-1]))
+            if sides is not None:
+                for name, value in sides.items():
+                    if name != "dual_clip_fraction" or self.args.delta is not None:
+                        self._metrics["train"][f"{name}/{where}"].append(value)
+                # one optimizer step per global_step (its micro-batches are averaged)
+                # (the batch's schedule update has run by now: it is iteration ppobr_iteration - 1)
+                self.clip_steps.add(max(0, self.ppobr_iteration - 1), int(self.state.global_step),
+                                    where == "on_policy",
+                                    {"clip_fraction": float(region[-1]), **sides})
         return loss
+
+    def _clip_sides(self, inputs: dict[str, Any]) -> dict[str, float]:
+        """The shares of :func:`ppobr_trl._common.clip_sides` for this loss call, from the loss's
+        own log-probs, averaged as TRL averages ``clip_ratio/*`` (over completion tokens, or over
+        sequences at ``importance_sampling_level="sequence"``; summed over processes first).
+        TRL's ``delta`` is dual-clip's ``c``: ``min(min(r, delta) A, clip(r) A)`` equals dual-clip's
+        objective whenever ``delta > 1 + epsilon_high``, so the floor's share is where it acts."""
+        logps = self._loss_logps
+        assert logps is not None
+        old = inputs.get("old_per_token_logps")
+        old = logps if old is None else old  # on-policy: TRL uses the loss's own log-probs (ratio 1)
+        mask = inputs["completion_mask"]
+        if "tool_mask" in inputs:
+            mask = mask * inputs["tool_mask"]
+        mask = mask.to(logps.dtype)
+        log_ratio = logps - old
+        if self.importance_sampling_level == "sequence":
+            log_ratio = ((log_ratio * mask).sum(-1) / mask.sum(-1).clamp(min=1.0)).unsqueeze(-1)
+        adv = inputs["advantages"]
+        adv = adv.unsqueeze(1) if adv.dim() == 1 else adv
+        masks = clip_sides(log_ratio.exp(), adv, *clip_bounds(self.epsilon_low, self.epsilon_high), self.args.delta)
+        if log_ratio.shape[1] == 1:  # one ratio per sequence: the share of sequences
+            sums = [m.float().sum() for m in masks] + [torch.tensor(float(log_ratio.shape[0]), device=logps.device)]
+        else:
+            sums = [(m.float() * mask).sum() for m in masks] + [mask.sum()]
+        totals = torch.stack(sums)
+        if self.accelerator.num_processes > 1:
+            totals = self.accelerator.reduce(totals, reduction="sum")
+        values = (totals[:-1] / totals[-1].clamp(min=1.0)).tolist()
+        return dict(zip(CLIP_SIDES, values))
 
     # ------------------------------------------------------------------------------ checkpoints
     def _save_checkpoint(self, model: Any, trial: Any) -> None:

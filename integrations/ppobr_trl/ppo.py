@@ -25,8 +25,11 @@ included); PPO-BR's own are ``epsilon`` (scalar mode) or ``epsilon_mean|min|max`
 the schedule's input), ``rollout_tokens`` (real response tokens generated this iteration),
 and ``clip_fraction/on_policy`` / ``clip_fraction/off_policy``
 (``policy/clipfrac_avg`` split: the iteration's first optimizer step, where the ratio is 1,
-and every later one, where the clip can act). TRL's reporting integrations (TensorBoard, W&B) prefix training logs
-with ``train/``, so dashboards show ``train/epsilon``.
+and every later one, where the clip can act). Which bound clipped: ``clip_fraction_low/...`` and
+``clip_fraction_high/...`` (and, with ``dual_clip_c``, ``dual_clip_fraction/...``: where
+dual-clip's floor is the objective), split the same way; ``clip_steps.steps`` keeps them for
+every optimizer step (``ppobr_trl._common.clip_sides``). TRL's reporting integrations
+(TensorBoard, W&B) prefix training logs with ``train/``, so dashboards show ``train/epsilon``.
 
 Reproducible: TRL's PPO draws each epoch's minibatch order from numpy's global generator and
 never seeds it, so one seed gave a different run in every process; the constructor seeds numpy
@@ -48,7 +51,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from ppobr.functional import clip_bounds, value_clip_binds
+from ppobr.functional import clip_bounds, dual_clipped_objective, value_clip_binds
 from ppobr.gae import compute_gae
 from ppobr.losses import clipped_surrogate, masked_mean, value_loss
 from ppobr.schedules import (
@@ -60,8 +63,12 @@ from ppobr.schedules import (
     thresholds,
 )
 from ppobr_trl._common import (
+    CLIP_SIDES,
     SCHEDULE_FILE,
+    ClipSteps,
     TokenEntropyNormaliser,
+    check_dual_clip,
+    clip_sides,
     restore_schedule,
     save_schedule_with_checkpoint,
     token_entropy,
@@ -126,6 +133,8 @@ class PPOBRTrainer(PPOTrainer):  # type: ignore[misc,valid-type]
             bound per token from the rollout policy's probability of it.
         entropy_normaliser: ``"initial"`` (phi relative to the first rollout's mean token
             entropy) or ``"log_vocab"`` (phi = H / log V); see ``TokenEntropyNormaliser``.
+        dual_clip_c: dual-clip PPO's floor (Ye et al. 2020; a number > 1, verl's default is 3):
+            on a negative advantage the objective is at least ``c * A``. None: PPO's clip alone.
         reward_processing_class: the tokenizer a learned (``PreTrainedModel``) reward model was
             trained with; it must equal the policy's, since TRL's PPO feeds the reward model the
             policy's token ids (``ppobr_trl.reward_model.check_reward_tokenizer``). Without it,
@@ -134,7 +143,8 @@ class PPOBRTrainer(PPOTrainer):  # type: ignore[misc,valid-type]
 
     def __init__(self, *args: Any, epsilon: float | EpsilonSchedule | None = None,
                  token_level: bool = False, entropy_normaliser: str = "initial",
-                 reward_processing_class: Any = None, **kwargs: Any) -> None:
+                 dual_clip_c: float | None = None, reward_processing_class: Any = None,
+                 **kwargs: Any) -> None:
         config = kwargs.get("args", args[0] if args else None)
         if not isinstance(config, PPOConfig):
             raise TypeError(f"args must be a trl.experimental.ppo.PPOConfig, got {type(config).__name__}")
@@ -151,7 +161,10 @@ class PPOBRTrainer(PPOTrainer):  # type: ignore[misc,valid-type]
         check_reward_tokenizer(given.get("reward_model"), given.get("processing_class"),
                                given.get("model"), reward_processing_class)
         self.token_level = token_level
+        self.dual_clip_c = check_dual_clip(dual_clip_c)
         self.normaliser = TokenEntropyNormaliser(entropy_normaliser)
+        self.clip_steps = ClipSteps()
+        """The clip fractions (low, high, dual-clip's floor) at every optimizer step."""
         self.ppobr_iteration = 0
         self.ppobr_seconds = 0.0
         """Wall time spent in PPO-BR's own work (entropy signal, schedule, thresholds)."""
@@ -369,7 +382,8 @@ class PPOBRTrainer(PPOTrainer):  # type: ignore[misc,valid-type]
         args, accelerator, model = self.args, self.accelerator, self.model
         shape = (args.num_ppo_epochs, args.num_mini_batches, args.gradient_accumulation_steps)
         stats = {k: torch.zeros(shape, device=accelerator.device) for k in
-                 ("approxkl", "pg_clipfrac", "pg_loss", "vf_loss", "vf_clipfrac", "entropy", "ratio")}
+                 ("approxkl", "pg_clipfrac", "pg_loss", "vf_loss", "vf_clipfrac", "entropy", "ratio",
+                  *CLIP_SIDES)}
         ctx = r.context_length
         for epoch in range(args.num_ppo_epochs):
             order = np.random.permutation(args.local_batch_size)
@@ -387,19 +401,24 @@ class PPOBRTrainer(PPOTrainer):  # type: ignore[misc,valid-type]
                         new_lp = new_lp.masked_fill(r.padding_mask[idx], INVALID_LOGPROB)
                         vpred = vpred_all[:, ctx - 1:-1].squeeze(-1).masked_fill(r.padding_mask_p1[idx], 0)
                         eps, eps_high = (e[idx] if isinstance(e, torch.Tensor) else e for e in epsilon)
-                        pg = clipped_surrogate(new_lp, r.logprobs[idx], advantages[idx], eps,
+                        adv = advantages[idx]
+                        pg = clipped_surrogate(new_lp, r.logprobs[idx], adv, eps,
                                                epsilon_high=eps_high, mask=resp_mask)
+                        lo, hi = clip_bounds(eps, eps_high)
+                        pg_loss = pg.loss
+                        if self.dual_clip_c is not None:
+                            ratio_g = (new_lp - r.logprobs[idx]).exp()
+                            pg_loss = -masked_mean(dual_clipped_objective(ratio_g, adv, lo, hi, self.dual_clip_c)[0],
+                                                   resp_mask)
                         v_mask = ~r.padding_mask_p1[idx]
                         vf = value_loss(vpred, returns[idx], old_values=r.values[idx],
                                         clip=args.cliprange_value, mask=v_mask)
-                        loss = pg.loss + args.vf_coef * vf
+                        loss = pg_loss + args.vf_coef * vf
                         accelerator.backward(loss)
                         self.optimizer.step()
                         self.optimizer.zero_grad()
                     with torch.no_grad():
                         ratio = (new_lp - r.logprobs[idx]).exp()
-                        adv = advantages[idx]
-                        lo, hi = clip_bounds(eps, eps_high)
                         # TRL's clip fraction: tokens where the clipped term is the active one.
                         active = -adv * torch.minimum(torch.maximum(ratio, torch.as_tensor(lo)),
                                                       torch.as_tensor(hi)) > -adv * ratio
@@ -408,7 +427,9 @@ class PPOBRTrainer(PPOTrainer):  # type: ignore[misc,valid-type]
                         at = (epoch, mb, ga)
                         stats["approxkl"][at] = 0.5 * ((new_lp - r.logprobs[idx]) ** 2).mean()
                         stats["pg_clipfrac"][at] = masked_mean(active.float(), resp_mask)
-                        stats["pg_loss"][at] = pg.loss.detach()
+                        for name, side in zip(CLIP_SIDES, clip_sides(ratio, adv, lo, hi, self.dual_clip_c)):
+                            stats[name][at] = masked_mean(side.float(), resp_mask)
+                        stats["pg_loss"][at] = pg_loss.detach()
                         stats["vf_loss"][at] = vf.detach()
                         stats["vf_clipfrac"][at] = masked_mean(v_clipped.float(), v_mask)
                         # TRL's definitions: every response position, padding included (the
@@ -455,6 +476,7 @@ class PPOBRTrainer(PPOTrainer):  # type: ignore[misc,valid-type]
             "rollout_entropy": self._last_entropy,
             "rollout_tokens": float(acc.gather_for_metrics(valid.sum()).sum().item()),
         }
+        m.update(self._clip_sides_by_step(stats))
         for name, eps in zip(("epsilon", "epsilon_high"), epsilon):
             if isinstance(eps, torch.Tensor):
                 e = eps[valid] if bool(valid.any()) else eps.reshape(-1)
@@ -464,6 +486,29 @@ class PPOBRTrainer(PPOTrainer):  # type: ignore[misc,valid-type]
         self.state.epoch = self.state.episode / self.train_dataset_len
         self.state.global_step += 1
         self.log(m)
+
+    def _clip_sides_by_step(self, stats: dict[str, torch.Tensor]) -> dict[str, float]:
+        """File this iteration's optimizer steps in :attr:`clip_steps`; return the logged
+        ``clip_fraction_low|high/on_policy|off_policy`` (and ``dual_clip_fraction/...`` with
+        dual-clip): the first step (ratio 1) apart from every later one."""
+        names = ("pg_clipfrac", *CLIP_SIDES)
+        epochs, minis, accum = stats["pg_clipfrac"].shape
+        # [processes * epochs, minibatches, micro] -> one mean per optimizer step, [epochs, minibatches]
+        per_step = {k: self.accelerator.gather_for_metrics(stats[k]).reshape(-1, epochs, minis, accum)
+                    .mean(dim=(0, 3)).cpu() for k in names}
+        for e in range(epochs):
+            for mb in range(minis):
+                self.clip_steps.add(self.ppobr_iteration, (e, mb), e == 0 and mb == 0,
+                                    {("clip_fraction" if k == "pg_clipfrac" else k): float(per_step[k][e, mb])
+                                     for k in names})
+        out: dict[str, float] = {}
+        for k in CLIP_SIDES:
+            if k == "dual_clip_fraction" and self.dual_clip_c is None:
+                continue
+            flat = per_step[k].reshape(-1)
+            out[f"{k}/on_policy"] = float(flat[0])
+            out[f"{k}/off_policy"] = float(flat[1:].mean()) if flat.numel() > 1 else math.nan
+        return out
 
     # ------------------------------------------------------------------------------ checkpoints
     def _save_checkpoint(self, model: Any, trial: Any) -> None:
