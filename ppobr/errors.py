@@ -4,3 +4,7 @@
 class TrainingDivergedError(RuntimeError):
     """A loss, an observation or a reward became NaN/inf; training stopped and the last good
     checkpoint is kept."""
+
+
+class UnsupportedSpaceError(ValueError):
+    """An observation or action space (or key) the trainer has no encoder or distribution for."""
