@@ -95,7 +95,7 @@ def _ppo_batch(trainer, tok):
     qr = torch.tensor([ids[:ctx + n]] * 4)
     responses = qr[:, ctx:]
     with torch.no_grad():
-        out, _ = ppo.forward(trainer.model, qr, tok.pad_token_id)
+        out, _ = ppo.forward_policy_and_value(trainer.model, qr, tok.pad_token_id)
         logits = out.logits[:, ctx - 1:-1] / (trainer.args.temperature + 1e-7)
         new_lp = ppo.selective_log_softmax(logits, responses)
     ratio = torch.tensor([r for r, _ in ROW + [PAD]]).expand(4, n)

@@ -74,21 +74,22 @@ from ppobr_trl._common import (
     token_entropy,
 )
 from ppobr_trl._compat import load_ppo
+from ppobr_trl._ppo_parts import (
+    INVALID_LOGPROB,
+    first_true_indices,
+    forward_policy_and_value,
+    generate_with_logits,
+    masked_whiten,
+    score_sequences,
+    truncate_after_stop,
+)
 from ppobr_trl.reward_model import check_reward_tokenizer
 
 PPOTrainer, PPOConfig = load_ppo()
 
-# TRL's helpers: the parent's own building blocks, imported rather than re-implemented so that
-# generation, padding and reward reading stay exactly TRL's.
+# What TRL still maintains (GRPO uses both); the rest of an iteration's pieces are ours
+# (ppobr_trl._ppo_parts), since TRL 1.13 deleted its PPO's.
 from transformers import GenerationConfig  # noqa: E402
-from trl.experimental.ppo.ppo_trainer import (  # noqa: E402
-    INVALID_LOGPROB,
-    batch_generation,
-    forward,
-    masked_whiten,
-    truncate_response,
-)
-from trl.experimental.utils import first_true_indices, get_reward  # noqa: E402
 from trl.models.utils import unwrap_model_for_generation  # noqa: E402
 from trl.trainer.utils import selective_log_softmax  # noqa: E402
 
@@ -264,7 +265,7 @@ class PPOBRTrainer(PPOTrainer):  # type: ignore[misc,valid-type]
             model, self.accelerator, gather_deepspeed3_params=args.ds3_gather_for_generation,
             generation_kwargs=self._generation_kwargs,
         ) as unwrapped:
-            query_responses, gen_logits = batch_generation(
+            query_responses, gen_logits = generate_with_logits(
                 unwrapped.policy, queries, args.local_rollout_forward_batch_size, pad_id,
                 generation_config)
 
@@ -285,17 +286,17 @@ class PPOBRTrainer(PPOTrainer):  # type: ignore[misc,valid-type]
             ref_model = self.ref_model
             if ref_model is None:
                 with self.null_ref_context():
-                    ref_out = forward(model.policy, query_response, pad_id)
+                    ref_out = forward_policy_and_value(model.policy, query_response, pad_id)
             else:
-                ref_out = forward(ref_model, query_response, pad_id)
+                ref_out = forward_policy_and_value(ref_model, query_response, pad_id)
             ref_logits = ref_out.logits[:, context_length - 1:-1] / (args.temperature + 1e-7)
             parts["ref"].append(selective_log_softmax(ref_logits, response))
 
             post = response
             if self.stop_token_id is not None:
-                post = truncate_response(self.stop_token_id, pad_id, response)
-            full_value, _, _ = get_reward(critic, query_response, pad_id, context_length)
-            _, score, _ = get_reward(self.reward_model, torch.cat((query, post), 1), pad_id,
+                post = truncate_after_stop(self.stop_token_id, pad_id, response)
+            full_value, _, _ = score_sequences(critic, query_response, pad_id, context_length)
+            _, score, _ = score_sequences(self.reward_model, torch.cat((query, post), 1), pad_id,
                                      context_length)
             parts["resp"].append(response)
             parts["post"].append(post)
@@ -393,7 +394,7 @@ class PPOBRTrainer(PPOTrainer):  # type: ignore[misc,valid-type]
                                                     args.per_device_train_batch_size)):
                     idx = mini[mu_start:mu_start + args.per_device_train_batch_size]
                     with accelerator.accumulate(model):
-                        out, vpred_all = forward(model, r.query_responses[idx],
+                        out, vpred_all = forward_policy_and_value(model, r.query_responses[idx],
                                                  self.processing_class.pad_token_id)
                         logits = out.logits[:, ctx - 1:-1] / (args.temperature + 1e-7)
                         resp_mask = ~r.padding_mask[idx]
