@@ -17,10 +17,11 @@ import re
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Annotated, Any, ClassVar, Literal, TypeVar
+from typing import Annotated, Any, ClassVar, TypeVar
 
 import tyro
 
+from ppobr.objectives import Objective, ObjectiveSpec
 from ppobr.runlog import upgrade_config
 from ppobr.schedules import KL_SHORTCUTS, SCHEDULES, ScheduleSpec
 
@@ -48,10 +49,11 @@ class TrainConfig:
     """Clip-threshold schedule: ppobr|constant|entropy|reward|anneal, optionally with parameters
     (ppobr:lambda1=0.7,contraction=progress), or a number for a constant threshold; 'kl' is a
     shortcut for --objective kl."""
-    objective: Literal["clip", "kl", "dual-clip"] = "clip"
-    """Policy loss: clip (PPO's clipped surrogate, the threshold from --schedule), kl (KL-PPO:
-    the adaptive KL penalty of the PPO paper, no clipping) or dual-clip (the clipped surrogate
-    bounded below by c * A for negative advantages, Ye et al. 2020; with any schedule)."""
+    objective: str = "clip"
+    """Policy loss, a name with optional parameters: clip (PPO's clipped surrogate, the
+    threshold from --schedule), kl[:target=0.01,beta=1] (KL-PPO: the adaptive KL penalty of the
+    PPO paper, no clipping) or dual-clip[:c=3] (the clipped surrogate bounded below by c * A for
+    negative advantages, Ye et al. 2020; with any schedule)."""
     clip_coef: float | None = 0.2
     """eps0: the base clip threshold handed to the schedule (also the value-clipping range)."""
     total_timesteps: int | None = None
@@ -84,12 +86,6 @@ class TrainConfig:
     """Global gradient-norm clip."""
     target_kl: float | None = None
     """Stop an iteration's epochs early when the epoch's mean approx KL exceeds this (None: never)."""
-    kl_target: float = 0.01
-    """--objective kl only: the target KL of the adaptive penalty."""
-    kl_beta: float = 1.0
-    """--objective kl only: initial penalty coefficient."""
-    dual_clip_c: float = 3.0
-    """--objective dual-clip only: the bound c (> 1) on negative advantages' objective, c * A."""
     seed: int = 1
     """Seed of torch, numpy and the environments."""
     run_dir: str | None = None
@@ -126,6 +122,7 @@ class TrainConfig:
             self.objective, self.schedule = "kl", "constant"
         if self._check_on_init:
             self.validate(partial=True)
+            self.objective = self.objective_spec().canonical()
 
     # ---- validation --------------------------------------------------------------------
     def _bad(self, name: str, fix: str) -> ValueError:
@@ -145,17 +142,13 @@ class TrainConfig:
         if not isinstance(self.env, str) or not self.env.strip():
             raise self._bad("env", "name an environment")
         self.env_kwargs_dict()
-        if self.objective not in ("clip", "kl", "dual-clip"):
-            raise self._bad("objective", "choose clip, kl or dual-clip")
-        if not (isinstance(self.dual_clip_c, (int, float)) and math.isfinite(self.dual_clip_c)
-                and self.dual_clip_c > 1):
-            raise self._bad("dual_clip_c", "use a finite number > 1 (3 is verl's default)")
+        self.objective_spec()
         for name in self._int_fields():
             if present(name):
                 v = getattr(self, name)
                 if not isinstance(v, int) or isinstance(v, bool) or v < 1:
                     raise self._bad(name, "use an integer >= 1")
-        for name in ("learning_rate", "clip_coef", "max_grad_norm", "kl_target", "kl_beta"):
+        for name in ("learning_rate", "clip_coef", "max_grad_norm"):
             if present(name):
                 v = getattr(self, name)
                 if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
@@ -177,7 +170,7 @@ class TrainConfig:
             raise self._bad("resume", "--resume needs --run-dir pointing at the run to continue")
         if all(getattr(self, n) is not None for n in ("num_envs", "num_steps", "num_minibatches")):
             self._check_batch()
-        if self.objective != "kl":
+        if self.objective_spec().uses_epsilon:
             self.schedule_spec()  # a bad --schedule fails here, not mid-run
             if self.clip_coef is not None:
                 self.build_schedule()
@@ -208,7 +201,17 @@ class TrainConfig:
             raise ValueError(f"env_kwargs={self.env_kwargs!r} must be a JSON object, e.g. '{{\"N\": 3}}'")
         return kw
 
-    # ---- the schedule --------------------------------------------------------------------
+    # ---- the objective and the schedule --------------------------------------------------
+    def objective_spec(self) -> ObjectiveSpec:
+        """--objective parsed and checked against the objectives' registry."""
+        try:
+            return ObjectiveSpec.parse(self.objective)
+        except ValueError as exc:
+            raise ValueError(f"objective={self.objective!r} is invalid: {exc}") from None
+
+    def build_objective(self) -> Objective:
+        return self.objective_spec().build()
+
     def schedule_spec(self) -> ScheduleSpec:
         try:
             spec = ScheduleSpec.parse(self.schedule)
@@ -313,7 +316,7 @@ def check_flags(argv: Sequence[str]) -> list[str]:
 def auto_run_dir(env: str, schedule: str, objective: str, seeds: str) -> str:
     """The command lines' run directory when --run-dir is not given: CleanRL-style
     ``runs/<env>__<schedule>__<seeds>__<time>``, so the same command twice never collides."""
-    sched = "kl" if objective == "kl" else schedule.split(":")[0].replace("/", "_")
+    sched = "kl" if objective.split(":")[0] == "kl" else schedule.split(":")[0].replace("/", "_")
     return f"runs/{env.replace('/', '_')}__{sched}__{seeds}__{time.strftime('%Y%m%d-%H%M%S')}"
 
 

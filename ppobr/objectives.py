@@ -17,6 +17,8 @@ more code.
 
 from __future__ import annotations
 
+import math
+from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
 import torch
@@ -33,9 +35,10 @@ from ppobr.functional import (
     member_mean,
 )
 from ppobr.losses import AdaptiveKLPenalty
+from ppobr.schedules import split_spec
 
-__all__ = ["Objective", "ClipObjective", "DualClipObjective", "KLPenaltyObjective", "OBJECTIVES", "make_objective",
-           "batch_kl"]
+__all__ = ["Objective", "ClipObjective", "DualClipObjective", "KLPenaltyObjective", "OBJECTIVES", "ObjectiveSpec",
+           "make_objective", "batch_kl"]
 
 Terms = tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None, tuple[torch.Tensor, ...]]
 
@@ -54,6 +57,9 @@ class Objective:
     extra_stats: ClassVar[tuple[str, ...]] = ()
     """The names of the further diagnostics :meth:`member_loss` returns, one ``[K]`` tensor each
     after the approx KL (dual-clip: ``dual_clip_fraction``); trainers log them as metrics."""
+    params: ClassVar[dict[str, tuple[float, str]]] = {}
+    """The parameters a spec may set (``--objective name:key=value``): the constructor's keyword
+    -> (default, what it is). The constructor validates them."""
 
     def coefficient(self, epsilon: float | torch.Tensor) -> float | torch.Tensor:
         """What :meth:`member_loss` takes per member: the clip threshold here (a number, or a
@@ -116,10 +122,11 @@ class DualClipObjective(ClipObjective):
     name = "dual-clip"
     extra_stats = ("dual_clip_fraction",)
     """The share of samples the floor bounds (a ratio above ``c`` on a negative advantage)."""
+    params = {"c": (3.0, "the floor c * A on negative advantages: a number > 1 (3 is verl's default)")}
 
     def __init__(self, c: float = 3.0) -> None:
-        if not (isinstance(c, (int, float)) and c > 1):
-            raise ValueError(f"dual_clip_c={c!r} is invalid: use a number > 1 (3 is verl's default)")
+        if isinstance(c, bool) or not (isinstance(c, (int, float)) and math.isfinite(c) and c > 1):
+            raise ValueError(f"c={c!r} is invalid: use a finite number > 1 (3 is verl's default)")
         self.c = float(c)
 
     def terms(self, ratio, log_ratio, adv, coef, coef_high=None, *, grad=False):
@@ -135,9 +142,14 @@ class KLPenaltyObjective(Objective):
     name = "kl"
     uses_epsilon = False
     needs_kl_after_update = True
+    params = {"target": (0.01, "the KL the penalty steers to: a number > 0"),
+              "beta": (1.0, "the penalty coefficient it starts from: a number > 0")}
 
-    def __init__(self, kl_target: float = 0.01, kl_beta: float = 1.0) -> None:
-        self.penalty = AdaptiveKLPenalty(kl_target, kl_beta)
+    def __init__(self, target: float = 0.01, beta: float = 1.0) -> None:
+        for key, v in (("target", target), ("beta", beta)):
+            if isinstance(v, bool) or not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValueError(f"{key}={v!r} is invalid: use a finite number > 0")
+        self.penalty = AdaptiveKLPenalty(target, beta)
 
     def coefficient(self, epsilon: float | torch.Tensor) -> float:
         return self.penalty.beta
@@ -168,14 +180,49 @@ OBJECTIVES: dict[str, type[Objective]] = {"clip": ClipObjective, "kl": KLPenalty
                                           "dual-clip": DualClipObjective}
 
 
-def make_objective(name: str, *, kl_target: float = 0.01, kl_beta: float = 1.0, dual_clip_c: float = 3.0) -> Objective:
-    if name not in OBJECTIVES:
-        raise ValueError(f"objective={name!r} is invalid: choose one of {sorted(OBJECTIVES)}")
-    if name == "kl":
-        return KLPenaltyObjective(kl_target, kl_beta)
-    if name == "dual-clip":
-        return DualClipObjective(dual_clip_c)
-    return OBJECTIVES[name]()
+@dataclass(frozen=True)
+class ObjectiveSpec:
+    """An ``--objective`` string, parsed and checked against the registry: ``"clip"``,
+    ``"dual-clip:c=3"``, ``"kl:target=0.01,beta=1"``. Names, parameters and their checks come
+    from :data:`OBJECTIVES` (each class's ``params`` and constructor)."""
+
+    name: str
+    params: dict[str, float] = field(default_factory=dict)
+
+    @classmethod
+    def parse(cls, spec: str) -> ObjectiveSpec:
+        if not isinstance(spec, str) or not spec.strip():
+            raise ValueError(f"objective {spec!r} is empty; choose one of {sorted(OBJECTIVES)}")
+        name, params = split_spec(spec, "objective")
+        known = OBJECTIVES.get(name)
+        if known is None:
+            raise ValueError(f"unknown objective {name!r}; choose one of {sorted(OBJECTIVES)}")
+        unknown = sorted(set(params) - set(known.params))
+        if unknown:
+            takes = ", ".join(f"{k} ({d})" for k, (_, d) in known.params.items()) or "no parameters"
+            raise ValueError(f"objective {name!r} has no parameter {', '.join(unknown)}; it takes {takes}")
+        out = cls(name, params)
+        out.build()  # the class's own checks: a bad value fails here, not mid-run
+        return out
+
+    def canonical(self) -> str:
+        """The spec as config.json records it: the name, then the parameters that differ from
+        their defaults, sorted (``dual-clip:c=3`` reads back as ``dual-clip``)."""
+        defaults = OBJECTIVES[self.name].params
+        kept = sorted((k, v) for k, v in self.params.items() if float(v) != defaults[k][0])
+        return self.name + (":" + ",".join(f"{k}={v!r}" for k, v in kept) if kept else "")
+
+    @property
+    def uses_epsilon(self) -> bool:
+        return OBJECTIVES[self.name].uses_epsilon
+
+    def build(self) -> Objective:
+        return OBJECTIVES[self.name](**self.params)
+
+
+def make_objective(spec: str | ObjectiveSpec) -> Objective:
+    """The objective an ``--objective`` spec names (:class:`ObjectiveSpec`)."""
+    return (spec if isinstance(spec, ObjectiveSpec) else ObjectiveSpec.parse(spec)).build()
 
 
 def batch_kl(new_logp: torch.Tensor, old_logp: torch.Tensor, mask: torch.Tensor | None = None) -> float:

@@ -21,6 +21,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from ppobr.objectives import ObjectiveSpec
 from ppobr.schedules import KL_SHORTCUTS
 
 __all__ = ["RunDir", "MetricsLogger", "read_metrics", "ConfigMismatchError", "RunExistsError", "upgrade_config",
@@ -38,6 +39,9 @@ class RunExistsError(FileExistsError):
 
 
 LEGACY_FIELDS = {"checkpoint_interval": "checkpoint_every"}
+OBJECTIVE_FIELDS = {"kl_target": ("kl", "target"), "kl_beta": ("kl", "beta"), "dual_clip_c": ("dual-clip", "c")}
+"""Config fields of one objective before ``--objective`` took parameters (``kl:target=0.02``):
+field -> (objective, its spec parameter)."""
 """Config fields renamed since runs were written: a saved config's old name reads as the new one."""
 
 
@@ -50,6 +54,13 @@ def upgrade_config(saved: dict[str, Any]) -> dict[str, Any]:
             out[now] = out.pop(before)
     if str(out.get("schedule", "")).strip().lower() in KL_SHORTCUTS:
         out.update(schedule="constant", objective="kl")
+    # the per-objective fields before --objective took a spec: they join the spec's parameters
+    legacy = {k: out.pop(k) for k in [k for k in OBJECTIVE_FIELDS if k in out]}
+    name = str(out.get("objective", "clip"))
+    params = {key: legacy[field] for field, (objective, key) in OBJECTIVE_FIELDS.items()
+              if field in legacy and objective == name and ":" not in name}
+    if params:
+        out["objective"] = ObjectiveSpec(name, params).canonical()
     return out
 
 

@@ -345,6 +345,20 @@ def _parse_value(text: str) -> Any:
     return text.strip()
 
 
+def split_spec(spec: str, what: str) -> tuple[str, dict[str, Any]]:
+    """``"name:key=value,key=value"`` -> (lower-case name, {key: value}), values read as int,
+    float, None or text: the one syntax of ``--schedule`` and ``--objective``."""
+    name, _, rest = spec.strip().partition(":")
+    params: dict[str, Any] = {}
+    if rest:
+        for item in rest.split(","):
+            key, eq, val = item.partition("=")
+            if not eq or not key.strip():
+                raise ValueError(f"bad {what} parameter {item!r} in {spec!r}; expected key=value")
+            params[key.strip()] = _parse_value(val)
+    return name.strip().lower(), params
+
+
 KL_SHORTCUTS = ("kl", "klppo", "kl-ppo")
 """``--schedule kl`` is a shortcut for ``--objective kl`` (KL-PPO), not a schedule."""
 
@@ -366,15 +380,7 @@ class ScheduleSpec:
             return cls("constant", {"epsilon": float(spec)})
         except ValueError:
             pass
-        name, _, rest = spec.partition(":")
-        params: dict[str, Any] = {}
-        if rest:
-            for item in rest.split(","):
-                key, eq, val = item.partition("=")
-                if not eq or not key.strip():
-                    raise ValueError(f"bad schedule parameter {item!r} in {spec!r}; expected key=value")
-                params[key.strip()] = _parse_value(val)
-        return cls(name.strip().lower(), params)
+        return cls(*split_spec(spec, "schedule"))
 
     @property
     def is_kl_shortcut(self) -> bool:

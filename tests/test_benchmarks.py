@@ -801,7 +801,7 @@ def test_dual_clip_floor_share_reaches_the_summary_and_the_report(tmp_path):
     from benchmarks.runner import summarize_run
     from ppobr.ppo import PPOConfig, PPOTrainer
 
-    tr = PPOTrainer(PPOConfig(env="CartPole-v1", objective="dual-clip", dual_clip_c=1.05, total_timesteps=2 * 512,
+    tr = PPOTrainer(PPOConfig(env="CartPole-v1", objective="dual-clip:c=1.05", total_timesteps=2 * 512,
                               update_epochs=8, run_dir=str(tmp_path / "run"), progress=False, tensorboard=False))
     tr.train()
     tr.close()

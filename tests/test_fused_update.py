@@ -49,7 +49,7 @@ def _settings(value_clip, ent_coef, epochs=1, minibatch=64):
 @pytest.mark.parametrize("discrete", [False, True], ids=["gaussian", "categorical"])
 @pytest.mark.parametrize("K", [1, 3])
 @pytest.mark.parametrize("value_clip,ent_coef", [(None, 0.0), (0.2, 0.01)])
-@pytest.mark.parametrize("objective, high", [(ClipObjective(), None), (KLPenaltyObjective(kl_beta=0.7), None),
+@pytest.mark.parametrize("objective, high", [(ClipObjective(), None), (KLPenaltyObjective(beta=0.7), None),
                                              (DualClipObjective(1.5), None), (ClipObjective(), 0.35)],
                          ids=["clip", "kl", "dual-clip", "clip-higher"])
 def test_loss_and_grad_match_autograd(discrete, K, value_clip, ent_coef, objective, high):

@@ -125,11 +125,41 @@ def test_dual_clip_bounds_negative_advantages_by_c_times_a():
     got, floor = dual_clipped_objective(ratio, adv, 0.8, 1.2, 2.0)
     assert got.tolist() == pytest.approx([-2.0, 1.2, -0.8, -2.0])
     assert floor.tolist() == [True, False, False, False]  # only the first is past c = 2
-    with pytest.raises(ValueError, match="dual_clip_c"):
+    with pytest.raises(ValueError, match="c=1.0 is invalid"):
         DualClipObjective(1.0)
-    assert isinstance(make_objective("dual-clip", dual_clip_c=3.0), DualClipObjective)
-    with pytest.raises(ValueError, match="dual_clip_c"):
-        PPOConfig(objective="dual-clip", dual_clip_c=0.5)
+    assert isinstance(make_objective("dual-clip"), DualClipObjective)
+    assert make_objective("dual-clip:c=2.5").c == 2.5
+    with pytest.raises(ValueError, match=r"objective='dual-clip:c=0.5' is invalid: c=0.5 is invalid"):
+        PPOConfig(objective="dual-clip:c=0.5")
+
+
+@pytest.mark.parametrize("spec, error", [
+    ("kl:tgt=0.02", "objective 'kl' has no parameter tgt; it takes target"),
+    ("clip:c=3", "objective 'clip' has no parameter c; it takes no parameters"),
+    ("kl:target=-1", "target=-1 is invalid"),
+    ("kl:beta", "bad objective parameter 'beta'"),
+    ("trpo", r"unknown objective 'trpo'; choose one of \['clip', 'dual-clip', 'kl'\]"),
+])
+def test_objective_specs_are_checked_against_the_registry(spec, error):
+    with pytest.raises(ValueError, match=error):
+        PPOConfig(objective=spec)
+
+
+def test_objective_specs_record_their_non_default_parameters_and_old_configs_load():
+    from ppobr.marl import MARLConfig
+    from ppobr.runlog import upgrade_config
+
+    assert PPOConfig(objective="kl:target=0.02").objective == "kl:target=0.02"
+    assert PPOConfig(objective="dual-clip:c=3").objective == "dual-clip"  # c = 3 is the default
+    assert MARLConfig(env="mpe2.simple_spread_v3", objective="kl:beta=0.5").build_objective().beta == 0.5
+    assert make_objective("kl:target=0.02,beta=2").penalty.target_kl == 0.02
+    # a config.json written when each objective had fields of its own
+    old = {"kind": "ppo", "env": "CartPole-v1", "objective": "kl", "kl_target": 0.02, "kl_beta": 1.0,
+           "dual_clip_c": 3.0}
+    assert upgrade_config(old)["objective"] == "kl:target=0.02"
+    assert "kl_target" not in upgrade_config(old)
+    cfg = PPOConfig.from_dict({**old, "objective": "dual-clip", "dual_clip_c": 1.5})
+    assert cfg.objective == "dual-clip:c=1.5" and cfg.build_objective().c == 1.5
 
 
 def test_dual_clip_reports_the_share_of_samples_its_floor_bounds():
@@ -149,7 +179,8 @@ def test_dual_clip_reports_the_share_of_samples_its_floor_bounds():
 
 def test_dual_clip_changes_training_and_composes_with_any_schedule():
     def run(objective, schedule="constant"):
-        tr = PPOTrainer(PPOConfig(env="CartPole-v1", objective=objective, schedule=schedule, dual_clip_c=1.05,
+        objective = "dual-clip:c=1.05" if objective == "dual-clip" else objective
+        tr = PPOTrainer(PPOConfig(env="CartPole-v1", objective=objective, schedule=schedule,
                                   total_timesteps=3 * 512, update_epochs=8, **QUIET))
         try:
             return tr.train()

@@ -44,7 +44,6 @@ from ppobr.marl.envs import (
 )
 from ppobr.marl.networks import ActorCritic, NumpyActorCritic, ValueNorm
 from ppobr.marl.vecenv import MultiAgentVecEnv, VecStep
-from ppobr.objectives import make_objective
 from ppobr.runlog import RunDir
 from ppobr.schedules import EpsilonSchedule, TrainingSignals, as_schedule, thresholds
 
@@ -147,8 +146,7 @@ class MARLTrainer(BaseTrainer):
                                               share=cfg.share_parameters, hidden=cfg.hidden_size).to(self.device)
         self.optimizer = _adam(self.agent.parameters(), lr=cfg.learning_rate)
         self.value_norm = ValueNorm(A, shared=cfg.share_parameters, enabled=cfg.value_norm)
-        self.objective = make_objective(cfg.objective, kl_target=cfg.kl_target, kl_beta=cfg.kl_beta,
-                                        dual_clip_c=cfg.dual_clip_c)
+        self.objective = cfg.build_objective()
         self.schedules: list[EpsilonSchedule] = self._build_schedules(schedule)
         self.schedules_from_config = schedule is None
         self._init_counters()

@@ -158,7 +158,7 @@ class PPOConfig(TrainConfig):
 
     @property
     def uses_kl_penalty(self) -> bool:
-        return self.objective == "kl"
+        return self.objective_spec().name == "kl"
 
 
 def _init_params(cls: type) -> set[str]:

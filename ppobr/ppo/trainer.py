@@ -30,7 +30,6 @@ from ppobr.functional import upper_threshold
 from ppobr.gae import compute_gae
 from ppobr.learners import EagerLearner, StackedLearner, compiled
 from ppobr.normalize import ObsNormalizer, RewardScaler
-from ppobr.objectives import make_objective
 from ppobr.ppo.config import PPOConfig
 from ppobr.ppo.envs import check_env_id, check_spaces, env_family, is_atari, make_env
 from ppobr.ppo.networks import NumpyStackedPolicy, build_actor_critic, stackable
@@ -104,8 +103,7 @@ class PPOTrainer(BaseTrainer):
         torch.set_num_threads(cfg.torch_threads)
         self.schedules = [cfg.build_schedule() if schedule is None else as_schedule(schedule)]
         self.schedules_from_config = schedule is None
-        self.objective = make_objective(cfg.objective, kl_target=cfg.kl_target, kl_beta=cfg.kl_beta,
-                                        dual_clip_c=cfg.dual_clip_c)
+        self.objective = cfg.build_objective()
 
         random.seed(cfg.seed)
         np.random.seed(cfg.seed % 2**32)
