@@ -1,4 +1,5 @@
-"""Which TRL carries what: GRPO on any supported TRL, PPO only on 1.12.x, one clear error otherwise."""
+"""Which TRL carries what: GRPO on any supported TRL; PPOBRTrainer on TRL 1.12.x (over TRL's PPOTrainer)
+and beyond it (on transformers + accelerate); TRL's own PPO only on 1.12.x, with one clear error otherwise."""
 
 from __future__ import annotations
 
@@ -46,13 +47,24 @@ def test_grpo_never_loads_trls_ppo():
     assert res.stdout.strip() == "False"
 
 
-@pytest.mark.skipif(HAS_PPO, reason=f"TRL {trl.__version__} ships PPOTrainer; the error is for TRL >= 1.13")
-def test_ppobr_trainer_on_a_trl_without_ppo_fails_in_one_line():
-    res = _python("from ppobr_trl import PPOBRTrainer")
-    assert res.returncode != 0
-    last = res.stderr.strip().splitlines()[-1]
-    assert last.startswith("ImportError: TRL ") and "pip install 'trl>=1.12,<1.13'" in last
-    assert "During handling of the above exception" not in res.stderr
+def test_ppobr_trainer_works_on_a_trl_without_ppo():
+    """As on TRL >= 1.13 (simulated on any line: TRL's PPO module made unimportable), PPOBRTrainer
+    is the standalone one, with PPOBRConfig, and nothing of TRL's PPO is loaded."""
+    res = _python("import sys; sys.modules['trl.experimental.ppo'] = None\n"
+                  "from ppobr_trl import PPOBRConfig, PPOBRTrainer, StandalonePPOBRTrainer\n"
+                  "import ppobr_trl.ppo as m\n"
+                  "print(PPOBRTrainer is StandalonePPOBRTrainer, m.TRL_PPO, m.CONFIGS == (PPOBRConfig,))")
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert res.stdout.split() == ["True", "None", "True"]
+
+
+@pytest.mark.skipif(not HAS_PPO, reason=f"TRL {trl.__version__} has no PPOTrainer (removed in 1.13)")
+def test_on_trl_1_12_ppobr_trainer_subclasses_trls():
+    import ppobr_trl
+    from ppobr_trl import ppo
+
+    assert issubclass(ppobr_trl.PPOBRTrainer, trl.experimental.ppo.PPOTrainer)
+    assert issubclass(ppobr_trl.PPOBRTrainer, ppo.PPOBRLoop) and issubclass(ppo.StandalonePPOBRTrainer, ppo.PPOBRLoop)
 
 
 @pytest.mark.skipif(not HAS_PPO, reason=f"TRL {trl.__version__} has no PPOTrainer (removed in 1.13)")

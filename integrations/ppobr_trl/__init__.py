@@ -2,9 +2,11 @@
 
 * :class:`GRPOBRTrainer` — ``trl.GRPOTrainer`` whose low/high clip follows the schedule
   (scalar or per token); works on the newest TRL and on 1.12.x.
-* :class:`PPOBRTrainer` — ``trl.experimental.ppo.PPOTrainer`` driven by an ``EpsilonSchedule``,
-  with an optional per-token threshold (``token_level=True``). TRL ships PPO only in the 1.12.x
-  line; on a newer TRL, using this name raises one ImportError naming the version to install.
+* :class:`PPOBRTrainer` — RLHF PPO with a critic driven by an ``EpsilonSchedule``, with an
+  optional per-token threshold (``token_level=True``), configured by :class:`PPOBRConfig` (TRL
+  1.12's ``PPOConfig`` fields). On TRL 1.12.x it subclasses ``trl.experimental.ppo.PPOTrainer``;
+  on later TRLs (which deleted PPO) it stands on transformers + accelerate
+  (:class:`StandalonePPOBRTrainer`), with the same loop, constructor and logged keys.
 * :class:`RewardFunctionModel` — a Python reward function where TRL's PPO wants a reward model;
   :func:`grpo_reward` gives GRPO the same function.
 * :func:`load_pretrained` — a trainable pretrained model and its tokenizer from local files: the
@@ -33,6 +35,8 @@ from ppobr_trl.rewards import (
 
 __all__ = [
     "PPOBRTrainer",
+    "PPOBRConfig",
+    "StandalonePPOBRTrainer",
     "GRPOBRTrainer",
     "RewardFunctionModel",
     "RewardFunctionError",
@@ -49,7 +53,8 @@ __all__ = [
     "PACKAGED",
 ]
 
-_LAZY = {"PPOBRTrainer": "ppobr_trl.ppo", "GRPOBRTrainer": "ppobr_trl.grpo"}
+_LAZY = {"PPOBRTrainer": "ppobr_trl.ppo", "StandalonePPOBRTrainer": "ppobr_trl.ppo",
+         "PPOBRConfig": "ppobr_trl.ppo_config", "GRPOBRTrainer": "ppobr_trl.grpo"}
 
 
 def __getattr__(name: str) -> Any:

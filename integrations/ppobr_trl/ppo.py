@@ -1,10 +1,21 @@
-"""TRL PPO with PPO-BR's adaptive clipping threshold, scalar or per token.
+"""RLHF PPO with a critic and PPO-BR's adaptive clipping threshold, scalar or per token, on
+every TRL line.
 
-TRL's ``PPOTrainer.train`` is one long function that reads ``args.cliprange`` inside its
-minibatch loop and has no hook between the rollout and the update epochs, which is where
-Algorithm 1 updates epsilon. A callback cannot reach in there, so :class:`PPOBRTrainer`
-writes the iteration itself, on top of the parent's pieces (its models, optimizer,
-accelerator, dataloader, callbacks and logging, and TRL's generation/forward/reward helpers):
+:class:`PPOBRLoop` is the iteration, written once. It stands on one of two bases:
+
+* TRL 1.12.x (``trl.experimental.ppo`` present): ``PPOBRTrainer`` is ``PPOBRLoop`` over TRL's
+  ``PPOTrainer`` (its models, optimizer, accelerator, dataloader, callbacks and logging);
+* TRL 1.13 and later (TRL deleted its PPO): ``PPOBRTrainer`` is :class:`StandalonePPOBRTrainer`,
+  ``PPOBRLoop`` over :class:`ppobr_trl.ppo_base.PPOBase` (the same set-up on transformers and
+  accelerate). It exists on TRL 1.12 too, where the tests run it against TRL's PPO.
+
+Both take the same constructor and :class:`ppobr_trl.PPOBRConfig` (TRL 1.12's ``PPOConfig``
+fields; on 1.12 TRL's own class is accepted as well) and log the same keys.
+
+Why the loop is ours: TRL's ``PPOTrainer.train`` was one long function that read
+``args.cliprange`` inside its minibatch loop and had no hook between the rollout and the update
+epochs, which is where Algorithm 1 updates epsilon. So the iteration is written here, from
+:mod:`ppobr_trl._ppo_parts` (generation, forwards, scores) and ppobr's formulas:
 
 1. **rollout** — sample responses, score them, and keep the per-token entropy of the sampling
    distribution, computed from the logits generation already produced (no extra forward);
@@ -51,6 +62,12 @@ from typing import Any
 import numpy as np
 import torch
 
+# What TRL still maintains (GRPO uses both); the rest of an iteration's pieces are ours
+# (ppobr_trl._ppo_parts), since TRL 1.13 deleted its PPO's.
+from transformers import GenerationConfig
+from trl.models.utils import unwrap_model_for_generation
+from trl.trainer.utils import selective_log_softmax
+
 from ppobr.functional import clip_bounds, dual_clipped_objective, value_clip_binds
 from ppobr.gae import compute_gae
 from ppobr.losses import clipped_surrogate, masked_mean, value_loss
@@ -73,7 +90,7 @@ from ppobr_trl._common import (
     save_schedule_with_checkpoint,
     token_entropy,
 )
-from ppobr_trl._compat import load_ppo
+from ppobr_trl._compat import trl_ppo
 from ppobr_trl._ppo_parts import (
     INVALID_LOGPROB,
     first_true_indices,
@@ -83,17 +100,17 @@ from ppobr_trl._ppo_parts import (
     score_sequences,
     truncate_after_stop,
 )
+from ppobr_trl.ppo_base import PPOBase
+from ppobr_trl.ppo_config import PPOBRConfig
 from ppobr_trl.reward_model import check_reward_tokenizer
 
-PPOTrainer, PPOConfig = load_ppo()
+TRL_PPO = trl_ppo()
+"""``(PPOTrainer, PPOConfig)`` from TRL 1.12.x, or None on a TRL without them."""
+CONFIGS: tuple[type, ...] = (PPOBRConfig,) + ((TRL_PPO[1],) if TRL_PPO else ())
+"""The configuration classes PPOBRTrainer takes."""
 
-# What TRL still maintains (GRPO uses both); the rest of an iteration's pieces are ours
-# (ppobr_trl._ppo_parts), since TRL 1.13 deleted its PPO's.
-from transformers import GenerationConfig  # noqa: E402
-from trl.models.utils import unwrap_model_for_generation  # noqa: E402
-from trl.trainer.utils import selective_log_softmax  # noqa: E402
-
-__all__ = ["PPOBRTrainer", "SCHEDULE_FILE", "VALUE_MODEL_FILE", "DATA_ORDER_FILE", "token_entropy",
+__all__ = ["PPOBRTrainer", "StandalonePPOBRTrainer", "PPOBRLoop", "PPOBRConfig", "SCHEDULE_FILE",
+           "VALUE_MODEL_FILE", "DATA_ORDER_FILE", "token_entropy",
            "restore_schedule"]
 
 VALUE_MODEL_FILE = "ppobr_value_model.pt"
@@ -120,10 +137,12 @@ class _Rollout:
     vocab_size: int
 
 
-class PPOBRTrainer(PPOTrainer):  # type: ignore[misc,valid-type]
-    """``trl.experimental.ppo.PPOTrainer`` whose clip range follows an ``EpsilonSchedule``.
+class PPOBRLoop:
+    """RLHF PPO whose clip range follows an ``EpsilonSchedule``: the iteration, over a base that
+    sets up the models, optimizer and data (TRL 1.12's ``PPOTrainer``, or ``PPOBase``).
 
-    Takes the parent's arguments plus:
+    Takes the base's arguments (``args``, ``processing_class``, ``model``, ``ref_model``,
+    ``reward_model``, ``train_dataset``, ``value_model``, ...) plus:
 
     Args:
         epsilon: the threshold schedule (e.g. ``PPOBRSchedule()``); a float means a constant
@@ -147,8 +166,9 @@ class PPOBRTrainer(PPOTrainer):  # type: ignore[misc,valid-type]
                  dual_clip_c: float | None = None, reward_processing_class: Any = None,
                  **kwargs: Any) -> None:
         config = kwargs.get("args", args[0] if args else None)
-        if not isinstance(config, PPOConfig):
-            raise TypeError(f"args must be a trl.experimental.ppo.PPOConfig, got {type(config).__name__}")
+        if not isinstance(config, CONFIGS):
+            raise TypeError(f"args must be a ppobr_trl.PPOBRConfig (or, on TRL 1.12, TRL's PPOConfig), "
+                            f"got {type(config).__name__}")
         self.schedule: EpsilonSchedule = as_schedule(config.cliprange if epsilon is None else epsilon)
         if not isinstance(token_level, bool):
             raise TypeError(f"token_level must be a bool, got {type(token_level).__name__}")
@@ -158,7 +178,8 @@ class PPOBRTrainer(PPOTrainer):  # type: ignore[misc,valid-type]
                 f"protocol, e.g. PPOBRSchedule); got {type(self.schedule).__name__}. Use "
                 "token_level=False for other schedules."
             )
-        given = inspect.signature(PPOTrainer.__init__).bind_partial(None, *args, **kwargs).arguments
+        base_init = super().__init__  # the base's: TRL 1.12's PPOTrainer or PPOBase, same arguments
+        given = inspect.signature(base_init).bind_partial(*args, **kwargs).arguments
         check_reward_tokenizer(given.get("reward_model"), given.get("processing_class"),
                                given.get("model"), reward_processing_class)
         self.token_level = token_level
@@ -171,7 +192,7 @@ class PPOBRTrainer(PPOTrainer):  # type: ignore[misc,valid-type]
         """Wall time spent in PPO-BR's own work (entropy signal, schedule, thresholds)."""
         self._epoch_rng: torch.Tensor | None = None
         self._epoch_offset = 0
-        super().__init__(*args, **kwargs)
+        base_init(*args, **kwargs)
         # TRL's PPO seeds torch (``args.seed`` per process) but draws each epoch's minibatch
         # order from numpy's global generator, which it never seeds: the same seed then gave a
         # different run in every process (issue 28). Seed numpy as TRL seeds torch.
@@ -385,7 +406,6 @@ class PPOBRTrainer(PPOTrainer):  # type: ignore[misc,valid-type]
         stats = {k: torch.zeros(shape, device=accelerator.device) for k in
                  ("approxkl", "pg_clipfrac", "pg_loss", "vf_loss", "vf_clipfrac", "entropy", "ratio",
                   *CLIP_SIDES)}
-        ctx = r.context_length
         for epoch in range(args.num_ppo_epochs):
             order = np.random.permutation(args.local_batch_size)
             for mb, mb_start in enumerate(range(0, args.local_batch_size, args.local_mini_batch_size)):
@@ -394,50 +414,54 @@ class PPOBRTrainer(PPOTrainer):  # type: ignore[misc,valid-type]
                                                     args.per_device_train_batch_size)):
                     idx = mini[mu_start:mu_start + args.per_device_train_batch_size]
                     with accelerator.accumulate(model):
-                        out, vpred_all = forward_policy_and_value(model, r.query_responses[idx],
-                                                 self.processing_class.pad_token_id)
-                        logits = out.logits[:, ctx - 1:-1] / (args.temperature + 1e-7)
-                        resp_mask = ~r.padding_mask[idx]
-                        new_lp = selective_log_softmax(logits, r.responses[idx])
-                        new_lp = new_lp.masked_fill(r.padding_mask[idx], INVALID_LOGPROB)
-                        vpred = vpred_all[:, ctx - 1:-1].squeeze(-1).masked_fill(r.padding_mask_p1[idx], 0)
-                        eps, eps_high = (e[idx] if isinstance(e, torch.Tensor) else e for e in epsilon)
-                        adv = advantages[idx]
-                        pg = clipped_surrogate(new_lp, r.logprobs[idx], adv, eps,
-                                               epsilon_high=eps_high, mask=resp_mask)
-                        lo, hi = clip_bounds(eps, eps_high)
-                        pg_loss = pg.loss
-                        if self.dual_clip_c is not None:
-                            ratio_g = (new_lp - r.logprobs[idx]).exp()
-                            pg_loss = -masked_mean(dual_clipped_objective(ratio_g, adv, lo, hi, self.dual_clip_c)[0],
-                                                   resp_mask)
-                        v_mask = ~r.padding_mask_p1[idx]
-                        vf = value_loss(vpred, returns[idx], old_values=r.values[idx],
-                                        clip=args.cliprange_value, mask=v_mask)
-                        loss = pg_loss + args.vf_coef * vf
+                        loss, terms = self._micro_batch_loss(r, advantages, returns, epsilon, idx)
                         accelerator.backward(loss)
                         self.optimizer.step()
                         self.optimizer.zero_grad()
-                    with torch.no_grad():
-                        ratio = (new_lp - r.logprobs[idx]).exp()
-                        # TRL's clip fraction: tokens where the clipped term is the active one.
-                        active = -adv * torch.minimum(torch.maximum(ratio, torch.as_tensor(lo)),
-                                                      torch.as_tensor(hi)) > -adv * ratio
-                        old_v = r.values[idx]
-                        v_clipped = value_clip_binds(vpred, returns[idx], old_v, args.cliprange_value)
-                        at = (epoch, mb, ga)
-                        stats["approxkl"][at] = 0.5 * ((new_lp - r.logprobs[idx]) ** 2).mean()
-                        stats["pg_clipfrac"][at] = masked_mean(active.float(), resp_mask)
-                        for name, side in zip(CLIP_SIDES, clip_sides(ratio, adv, lo, hi, self.dual_clip_c)):
-                            stats[name][at] = masked_mean(side.float(), resp_mask)
-                        stats["pg_loss"][at] = pg_loss.detach()
-                        stats["vf_loss"][at] = vf.detach()
-                        stats["vf_clipfrac"][at] = masked_mean(v_clipped.float(), v_mask)
-                        # TRL's definitions: every response position, padding included (the
-                        # ratio there is exactly 1, both log-probs being INVALID_LOGPROB)
-                        stats["entropy"][at] = token_entropy(logits).mean()
-                        stats["ratio"][at] = ratio.mean()
+                    for name, value in terms.items():
+                        stats[name][epoch, mb, ga] = value
         return stats
+
+    def _micro_batch_loss(self, r: _Rollout, advantages: torch.Tensor, returns: torch.Tensor,
+                          epsilon: tuple[Any, Any], idx: Any) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """PPO's loss on the rollout rows ``idx``: the clipped surrogate under the response mask
+        (with ``dual_clip_c``, dual-clip's) plus ``vf_coef`` times the clipped value loss; and the
+        micro-batch's diagnostics, detached."""
+        args, ctx = self.args, r.context_length
+        pad_id = self.processing_class.pad_token_id
+        out, vpred_all = forward_policy_and_value(self.model, r.query_responses[idx], pad_id)
+        logits = out.logits[:, ctx - 1:-1] / (args.temperature + 1e-7)
+        resp_mask = ~r.padding_mask[idx]
+        new_lp = selective_log_softmax(logits, r.responses[idx])
+        new_lp = new_lp.masked_fill(r.padding_mask[idx], INVALID_LOGPROB)
+        vpred = vpred_all[:, ctx - 1:-1].squeeze(-1).masked_fill(r.padding_mask_p1[idx], 0)
+        eps, eps_high = (e[idx] if isinstance(e, torch.Tensor) else e for e in epsilon)
+        adv, old_lp = advantages[idx], r.logprobs[idx]
+        pg = clipped_surrogate(new_lp, old_lp, adv, eps, epsilon_high=eps_high, mask=resp_mask)
+        lo, hi = clip_bounds(eps, eps_high)
+        pg_loss = pg.loss
+        if self.dual_clip_c is not None:
+            pg_loss = -masked_mean(dual_clipped_objective((new_lp - old_lp).exp(), adv, lo, hi, self.dual_clip_c)[0],
+                                   resp_mask)
+        v_mask = ~r.padding_mask_p1[idx]
+        vf = value_loss(vpred, returns[idx], old_values=r.values[idx], clip=args.cliprange_value, mask=v_mask)
+        loss = pg_loss + args.vf_coef * vf
+        with torch.no_grad():
+            ratio = (new_lp - old_lp).exp()
+            # TRL's clip fraction: tokens where the clipped term is the active one.
+            active = -adv * torch.minimum(torch.maximum(ratio, torch.as_tensor(lo)),
+                                          torch.as_tensor(hi)) > -adv * ratio
+            v_clipped = value_clip_binds(vpred, returns[idx], r.values[idx], args.cliprange_value)
+            terms = {"approxkl": 0.5 * ((new_lp - old_lp) ** 2).mean(),
+                     "pg_clipfrac": masked_mean(active.float(), resp_mask),
+                     "pg_loss": pg_loss.detach(), "vf_loss": vf.detach(),
+                     "vf_clipfrac": masked_mean(v_clipped.float(), v_mask),
+                     # TRL's definitions: every response position, padding included (the ratio
+                     # there is exactly 1, both log-probs being INVALID_LOGPROB)
+                     "entropy": token_entropy(logits).mean(), "ratio": ratio.mean()}
+            for name, side in zip(CLIP_SIDES, clip_sides(ratio, adv, lo, hi, self.dual_clip_c)):
+                terms[name] = masked_mean(side.float(), resp_mask)
+        return loss, terms
 
     # ------------------------------------------------------------------------------ logging
     @torch.no_grad()
@@ -557,3 +581,16 @@ class PPOBRTrainer(PPOTrainer):  # type: ignore[misc,valid-type]
         if missing or unexpected:
             raise ValueError(f"checkpoint {checkpoint} does not match the policy: missing "
                              f"{missing[:5]}, unexpected {unexpected[:5]}")
+
+
+class StandalonePPOBRTrainer(PPOBRLoop, PPOBase):
+    """PPOBRTrainer on transformers and accelerate (:class:`ppobr_trl.ppo_base.PPOBase`), needing
+    no PPO from TRL: ``ppobr_trl.PPOBRTrainer`` on TRL 1.13 and later, and on TRL 1.12 the same
+    loop that the tests hold against TRL's own ``PPOTrainer``."""
+
+
+if TRL_PPO is not None:
+    class PPOBRTrainer(PPOBRLoop, TRL_PPO[0]):  # type: ignore[misc,valid-type]
+        """TRL 1.12's ``trl.experimental.ppo.PPOTrainer`` with PPO-BR's loop (:class:`PPOBRLoop`)."""
+else:
+    PPOBRTrainer = StandalonePPOBRTrainer  # type: ignore[misc]
