@@ -286,7 +286,8 @@ class StackedLearner:
 
 class EagerLearner:
     """One ordinary ``nn.Module`` and its ``torch.optim`` optimizer, as a population of one
-    (the Atari CNN and the multi-agent networks); always autograd."""
+    (the Atari CNN, the networks built from other spaces, a user's ``policy=`` module, the
+    multi-agent networks); always autograd."""
 
     K = 1
     fast = False

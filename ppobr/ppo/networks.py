@@ -1,6 +1,6 @@
 """Actor-critic networks and their action distributions.
 
-* :class:`MLPActorCritic` — separate actor and critic MLPs (tanh), orthogonal init with gains
+* :class:`MLPActorCritic` — separate actor and critic MLPs (tanh; relu trains off the fast path), orthogonal init, gains
   sqrt(2) / 0.01 (policy head) / 1 (value head), Adam-friendly; a categorical head for
   Discrete actions, a Gaussian with a state-independent log-std for Box actions.
 * :class:`NatureCNNActorCritic` — the Nature DQN trunk shared by actor and critic, for Atari.
@@ -15,7 +15,9 @@ It is a fast path of the same computation, tested against the reference
 
 from __future__ import annotations
 
+import importlib
 import math
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -31,24 +33,12 @@ from ppobr.functional import (
     np_categorical_entropy,
     np_log_softmax,
 )
+from ppobr.spaces import ModulePolicy, SpacePlan, SpacesActorCritic
+from ppobr.spaces.policy import init_linear as _layer
+from ppobr.spaces.policy import mlp
 
-__all__ = ["MLPActorCritic", "NatureCNNActorCritic", "build_actor_critic", "NumpyStackedPolicy", "stackable"]
-
-
-def _layer(inp: int, out: int, gain: float) -> nn.Linear:
-    lin = nn.Linear(inp, out)
-    nn.init.orthogonal_(lin.weight, gain)
-    nn.init.zeros_(lin.bias)
-    return lin
-
-
-def _mlp(inp: int, hidden: tuple[int, ...], out: int, out_gain: float) -> nn.Sequential:
-    layers: list[nn.Module] = []
-    for h in hidden:
-        layers += [_layer(inp, h, math.sqrt(2)), nn.Tanh()]
-        inp = h
-    layers.append(_layer(inp, out, out_gain))
-    return nn.Sequential(*layers)
+__all__ = ["MLPActorCritic", "NatureCNNActorCritic", "build_actor_critic", "NumpyStackedPolicy", "stackable",
+           "load_policy_factory", "build_network"]
 
 
 class _Heads:
@@ -76,12 +66,16 @@ class _Heads:
 
 
 class MLPActorCritic(nn.Module, _Heads):
-    def __init__(self, obs_dim: int, action_space: spaces.Space, hidden: tuple[int, ...]) -> None:
+    """Separate actor (``hidden``) and critic (``critic_hidden``, default ``hidden``) MLPs on a
+    flat Box observation, for Discrete or 1-D Box actions."""
+
+    def __init__(self, obs_dim: int, action_space: spaces.Space, hidden: tuple[int, ...],
+                 critic_hidden: tuple[int, ...] | None = None, activation: str = "tanh") -> None:
         super().__init__()
         self.discrete = isinstance(action_space, spaces.Discrete)
         n_out = int(action_space.n) if self.discrete else int(np.prod(action_space.shape))
-        self.actor = _mlp(obs_dim, hidden, n_out, 0.01)
-        self.critic = _mlp(obs_dim, hidden, 1, 1.0)
+        self.actor = mlp(obs_dim, tuple(hidden), n_out, 0.01, activation)
+        self.critic = mlp(obs_dim, tuple(hidden if critic_hidden is None else critic_hidden), 1, 1.0, activation)
         self.logstd = None if self.discrete else nn.Parameter(torch.zeros(n_out))
 
     def value(self, obs: torch.Tensor) -> torch.Tensor:
@@ -232,7 +226,11 @@ def stackable(net: nn.Module) -> bool:
 
 
 def build_actor_critic(obs_space: spaces.Box, action_space: spaces.Space, *, atari: bool,
-                       hidden: tuple[int, ...]) -> nn.Module:
+                       hidden: tuple[int, ...], critic_hidden: tuple[int, ...] | None = None,
+                       activation: str = "tanh") -> nn.Module:
+    """The built-in network of a flat Box observation (:class:`MLPActorCritic`; its tanh form
+    takes the fast path) or of Atari frames (:class:`NatureCNNActorCritic`). Every other space
+    builds :class:`ppobr.spaces.SpacesActorCritic` (:func:`ppobr.ppo.trainer`'s choice)."""
     if atari:
         return NatureCNNActorCritic(action_space, in_channels=obs_space.shape[0])
     if len(obs_space.shape) != 1:
@@ -240,11 +238,47 @@ def build_actor_critic(obs_space: spaces.Box, action_space: spaces.Space, *, ata
             f"MLP policies need flat observations, got shape {obs_space.shape}; "
             "use an Atari env id for pixels or flatten the observation"
         )
-    return MLPActorCritic(int(obs_space.shape[0]), action_space, hidden)
+    return MLPActorCritic(int(obs_space.shape[0]), action_space, hidden, critic_hidden, activation)
+
+
+def build_network(plan: SpacePlan, *, atari: bool, pi: tuple[int, ...], vf: tuple[int, ...],
+                  activation: str = "tanh", policy: Callable[..., nn.Module] | None = None, policy_name: str = "policy",
+                  builtin: Callable[..., nn.Module] | None = None) -> nn.Module:
+    """A run's network: the user's ``policy`` factory's module (:class:`ppobr.spaces.ModulePolicy`);
+    else the built-in one of Atari frames or a flat Box observation with Discrete or 1-D Box
+    actions (``builtin``, :func:`build_actor_critic` by default; its tanh MLP is what the fast
+    update covers); else :class:`ppobr.spaces.SpacesActorCritic`, built from the spaces."""
+    if policy is not None:
+        return ModulePolicy(policy(plan.observation_space, plan.action_space), plan.layout, plan.actions, policy_name)
+    if atari or plan.builtin_mlp:
+        extra = {} if pi == vf and activation == "tanh" else {"critic_hidden": vf, "activation": activation}
+        return (builtin or build_actor_critic)(plan.observation_space, plan.action_space, atari=atari, hidden=pi,
+                                               **extra)
+    return SpacesActorCritic(plan.layout, plan.actions, pi, vf, activation)
+
+
+def load_policy_factory(path: str) -> Callable[..., nn.Module]:
+    """The ``policy=`` factory a ``module:function`` path names (``--policy mypkg.nets:make``)."""
+    module, sep, name = path.partition(":")
+    if not sep or not module or not name:
+        raise ValueError(f"policy={path!r} is invalid: give auto, or module:function naming a factory "
+                         "(observation_space, action_space) -> torch.nn.Module")
+    again = "; from Python, pass the factory itself again (policy=...)"
+    try:
+        obj: Any = importlib.import_module(module)
+    except ImportError as exc:
+        raise ValueError(f"policy={path!r}: cannot import {module!r} ({exc}){again}") from None
+    for part in name.split("."):
+        obj = getattr(obj, part, None)
+    if not callable(obj):
+        raise ValueError(f"policy={path!r}: {module} has no function {name}{again}")
+    return obj
 
 
 def network_kind(net: nn.Module) -> str:
-    return "cnn" if isinstance(net, NatureCNNActorCritic) else "mlp"
+    if isinstance(net, NatureCNNActorCritic):
+        return "cnn"
+    return "mlp" if isinstance(net, MLPActorCritic) else type(net).__name__
 
 
 def describe(net: nn.Module) -> dict[str, Any]:

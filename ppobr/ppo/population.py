@@ -94,8 +94,9 @@ class PPOPopulation:
     def _check_shared(self) -> None:
         first = self.members[0]
         if not stackable(first.net):
-            raise ValueError(f"{first.cfg.env}: populations need MLP policies; the Atari CNN trains "
-                             "one run per process (drop --seeds, or run the seeds one after another)")
+            raise ValueError(f"{first.cfg.env}: populations need ppobr's tanh MLP on a flat Box observation "
+                             f"(update_path fast or stacked); this network ({type(first.net).__name__}) trains one "
+                             "run per process (drop --seeds, or run the seeds one after another)")
         base = {k: v for k, v in first.cfg.to_dict().items() if k not in MEMBER_FIELDS}
         for k, m in enumerate(self.members[1:], 1):
             other = {k2: v for k2, v in m.cfg.to_dict().items() if k2 not in MEMBER_FIELDS}
