@@ -8,6 +8,7 @@ hand with the command the runner prints.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -19,7 +20,7 @@ SCALES = ("smoke", "small", "paper")
 
 FAMILIES = ("gym", "marl", "lm")
 """Trainer families: gym (``ppobr train``), marl (``ppobr train-marl``), lm (the TRL task)."""
-ROLES = ("baseline", "treatment", "ablation", "control", "alternative")
+ROLES = ("baseline", "treatment", "ablation", "control", "alternative", "variant", "peer")
 """What a method is in the comparison:
 
 * ``baseline`` — what others are measured against. The family's *reference* is its one baseline
@@ -32,7 +33,12 @@ ROLES = ("baseline", "treatment", "ablation", "control", "alternative")
 * ``control`` — a method that tests another explanation of a treatment's effect (a constant clip
   as wide as PPO-BR's starting threshold);
 * ``alternative`` — another published way to adapt the trust region (the paper's KL-PPO and
-  Annealed PPO baselines).
+  Annealed PPO baselines);
+* ``variant`` — the baseline with another network or input handling (a recurrent policy, the
+  action mask ignored): what that choice is worth on the task;
+* ``peer`` — another library's implementation (Stable-Baselines3, sb3-contrib) at its own
+  defaults, same env, steps and seeds (``benchmarks.peers``): does ppobr learn as well, and how
+  fast is it, whole process against whole process?
 """
 
 
@@ -50,6 +56,8 @@ class Method:
     versus: tuple[str, ...] = ()
     """The methods of the same family this one is compared against, its own baseline first; the
     report writes a row of the paper's claims for each. Empty only for the family's reference."""
+    runner: str = "ppobr"
+    """What runs it: ``ppobr`` (the family's trainer) or ``sb3`` (``python -m benchmarks.peers``)."""
 
     def __post_init__(self) -> None:
         if self.family not in FAMILIES:
@@ -190,7 +198,29 @@ LM_METHODS = {
                role="ablation", versus=("grpo", "grpo-ppobr-token")),
     ]
 }
-METHODS: dict[str, Method] = {**GYM_METHODS, **MARL_METHODS, **LM_METHODS}
+# the generic-spaces suites (Dict / image / discrete observations, memory, masks): ppobr's own
+# variants and the peers a user of SB3 would reach for, kept apart from GYM_METHODS so that the
+# suites built from it keep their meaning
+GENERIC_METHODS = {
+    m.name: m for m in [
+        Method("ppo-lstm", "gym", ("--schedule", "constant", "--policy", "lstm"),
+               "PPO with an LSTM policy (--policy lstm), constant epsilon = eps0", role="variant", versus=("ppo",)),
+        Method("ppobr-lstm", "gym", ("--schedule", "ppobr", "--policy", "lstm"),
+               "PPO-BR with an LSTM policy", role="treatment", versus=("ppo-lstm",)),
+        Method("ppo-unmasked", "gym", ("--schedule", "constant", "--no-action-masks"),
+               "PPO that ignores the env's action mask", role="variant", versus=("ppo",)),
+        Method("sb3-ppo", "gym", ("--algo", "ppo"),
+               "Stable-Baselines3 PPO at its defaults, MultiInputPolicy / CnnPolicy / MlpPolicy by space",
+               role="peer", versus=("ppo",), runner="sb3"),
+        Method("sb3-recurrent-ppo", "gym", ("--algo", "recurrent-ppo"),
+               "sb3-contrib RecurrentPPO at its defaults (MlpLstmPolicy)", role="peer",
+               versus=("ppo-lstm", "ppo"), runner="sb3"),
+        Method("sb3-maskable-ppo", "gym", ("--algo", "maskable-ppo"),
+               "sb3-contrib MaskablePPO at its defaults (masks from action_masks())", role="peer",
+               versus=("ppo",), runner="sb3"),
+    ]
+}
+METHODS: dict[str, Method] = {**GYM_METHODS, **GENERIC_METHODS, **MARL_METHODS, **LM_METHODS}
 
 
 def _check_comparisons(methods: dict[str, Method]) -> None:
@@ -246,6 +276,15 @@ TASKS: dict[str, Task] = {t.name: t for t in [
     # tells whether our v5 gap is the env version or our trainer (gymnasium 1.4 still ships v4)
     _gym("Humanoid-v4", "Humanoid-v4", small=200_000, paper=1_000_000),
     _gym("Pong", "ALE/Pong-v5", small=1_000_000, paper=10_000_000, smoke=64, smoke_args=_SMOKE_ATARI),
+    # the generic-spaces suites: third-party envs whose spaces ppobr did not take before
+    # (`pip install 'ppobr[envs]'`); small budgets sized for 2 cores, each task's peers beside it
+    _gym("DoorKey-5x5", "minigrid:MiniGrid-DoorKey-5x5-v0", small=100_000, paper=500_000,
+         args=("--obs-keys", "image,direction")),
+    _gym("PointMaze-UMaze-dense", "gymnasium_robotics:PointMaze_UMazeDense-v3", small=100_000, paper=1_000_000),
+    _gym("PositionOnlyCartPole", "popgym:popgym-PositionOnlyCartPoleEasy-v0", small=100_000, paper=500_000),
+    _gym("MaskedChoice", "benchmarks.generic_envs:MaskedChoice-v0", small=30_000, paper=100_000),
+    dataclasses.replace(_gym("CarRacing", "CarRacing-v3", small=50_000, paper=1_000_000),
+                        seeds={"smoke": 1, "small": 1, "paper": 3}),
     # multi-agent envs are named without their _vN: each run resolves the newest installed
     # version and records it (config.json, the summary); the manifest records package versions
     # paper scale (the marl-paper suite): 10 epochs per rollout, not the preset's 4. At the
@@ -389,6 +428,18 @@ SUITES["lm-pretrained"] = Suite(
     "a real pretrained instruct model (SmolLM2-135M-Instruct): GRPO, GRPO + PPO-BR (scalar, token), "
     "DAPO, GRPO with a constant 0.276 clip, GRPO with per-token bounds from the old token probability, "
     "TRL PPO and PPO + PPO-BR; held-out exact accuracy")
+SUITES.update({s.name: s for s in [
+    Suite("generic-dict", ("DoorKey-5x5", "PointMaze-UMaze-dense"), {"gym": ("ppo", "ppobr-plateau", "sb3-ppo")},
+          "Dict observations (an image and a direction; a goal-conditioned maze): ppobr's encoders against "
+          "SB3's MultiInputPolicy, and PPO-BR against PPO"),
+    Suite("generic-memory", ("PositionOnlyCartPole",),
+          {"gym": ("ppo", "ppo-lstm", "ppobr-lstm", "sb3-recurrent-ppo")},
+          "a partially observed task: ppobr's LSTM policy against its MLP and sb3-contrib's RecurrentPPO"),
+    Suite("generic-masked", ("MaskedChoice",), {"gym": ("ppo", "ppo-unmasked", "ppobr-plateau", "sb3-maskable-ppo")},
+          "action masks (action_masks()): masked against unmasked PPO and sb3-contrib's MaskablePPO"),
+    Suite("generic-pixels", ("CarRacing",), {"gym": ("ppo", "sb3-ppo")},
+          "pixels outside Atari: CarRacing-v3 through the CNN encoder, one seed"),
+]})
 SUITES["all"] = Suite("all", SUITES["paper"].tasks + SUITES["marl"].tasks + SUITES["lm"].tasks,
                       {"gym": _ALL_GYM, "marl": tuple(MARL_METHODS), "lm": tuple(LM_METHODS)},
                       "everything")
@@ -411,6 +462,9 @@ class RunSpec:
         budget = str(t.budgets[self.scale])
         extra = list(t.args) + (list(t.smoke_args) if self.scale == "smoke" else []) + (
             list(t.paper_args) if self.scale == "paper" else [])
+        if m.runner == "sb3":  # the peer takes the task's env flags and ignores ppobr's own
+            return ["python", "-m", "benchmarks.peers", *m.args, "--env", t.env, "--total-timesteps", budget,
+                    "--seed", str(self.seed), "--run-dir", run_dir, *extra]
         if t.kind == "gym":
             return ["ppobr", "train", "--env", t.env, *m.args, "--total-timesteps", budget,
                     "--seed", str(self.seed), "--run-dir", run_dir, "--no-progress", *extra]
