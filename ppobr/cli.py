@@ -5,6 +5,7 @@
     ppobr evaluate     RUN_DIR [--episodes 10] [--video DIR]      mean +- std return as JSON
     ppobr plot         RUN_DIR [RUN_DIR ...] -o out.png           return and epsilon vs steps
     ppobr bench        ...                                        the benchmark suite
+    ppobr check-env    ENV [--obs-keys K,...]                     what the trainer builds, or what to change
 
 Bad input (unknown env, bad config, corrupt checkpoint, ...) prints one ``error:`` line and
 exits with status 2; ``PPOBR_DEBUG=1`` shows the traceback instead.
@@ -28,6 +29,7 @@ COMMANDS: dict[str, str] = {
     "evaluate": "ppobr.cli:evaluate_main",
     "plot": "ppobr.plot:main",
     "bench": "ppobr.cli:bench_main",
+    "check-env": "ppobr.checkenv:check_env_main",
 }
 
 # run kind (config.json "kind") -> "module:function(run_dir, episodes, video, seed) -> dict"
