@@ -65,18 +65,15 @@ def test_clip_steps_average_micro_batches_and_count_steps_within_a_batch():
 
 # ---------------------------------------------------------------------------------------- PPO
 def _ppo_trainer(tmp_path, lr=0.0, **kw):
-    try:
-        from trl.experimental.ppo import PPOConfig
-    except ImportError:
-        pytest.skip("PPOBRTrainer's TRL-1.12 tests need trl.experimental.ppo")
-    from ppobr_trl import PPOBRTrainer, RewardFunctionModel
+    pytest.importorskip("trl")
+    from ppobr_trl import PPOBRConfig, PPOBRTrainer, RewardFunctionModel
     from ppobr_trl.toy import addition_reward, char_tokenizer, prompt_dataset, tiny_gpt2, tiny_value_model
 
     tok = char_tokenizer()
     base = tiny_gpt2(tok, seed=0)
     ds = prompt_dataset(tok, 8).remove_columns(["prompt"])
     torch.manual_seed(0)
-    cfg = PPOConfig(output_dir=str(tmp_path), per_device_train_batch_size=4, num_mini_batches=2,
+    cfg = PPOBRConfig(output_dir=str(tmp_path), per_device_train_batch_size=4, num_mini_batches=2,
                     num_ppo_epochs=2, total_episodes=8, response_length=5, report_to="none",
                     num_sample_generations=0, seed=0, learning_rate=lr, bf16=False, disable_tqdm=True)
     return tok, PPOBRTrainer(args=cfg, processing_class=tok, model=copy.deepcopy(base),

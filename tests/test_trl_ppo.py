@@ -1,4 +1,6 @@
-"""PPOBRTrainer against TRL's own PPOTrainer, with tiny models (a few seconds each)."""
+"""PPOBRTrainer with tiny models (a few seconds each), on every TRL line: TRL 1.12's subclass of
+TRL's PPOTrainer, or beyond it the standalone one. The tests that compare with TRL's own
+PPOTrainer need TRL 1.12 and skip elsewhere saying so."""
 
 from __future__ import annotations
 
@@ -16,12 +18,14 @@ trl = pytest.importorskip("trl")
 try:
     from trl.experimental.ppo import PPOConfig, PPOTrainer
 except ImportError:
-    pytest.skip(f"TRL {trl.__version__} has no PPOTrainer (removed in 1.13); PPOBRTrainer's tests "
-                "need the 1.12.x line: pip install -e '.[trl-ppo]'", allow_module_level=True)
+    PPOConfig = PPOTrainer = None
+
+needs_trl_ppo = pytest.mark.skipif(PPOTrainer is None, reason=f"TRL {trl.__version__} has no PPOTrainer to "
+                                   "compare with (removed in 1.13); this comparison needs TRL 1.12.x")
 
 import ppobr_trl.ppo as ppo_module  # noqa: E402
 from ppobr.schedules import ConstantSchedule, PPOBRSchedule  # noqa: E402
-from ppobr_trl import PPOBRTrainer, RewardFunctionModel  # noqa: E402
+from ppobr_trl import PPOBRConfig, PPOBRTrainer, RewardFunctionModel  # noqa: E402
 from ppobr_trl.ppo import SCHEDULE_FILE  # noqa: E402
 from ppobr_trl.toy import addition_reward, char_tokenizer, prompt_dataset, tiny_gpt2, tiny_value_model, warm_up  # noqa: E402
 
@@ -42,7 +46,7 @@ def make(cls, parts, out, *, reward_fn=addition_reward, episodes=12, save_steps=
     np.random.seed(0)
     random.seed(0)
     torch.manual_seed(0)
-    cfg = PPOConfig(
+    cfg = (PPOConfig if cls is PPOTrainer else PPOBRConfig)(
         output_dir=str(out), per_device_train_batch_size=4, gradient_accumulation_steps=1,
         num_mini_batches=2, num_ppo_epochs=2, total_episodes=episodes, response_length=4,
         stop_token="eos", report_to="none", num_sample_generations=0, seed=0,
@@ -94,6 +98,7 @@ class TracedSchedule(PPOBRSchedule):
         return eps
 
 
+@needs_trl_ppo
 def test_constant_schedule_reproduces_trl_ppo_exactly(parts, tmp_path):
     parent = make(PPOTrainer, parts, tmp_path / "parent")
     parent.train()
@@ -134,7 +139,7 @@ def test_resumed_run_equals_the_uninterrupted_one(parts, tmp_path, prompts, save
 
 def test_token_level_with_equal_thresholds_equals_scalar_loss(parts, tmp_path):
     # lambda1 = lambda2 = 0 makes every per-token threshold exactly eps0: both must agree.
-    parent = make(PPOTrainer, parts, tmp_path / "parent")
+    parent = make(PPOBRTrainer, parts, tmp_path / "parent", epsilon=0.2)
     parent.train()
     token = make(PPOBRTrainer, parts, tmp_path / "tok",
                  epsilon=PPOBRSchedule(eps0=0.2, lambda1=0.0, lambda2=0.0), token_level=True)
@@ -240,7 +245,7 @@ def test_construction_seeds_numpy_so_minibatch_order_is_the_seeds(parts, tmp_pat
     tok, base, ds = parts
     perms = []
     for disturb in (3, 4):
-        cfg = PPOConfig(output_dir=str(tmp_path / f"c{disturb}"), per_device_train_batch_size=4,
+        cfg = PPOBRConfig(output_dir=str(tmp_path / f"c{disturb}"), per_device_train_batch_size=4,
                         num_mini_batches=2, num_ppo_epochs=1, total_episodes=4, response_length=2,
                         report_to="none", num_sample_generations=0, seed=5, bf16=False)
         np.random.seed(disturb)  # what another process, or earlier code, left behind

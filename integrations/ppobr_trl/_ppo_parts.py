@@ -46,19 +46,31 @@ class PolicyAndValue(torch.nn.Module):
         self.value_model = value_model
         # a sequence-classification model: its backbone gives hidden states, ``score`` maps them
         self.critic_backbone = getattr(value_model, value_model.base_model_prefix)
-        self.is_gradient_checkpointing = getattr(policy, "is_gradient_checkpointing", False)
+        self.is_gradient_checkpointing = bool(getattr(policy, "is_activation_checkpointing", None)
+                                              or getattr(policy, "is_gradient_checkpointing", False))
 
     def forward(self, **kwargs: Any) -> tuple[Any, torch.Tensor]:
         hidden = self.critic_backbone(**kwargs).hidden_states[-1]
         return self.policy(**kwargs), self.value_model.score(hidden)
 
-    def gradient_checkpointing_enable(self, **kwargs: Any) -> None:
-        self.policy.gradient_checkpointing_enable(**kwargs)
+    # Checkpointing is the policy's. transformers 5.23 renamed gradient_* to activation_*, and
+    # TRL's unwrap_model_for_generation reads whichever name the installed transformers uses.
+    @property
+    def is_activation_checkpointing(self) -> bool:
+        return self.is_gradient_checkpointing
+
+    def gradient_checkpointing_enable(self, *args: Any, **kwargs: Any) -> None:
+        p = self.policy
+        (getattr(p, "activation_checkpointing_enable", None) or p.gradient_checkpointing_enable)(*args, **kwargs)
         self.is_gradient_checkpointing = True
 
     def gradient_checkpointing_disable(self) -> None:
-        self.policy.gradient_checkpointing_disable()
+        p = self.policy
+        (getattr(p, "activation_checkpointing_disable", None) or p.gradient_checkpointing_disable)()
         self.is_gradient_checkpointing = False
+
+    activation_checkpointing_enable = gradient_checkpointing_enable
+    activation_checkpointing_disable = gradient_checkpointing_disable
 
 
 def first_true_indices(bools: torch.Tensor) -> torch.Tensor:
