@@ -200,12 +200,8 @@ class TaskStats:
         present = _ordered(self.by_method)
         self.scale_from = ref if ref in self.by_method else (present[0] if present else None)
         base = self.by_method.get(self.scale_from or "", [])
-        inits = [r["initial_return"] for r in base if r.get("initial_return") is not None]
-        self.r_low = statistics.fmean(inits) if inits else 0.0
-        self.r_ref = statistics.median(r["final_return"] for r in base) if base else 1.0
-        span = abs(self.r_ref - self.r_low)
-        self.span = span if span > 0 else 1.0
-        self.threshold = self.r_low + 0.9 * (self.r_ref - self.r_low)
+        scale = stats.ReturnScale.of([r.get("initial_return") for r in base], [r["final_return"] for r in base])
+        self.r_low, self.r_ref, self.span, self.threshold = scale.low, scale.ref, scale.span, scale.threshold
 
     def norm(self, r: float) -> float:
         return (r - self.r_low) / self.span
@@ -296,14 +292,7 @@ class Test:
 
 def _mw(x: list[float], y: list[float]) -> tuple[float | None, str]:
     """Mann-Whitney p of two samples, or None and why no test ran."""
-    if len(x) < 1 or len(y) < 1:
-        return None, "no runs"
-    if stats.mann_whitney_min_p(len(x), len(y)) >= ALPHA:
-        return None, f"{len(x)} vs {len(y)} runs: the smallest attainable p is " \
-                     f"{stats.mann_whitney_min_p(len(x), len(y)):.3f}"
-    if len(set(x) | set(y)) == 1:
-        return 1.0, ""  # every value equal: the test runs and finds no difference
-    return stats.mann_whitney(x, y), ""
+    return stats.mann_whitney_test(x, y, ALPHA)
 
 
 def _run_overheads(ts: TaskStats, method: str, base: str) -> list[float] | None:

@@ -5,6 +5,7 @@
     ppobr evaluate     RUN_DIR [--episodes 10] [--video DIR]      mean +- std return as JSON
     ppobr plot         RUN_DIR [RUN_DIR ...] -o out.png           return and epsilon vs steps
     ppobr bench        ...                                        the benchmark suite
+    ppobr compare      --env E [E ...] --schedules ppo ppobr ...  schedules over seeds: report.md
     ppobr check-env    ENV [--obs-keys K,...]                     what the trainer builds, or what to change
 
 Bad input (unknown env, bad config, corrupt checkpoint, ...) prints one ``error:`` line and
@@ -29,6 +30,7 @@ COMMANDS: dict[str, str] = {
     "evaluate": "ppobr.cli:evaluate_main",
     "plot": "ppobr.plot:main",
     "bench": "ppobr.cli:bench_main",
+    "compare": "ppobr.experiments.compare:compare_main",
     "check-env": "ppobr.checkenv:check_env_main",
 }
 

@@ -511,17 +511,17 @@ def test_per_agent_epsilon_figure_draws_every_moving_threshold_and_no_constant_c
 
 
 def test_a_resumed_suite_records_the_machine_when_the_cpu_changes(tmp_path, monkeypatch):
-    from benchmarks import runner
+    from ppobr.experiments import results
 
     (tmp_path / "suite.json").write_text(json.dumps(
         {"suite": "paper", "scale": "smoke", "machine": {"cpu_model": "Some Other CPU"}}))
-    monkeypatch.setattr(runner, "machine_info", lambda: {"cpu_model": "This CPU", "cpus": 2})
-    runner._check_manifest(tmp_path, "paper", "smoke")
-    runner._check_manifest(tmp_path, "paper", "smoke")
+    monkeypatch.setattr(results, "machine_info", lambda: {"cpu_model": "This CPU", "cpus": 2})
+    results.check_manifest(tmp_path, "paper", "smoke")
+    results.check_manifest(tmp_path, "paper", "smoke")
     resumed = json.loads((tmp_path / "suite.json").read_text())["resumed"]
     assert [r.get("machine") for r in resumed] == [{"cpu_model": "This CPU", "cpus": 2}] * 2
-    monkeypatch.setattr(runner, "machine_info", lambda: {"cpu_model": "Some Other CPU"})
-    runner._check_manifest(tmp_path, "paper", "smoke")
+    monkeypatch.setattr(results, "machine_info", lambda: {"cpu_model": "Some Other CPU"})
+    results.check_manifest(tmp_path, "paper", "smoke")
     assert "machine" not in json.loads((tmp_path / "suite.json").read_text())["resumed"][-1]
 
 
@@ -553,22 +553,22 @@ def test_the_report_lists_every_later_invocation_once_in_its_own_section(tmp_pat
 def test_runs_that_start_on_one_results_directory_at_once_each_record_their_invocation(tmp_path, monkeypatch):
     import threading
 
-    from benchmarks import runner
+    from ppobr.experiments import results
 
     (tmp_path / "suite.json").write_text(json.dumps({"suite": "paper", "scale": "smoke"}))
     started = threading.Barrier(8)
-    slow_machine = runner.machine_info
+    slow_machine = results.machine_info
 
     def machine_info():  # every run has read suite.json before any has written it, unless locked
         time.sleep(0.05)
         return slow_machine()
 
-    monkeypatch.setattr(runner, "machine_info", machine_info)
-    monkeypatch.setattr(runner, "_command", lambda: threading.current_thread().name)
+    monkeypatch.setattr(results, "machine_info", machine_info)
+    monkeypatch.setattr(results, "_command", lambda: threading.current_thread().name)
 
     def start():
         started.wait()
-        runner._check_manifest(tmp_path, "paper", "smoke", read_with=[threading.current_thread().name])
+        results.check_manifest(tmp_path, "paper", "smoke", read_with=[threading.current_thread().name])
 
     threads = [threading.Thread(target=start, name=f"run{i}") for i in range(8)]
     for t in threads:

@@ -22,12 +22,15 @@ numpy only at import; the tests and power need scipy (``pip install 'ppobr[bench
 from __future__ import annotations
 
 import math
+import statistics
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 
 import numpy as np
 
 __all__ = ["iqm", "stratified_bootstrap_ci", "probability_of_improvement", "performance_profile",
-           "convergence_step", "paired_wilcoxon", "mann_whitney", "mann_whitney_min_p", "holm",
+           "convergence_step", "ReturnScale", "paired_wilcoxon", "mann_whitney", "mann_whitney_min_p",
+           "mann_whitney_test", "holm",
            "detrended_std", "one_sample_t", "mann_whitney_power", "empirical_mann_whitney_power",
            "pooled_wilcoxon_power", "smallest_effect"]
 
@@ -115,6 +118,37 @@ def performance_profile(scores: Sequence[float], taus: Sequence[float]) -> list[
 
 # ------------------------------------------------------------------------------ one run's curve
 
+@dataclass(frozen=True)
+class ReturnScale:
+    """A task's fixed return scale, taken from one reference method's runs alone, so that adding
+    methods never moves it: ``low`` is the mean of their initial returns (0 with none), ``ref``
+    the median of their final returns (1 with none). A normalised score is
+    ``(R - low) / |ref - low|`` (0 = where the reference starts, 1 = its median end), and a run
+    has converged at ``low + 0.9 (ref - low)`` (:func:`convergence_step`)."""
+
+    low: float
+    ref: float
+
+    @classmethod
+    def of(cls, initial_returns: Sequence[float | None], final_returns: Sequence[float]) -> ReturnScale:
+        inits = [r for r in initial_returns if r is not None]
+        return cls(statistics.fmean(inits) if inits else 0.0,
+                   statistics.median(final_returns) if final_returns else 1.0)
+
+    @property
+    def span(self) -> float:
+        """``|ref - low|``, or 1 where the reference did not move (no division by 0)."""
+        span = abs(self.ref - self.low)
+        return span if span > 0 else 1.0
+
+    @property
+    def threshold(self) -> float:
+        return self.low + 0.9 * (self.ref - self.low)
+
+    def norm(self, r: float) -> float:
+        return (r - self.low) / self.span
+
+
 def convergence_step(curve: Sequence[Sequence[float]], threshold: float) -> float | None:
     """First env step at which the smoothed return reaches ``threshold`` and never again falls
     below it by more than 10% of |threshold| (0.1 when the threshold is 0).
@@ -171,6 +205,20 @@ def mann_whitney(x: Sequence[float], y: Sequence[float]) -> float | None:
         return None
     p = _scipy_stats().mannwhitneyu(x, y, alternative="two-sided").pvalue
     return None if math.isnan(p) else float(p)
+
+
+def mann_whitney_test(x: Sequence[float], y: Sequence[float], alpha: float = 0.05) -> tuple[float | None, str]:
+    """(p, "") of :func:`mann_whitney`, or (None, why no test ran): no runs on a side, or too few
+    for the test to reach p < ``alpha`` at all (:func:`mann_whitney_min_p`), which makes the
+    comparison inconclusive rather than a tie. Every value equal: p = 1 (it ran and found no
+    difference)."""
+    if len(x) < 1 or len(y) < 1:
+        return None, "no runs"
+    if (min_p := mann_whitney_min_p(len(x), len(y))) >= alpha:
+        return None, f"{len(x)} vs {len(y)} runs: the smallest attainable p is {min_p:.3f}"
+    if len(set(x) | set(y)) == 1:
+        return 1.0, ""
+    return mann_whitney(x, y), ""
 
 
 def mann_whitney_min_p(n_x: int, n_y: int) -> float:
