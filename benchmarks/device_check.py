@@ -18,8 +18,9 @@ Measured, each in the process that runs this script (steps/s are aggregate over 
   run on both, which must agree to float rounding (the update's arithmetic is the same; the
   order of reductions differs between devices).
 
-It prints a table and writes ``benchmarks/results/device/<device-name>.json`` (``--out`` to put
-it elsewhere). A figure it cannot measure (no envpool, no ALE ROMs) says why in its row.
+It prints a table; with ``--out FILE`` (``--out auto``: ``benchmarks/results/device/<device-name>.json``)
+it writes the JSON too. Without ``--out`` it writes nothing, so running it leaves a checkout
+clean. A figure it cannot measure (no envpool, no ALE ROMs) says why in its row.
 """
 
 from __future__ import annotations
@@ -210,7 +211,8 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m benchmarks.device_check", description=__doc__.split("\n\n")[0])
     p.add_argument("--device", default="auto", help="auto, cpu, cuda, cuda:N or mps")
     p.add_argument("--quick", action="store_true", help="a few minutes on a CPU: smaller runs")
-    p.add_argument("--out", default=None, help="the JSON file (default benchmarks/results/device/<name>.json)")
+    p.add_argument("--out", default=None,
+                   help="write the JSON here (auto: benchmarks/results/device/<name>.json); default: print only")
     args = p.parse_args(argv)
     device = resolve_device(args.device, wants_accelerator=True)
     q = args.quick
@@ -259,10 +261,12 @@ def main(argv: list[str] | None = None) -> int:
                      f"{u['eager']:.2f} ({v['update_alone_speedup']:.2f}x) |")
     table = "\n".join(lines)
     print(table)
-    out = Path(args.out) if args.out else ROOT / (re.sub(r"[^A-Za-z0-9._-]+", "-", name).strip("-") + ".json")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({**res, "table": table}, indent=2, default=float) + "\n")
-    print(f"wrote {out}", file=sys.stderr)
+    if args.out:
+        out = ROOT / (re.sub(r"[^A-Za-z0-9._-]+", "-", name).strip("-") + ".json") if args.out == "auto" \
+            else Path(args.out)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps({**res, "table": table}, indent=2, default=float) + "\n")
+        print(f"wrote {out}", file=sys.stderr)
     bad = [k for k, v in res["agreement_with_cpu"].items() if isinstance(v, dict) and not v["agree"]]
     return 1 if bad else 0
 
