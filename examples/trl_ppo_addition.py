@@ -1,10 +1,12 @@
-"""TRL PPO with PPO-BR's adaptive clipping, end to end on CPU in about a minute and a half.
+"""RLHF PPO with PPO-BR's adaptive clipping, end to end on CPU in about a minute and a half.
 
     python examples/trl_ppo_addition.py                 # scalar PPO-BR threshold
     python examples/trl_ppo_addition.py --token-level   # one threshold per response token
     python examples/trl_ppo_addition.py --schedule 0.2  # plain PPO, for comparison
 
-Needs TRL 1.12.x (``pip install 'ppobr[trl-ppo]'``): TRL removed its PPOTrainer in 1.13.
+Runs on any supported TRL (``pip install 'ppobr[trl]'`` or ``'ppobr[trl-ppo]'``): on TRL 1.12
+PPOBRTrainer subclasses TRL's PPOTrainer, beyond it (TRL removed PPO in 1.13) it stands on
+transformers + accelerate; the configuration is the same ``PPOBRConfig`` either way.
 Two-digit addition with graded credit (``"07+38="`` -> ``"045"``, reward: the fraction of the
 three answer digits right; ``ppobr_trl.toy``). A character tokenizer and a 2-layer GPT-2 are
 built locally, warmed up (600 supervised steps), then fine-tuned with PPO against the reward
@@ -21,10 +23,9 @@ import tempfile
 
 import torch
 import transformers
-from trl.experimental.ppo import PPOConfig
 
 from ppobr.schedules import parse_schedule
-from ppobr_trl import PPOBRTrainer, RewardFunctionModel
+from ppobr_trl import PPOBRConfig, PPOBRTrainer, RewardFunctionModel
 from ppobr_trl.toy import char_tokenizer, prompt_dataset, score, sum_reward, tiny_gpt2, tiny_value_model, warm_up
 
 
@@ -52,7 +53,7 @@ def main() -> None:
     train = prompt_dataset(tok, 256, seed=args.seed + 1, task="add2").remove_columns(["prompt"])
     batch = 16
     with tempfile.TemporaryDirectory() as out:
-        config = PPOConfig(
+        config = PPOBRConfig(
             output_dir=out, per_device_train_batch_size=batch, num_mini_batches=2,
             num_ppo_epochs=4, total_episodes=batch * args.iterations, response_length=3,
             stop_token=None, temperature=1.0, learning_rate=3e-4, kl_coef=0.02, report_to="none",

@@ -3,7 +3,6 @@
 
 from __future__ import annotations
 
-import importlib
 import re
 import subprocess
 import sys
@@ -35,8 +34,5 @@ def test_grpo_example_runs_and_reports_before_and_after():
 
 
 def test_ppo_example_runs_and_reports_before_and_after():
-    try:
-        importlib.import_module("trl.experimental.ppo")
-    except ImportError:
-        pytest.skip(f"TRL {trl.__version__} has no PPOTrainer (removed in 1.13); the PPO example needs 1.12.x")
+    # on every TRL line: TRL 1.12's subclass, or beyond it the standalone PPOBRTrainer
     _check(_run("trl_ppo_addition.py", "--iterations", "2", "--warmup-steps", "5"))

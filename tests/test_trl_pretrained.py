@@ -330,7 +330,7 @@ def test_grpo_pretrained_example_runs_on_a_local_model(chat_llama, capsys, extra
 
 
 def test_ppo_pretrained_example_runs_on_a_local_model(chat_llama, capsys):
-    pytest.importorskip("trl.experimental.ppo", reason="TRL's PPO ships only in TRL 1.12.x")
+    pytest.importorskip("trl")  # any line: PPOBRTrainer stands on its own beyond TRL 1.12
     pytest.importorskip("peft")
     for extra in ([], ["--lora"]):
         out = _example("ppo_pretrained").main(

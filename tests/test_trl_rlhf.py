@@ -11,14 +11,10 @@ import pytest
 import torch
 
 trl = pytest.importorskip("trl")
-try:
-    from trl.experimental.ppo import PPOConfig
-except ImportError:  # TRL >= 1.13: the GRPO tests still run
-    PPOConfig = None
 from trl import GRPOConfig  # noqa: E402
 
 from ppobr.schedules import PPOBRSchedule  # noqa: E402
-from ppobr_trl import GRPOBRTrainer  # noqa: E402
+from ppobr_trl import GRPOBRTrainer, PPOBRConfig  # noqa: E402
 from ppobr_trl.reward_model import RewardTokenizerMismatch  # noqa: E402
 from ppobr_trl.rlhf_toy import (  # noqa: E402
     _sequence_kl,
@@ -53,18 +49,13 @@ def _seed() -> None:
     torch.manual_seed(0)
 
 
-needs_ppo = pytest.mark.skipif(
-    PPOConfig is None, reason=f"TRL {trl.__version__} has no PPOTrainer (removed in 1.13); the PPO "
-    "tests need the 1.12.x line: pip install -e '.[trl-ppo]'")
-
-
 def make_ppo(parts, out, *, reward=None, save_steps=None, **kw):
     from ppobr_trl import PPOBRTrainer
 
     tok, base, rm = parts
     _seed()
     ds = prompt_dataset(tok, 16, task="add2").remove_columns(["prompt"])
-    cfg = PPOConfig(output_dir=str(out), per_device_train_batch_size=4, num_mini_batches=2,
+    cfg = PPOBRConfig(output_dir=str(out), per_device_train_batch_size=4, num_mini_batches=2,
                     num_ppo_epochs=2, total_episodes=20, response_length=3, stop_token=None,
                     report_to="none", num_sample_generations=0, seed=0, logging_steps=1,
                     save_strategy="no" if save_steps is None else "steps", save_steps=save_steps or 500,
@@ -146,7 +137,6 @@ def test_evaluate_reports_proxy_gold_and_kl(parts):
 
 
 # ---------------------------------------------------------------------------- PPO
-@needs_ppo
 def test_ppo_trains_against_a_learned_reward_model_and_resumes(parts, tmp_path):
     full = make_ppo(parts, tmp_path / "a", save_steps=2, epsilon=PPOBRSchedule(window=1), token_level=True)
     calls = _count_calls(full.reward_model.score)  # TRL reads backbone + score, not forward
@@ -167,7 +157,6 @@ def test_ppo_trains_against_a_learned_reward_model_and_resumes(parts, tmp_path):
     assert again[-3:] == tail[-3:]
 
 
-@needs_ppo
 def test_ppo_refuses_a_reward_model_with_another_vocabulary(parts, tmp_path):
     tok, base, _ = parts
     other = char_tokenizer(pad_vocab=8)  # another tokenizer: 24 tokens, not 16
@@ -221,9 +210,13 @@ def test_grpo_retokenises_for_a_reward_model_with_its_own_tokenizer(parts, tmp_p
 
 
 # ---------------------------------------------------------------------------- the example
-@needs_ppo
 def test_rlhf_example_runs_end_to_end_and_reports_proxy_and_gold():
     """Tiny settings (at its defaults it takes about 2.5 minutes: docs/integrations.md)."""
+    import importlib.util
+
+    if importlib.util.find_spec("trl.experimental.ppo") is None:
+        pytest.skip(f"examples/rlhf_pipeline.py still imports TRL's own PPOConfig, which TRL {trl.__version__} "
+                    "no longer ships (ppobr_trl.PPOBRConfig replaces it)")
     import re
     import subprocess
     import sys
