@@ -89,6 +89,16 @@ def test_a_loss_is_a_loss_and_too_few_seeds_are_inconclusive(tmp_path):
     assert "3 vs 3 seeds cannot reach p < 0.05" in report
 
 
+def test_crashed_runs_are_counted_not_tested(tmp_path):
+    _synthetic(tmp_path)
+    for seed in SEEDS:  # every ppobr run on env a crashed
+        path = tmp_path / "summaries" / f"a__ppobr__seed{seed}.json"
+        path.write_text(json.dumps({**json.loads(path.read_text()), "status": "crashed", "error": "diverged"}))
+    report = build_compare_report(tmp_path, ["a"], METHODS[:2], SEEDS).read_text()
+    assert "| `ppobr` | 0 | – |" in report and "Not counted: 6 crashed and 0 not run" in report
+    assert [r[7] for r in _rows(report, "a")] == ["inconclusive (no runs)"] * 3
+
+
 # ------------------------------------------------------------------------------ bad input
 TINY = ["--total-timesteps", "512", "--num-envs", "1", "--num-steps", "128", "--num-minibatches", "2",
         "--update-epochs", "2", "--no-tensorboard"]
@@ -173,3 +183,35 @@ def test_more_seeds_and_envs_add_runs_and_an_interrupted_run_resumes(tmp_path, c
             assert (out / "summaries" / name).read_text() == text
     report = (out / "report.md").read_text()
     assert "## Pooled over envs" in report and "## Acrobot-v1" in report and "3 vs 3 seeds cannot reach" in report
+
+
+@pytest.mark.slow
+def test_a_multi_agent_comparison_and_a_module_env_id(tmp_path, capsys):
+    out = tmp_path / "marl"
+    assert main(["compare", "--marl", "--env", "ppobr.marl.toy", "--schedules", "ppo", "ppobr", "--seeds", "2",
+                 "--out", str(out), "--total-timesteps", "128", "--num-steps", "16", "--no-tensorboard"]) == 0
+    summaries = [json.loads(p.read_text()) for p in (out / "summaries").glob("*.json")]
+    assert len(summaries) == 4 and all(s["status"] == "ok" and s["task_kind"] == "marl" for s in summaries)
+    assert all(s["command"].startswith("ppobr train-marl --env ppobr.marl.toy") for s in summaries)
+    assert "## ppobr.marl.toy" in (out / "report.md").read_text()
+    # module:EnvId: the module is imported first; the files are named by a file-safe form
+    out = tmp_path / "module"
+    assert main(["compare", "--env", "gymnasium.envs.classic_control:CartPole-v1", "--seeds", "2",
+                 "--out", str(out), *TINY]) == 0
+    assert (out / "summaries" / "gymnasium.envs.classic_control_CartPole-v1__ppobr__seed2.json").is_file()
+
+
+@pytest.mark.slow
+def test_the_ray_backend_runs_a_comparison(tmp_path, capsys, monkeypatch):
+    pytest.importorskip("ray")
+    monkeypatch.setenv("RAY_USAGE_STATS_ENABLED", "0")
+    out = tmp_path / "ray"
+    import ray
+
+    try:
+        assert main(["compare", "--env", "CartPole-v1", "--seeds", "2", "--out", str(out), "--backend", "ray",
+                     *TINY]) == 0
+    finally:
+        ray.shutdown()
+    summaries = [json.loads(p.read_text()) for p in (out / "summaries").glob("*.json")]
+    assert len(summaries) == 4 and all(s["status"] == "ok" and s["population"] == 4 for s in summaries)

@@ -136,8 +136,9 @@ def _test_rows(tests: list[MeasureTest], specs: dict[str, str], base: str) -> li
         word = "median" if t.measure == "convergence step" else "mean"
         digits = 0 if t.measure == "convergence step" else (3 if t.env == "pooled" else 2)
         verdict = t.verdict + (f" ({t.why})" if t.why else "")
-        lines.append(f"| `{specs[t.method]}` | {t.measure} ({word}) | {_fmt(centre(t.x), digits)} | "
-                     f"{_fmt(centre(t.y), digits)} | {t.test} | {_p(t.p)} | {_p(t.p_adj)} | {verdict} |")
+        x, y = (_fmt(centre(v), digits) if v else "–" for v in (t.x, t.y))
+        lines.append(f"| `{specs[t.method]}` | {t.measure} ({word}) | {x} | {y} | {t.test} | {_p(t.p)} | "
+                     f"{_p(t.p_adj)} | {verdict} |")
     return lines
 
 
