@@ -215,3 +215,16 @@ def test_the_ray_backend_runs_a_comparison(tmp_path, capsys, monkeypatch):
         ray.shutdown()
     summaries = [json.loads(p.read_text()) for p in (out / "summaries").glob("*.json")]
     assert len(summaries) == 4 and all(s["status"] == "ok" and s["population"] == 4 for s in summaries)
+
+
+def test_add_compare_parser_puts_compare_under_another_command():
+    import argparse
+
+    from ppobr.experiments.compare import add_compare_parser, run_compare
+
+    parser = argparse.ArgumentParser(prog="mytool")
+    add_compare_parser(parser.add_subparsers(dest="cmd"))
+    args, rest = parser.parse_known_args(["compare", "--env", "CartPole-v1", "--out", "d", "--seeds", "3",
+                                          "--learning-rate", "0.01"])
+    assert (args.handler, args.env, args.seeds, args.schedules) == (run_compare, ["CartPole-v1"], 3, ["ppo", "ppobr"])
+    assert rest == ["--learning-rate", "0.01"]
