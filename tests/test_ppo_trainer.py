@@ -207,8 +207,8 @@ def test_config_errors_name_the_field(tmp_path):
         PPOTrainer(tiny(tmp_path, schedule="ppo-br"))
     with pytest.raises(ValueError, match="did you mean CartPole-v1"):
         PPOTrainer(tiny(tmp_path, env="CartPole-v2"))
-    with pytest.raises(ValueError, match="observation space"):
-        PPOTrainer(tiny(tmp_path, env="Blackjack-v1"))
+    with pytest.raises(ValueError, match="picks entries of a Dict or Tuple observation"):
+        PPOTrainer(tiny(tmp_path, obs_keys="image"))  # Blackjack's Tuple observation trains now (test_spaces)
 
 
 def test_run_dir_and_resume_errors(tmp_path):
@@ -235,7 +235,7 @@ def _cli(*args, cwd=None):
     "args, needle",
     [
         (["train", "--env", "CartPol-v1"], "did you mean CartPole-v1"),
-        (["train", "--env", "Blackjack-v1"], "not supported"),
+        (["train", "--obs-keys", "image"], "--obs-keys picks entries of a Dict or Tuple"),
         (["train", "--num-minibatches", "3"], "inconsistent batch settings"),
         (["train", "--schedule", "ppobr:lambda1=-1"], "lambda1"),
         (["train", "--run-dir", "nowhere", "--resume"], "cannot resume"),

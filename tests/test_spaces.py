@@ -249,3 +249,215 @@ def test_builtin_network_of_any_space_has_the_asked_towers():
     obs = torch.as_tensor(np.stack([plan.layout.pack(plan.observation_space.sample()) for _ in range(3)]))
     logp, ent, v = net.evaluate(obs, net.act(obs))
     assert logp.shape == ent.shape == v.shape == (3,)
+
+
+# ---------------------------------------------------------------------------- the trainer
+def tiny(**kw):
+    from ppobr.ppo import PPOConfig
+
+    base = dict(num_envs=4, num_steps=32, num_minibatches=2, update_epochs=2, total_timesteps=4 * 32 * 3,
+                progress=False, tensorboard=False, vector_env="sync")
+    return PPOConfig(**{**base, **kw})
+
+
+def train(cfg, max_iterations=None, **kw):
+    from ppobr.ppo import PPOTrainer
+
+    tr = PPOTrainer(cfg, **kw)
+    try:
+        rows = tr.train(max_iterations=max_iterations)
+    finally:
+        tr.close()
+    return tr, rows
+
+
+def register(name: str, entry: type) -> str:
+    if name not in gym.registry:
+        gym.register(name, entry_point=entry, max_episode_steps=50)
+    return name
+
+
+def test_minigrid_trains_with_obs_keys_and_resumes_exactly(tmp_path):
+    pytest.importorskip("minigrid")
+    import minigrid  # noqa: F401  (registers the envs)
+
+    cfg = tiny(env="MiniGrid-Empty-5x5-v0", obs_keys="image,direction", checkpoint_every=1)
+    full, rows = train(replace_cfg(cfg, run_dir=str(tmp_path / "full")))
+    assert full.cfg.update_path == "autograd" and isinstance(full.net, SpacesActorCritic)
+    assert full.net.encoder.layout.keys == ("direction", "image")
+    assert all(math.isfinite(r["policy_loss"]) and r["entropy"] <= math.log(7) + 1e-6 for r in rows)
+    import json
+
+    assert json.loads((tmp_path / "full" / "config.json").read_text())["update_path"] == "autograd"
+    # 2 iterations, then resume for the third: the packed observations replay and match
+    part, _ = train(replace_cfg(cfg, run_dir=str(tmp_path / "part")), max_iterations=2)
+    resumed, more = train(replace_cfg(cfg, run_dir=str(tmp_path / "part"), resume=True))
+    keys = ("policy_loss", "value_loss", "entropy", "approx_kl", "epsilon")
+    assert len(more) == 1 and all(more[0][k] == rows[2][k] for k in keys)
+
+
+def replace_cfg(cfg, **kw):
+    from dataclasses import replace
+
+    return replace(cfg, **kw)
+
+
+def test_a_text_key_in_the_cli_is_one_line_naming_the_key_and_obs_keys(tmp_path):
+    pytest.importorskip("minigrid")
+    import os
+    import subprocess
+    import sys
+
+    code = ("import sys, minigrid; from ppobr.cli import main; "
+            f"sys.exit(main(['train', '--env', 'MiniGrid-Empty-5x5-v0', '--run-dir', {str(tmp_path / 'r')!r}, "
+            "'--no-progress']))")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         env={**os.environ, "PPOBR_DEBUG": ""})
+    lines = [ln for ln in res.stderr.strip().splitlines() if ln.strip()]
+    assert res.returncode == 2 and len(lines) == 1, res.stderr
+    assert "'mission'" in lines[0] and "--obs-keys direction,image" in lines[0]
+
+
+def test_popgym_discrete_observation_is_one_hot_and_trains():
+    pytest.importorskip("popgym")
+    import popgym  # noqa: F401
+
+    tr, rows = train(tiny(env="popgym-RepeatPreviousEasy-v0"))
+    assert tr.plan.layout.leaves[0].kind == "discrete" and not tr.plan.layout.packed
+    assert tr.plan.layout.store_dtype == np.int64 and len(rows) == 3
+    assert rows[0]["entropy"] == pytest.approx(math.log(4), abs=1e-3)
+
+
+class DictActionEnv(gym.Env):
+    """Box observation, a Dict action of every kind; the env checks each action it gets."""
+
+    action_space = spaces.Dict({"move": spaces.Discrete(3, start=1), "force": spaces.Box(-1, 1, (2,), np.float32),
+                                "bits": spaces.MultiBinary(2), "pick": spaces.MultiDiscrete([2, 3])})
+    observation_space = spaces.Box(-1, 1, (3,), np.float32)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        return self.np_random.uniform(-1, 1, 3).astype(np.float32), {}
+
+    def step(self, action):
+        assert self.action_space.contains(action), action
+        r = float(action["move"] == 2) + float(sum(np.sum(v) for v in action.values()) > 2)
+        return self.np_random.uniform(-1, 1, 3).astype(np.float32), r, False, False, {}
+
+
+class AllDiscreteActionEnv(DictActionEnv):
+    action_space = COMPOSITE
+
+
+def test_dict_actions_reach_the_env_valid_and_phi_uses_the_right_rule():
+    tr, rows = train(tiny(env=register("ppobr-test/DictAction-v0", DictActionEnv), normalize_obs=True))
+    assert tr.plan.actions.composite and tr.plan.actions.action_dims == 1 + 2 + 2 + 2
+    assert tr.max_entropy(np.zeros((1, 1, 3), np.float32)) is None  # a Box factor: the reference rule
+    assert len(rows) == 3 and all(math.isfinite(r["entropy"]) for r in rows)
+    tr2, rows2 = train(tiny(env=register("ppobr-test/AllDiscreteAction-v0", AllDiscreteActionEnv), total_timesteps=128))
+    hand = math.log(2) + math.log(4) + 2 * math.log(2) + math.log(3)
+    assert tr2.max_entropy(np.zeros((1, 1, 3), np.float32)) == pytest.approx(hand, abs=1e-12)
+    assert rows2[0]["epsilon_phi"] == pytest.approx(rows2[0]["entropy"] / hand, rel=1e-6)
+
+
+class HiddenMaskEnv(MaskedEnv):
+    """The same env with no ``action_masks()`` method: nothing masks its actions."""
+
+    action_masks = None
+
+    def __init__(self):
+        super().__init__("env")
+
+
+class ObsMaskEnv(MaskedEnv):
+    def __init__(self):
+        super().__init__("obs")
+
+
+class EnvMaskEnv(MaskedEnv):
+    def __init__(self):
+        super().__init__("env")
+
+
+class EmptyMaskEnv(MaskedEnv):
+    def __init__(self):
+        super().__init__("obs", empty_at=5)
+
+
+@pytest.mark.parametrize("entry, vector_env", [(ObsMaskEnv, "sync"), (EnvMaskEnv, "async")])
+def test_masked_runs_never_take_an_illegal_action_and_phi_counts_legal_actions(entry, vector_env):
+    tr, rows = train(tiny(env=register(f"ppobr-test/{entry.__name__}-v0", entry), total_timesteps=4 * 32 * 4,
+                          vector_env=vector_env))  # async: the packed masks travel through shared memory
+    # the env raises on an illegal action: four iterations ran, so none was taken
+    assert len(rows) == 4 and tr.plan.layout.mask_from == ("obs" if entry is ObsMaskEnv else "env")
+    # every state has 2 legal actions of 4: the maximum entropy is log 2, and the near-uniform
+    # initial policy has phi near 1 (it would be 0.5 against log 4)
+    assert tr.max_entropy(tr.next_obs[None]) == pytest.approx(math.log(2), abs=1e-6)
+    assert rows[0]["entropy"] == pytest.approx(math.log(2), abs=1e-3)
+    assert rows[0]["epsilon_phi"] > 0.99
+
+
+def test_without_the_mask_the_same_env_gets_illegal_actions_and_no_legal_action_is_one_error():
+    with pytest.raises(AssertionError, match="illegal action"):
+        train(tiny(env=register("ppobr-test/HiddenMask-v0", HiddenMaskEnv)))
+    with pytest.raises(NoLegalActionError, match="allows no action"):
+        train(tiny(env=register("ppobr-test/EmptyMask-v0", EmptyMaskEnv)))
+
+
+def test_a_user_written_policy_module_trains_through_autograd():
+    pytest.importorskip("minigrid")
+    import minigrid  # noqa: F401
+
+    tr, rows = train(tiny(env="MiniGrid-Empty-5x5-v0", obs_keys="image,direction", total_timesteps=4 * 32 * 2),
+                     policy=TinyPolicy)
+    assert isinstance(tr.net, ModulePolicy) and isinstance(tr.net.module, TinyPolicy)
+    assert tr.cfg.update_path == "autograd" and tr.cfg.policy.endswith(":TinyPolicy")
+    assert len(rows) == 2 and all(math.isfinite(r["policy_loss"]) for r in rows)
+    assert rows[1]["approx_kl"] > 0  # its parameters moved
+
+
+def test_net_arch_and_activation_choose_the_network_and_the_update_path():
+    from ppobr.learners import EagerLearner, StackedLearner
+    from ppobr.ppo import PPOTrainer
+    from ppobr.ppo.networks import MLPActorCritic
+
+    def built(**kw):
+        tr = PPOTrainer(tiny(env="CartPole-v1", **kw))
+        tr.close()
+        return tr
+
+    tr = built(net_arch="pi=32;vf=16,16")
+    assert isinstance(tr.net, MLPActorCritic) and isinstance(tr.learner, StackedLearner)
+    assert [m.out_features for m in tr.net.critic if isinstance(m, nn.Linear)] == [16, 16, 1]
+    assert tr.cfg.update_path == "fast"
+    assert built(fast_update=False).cfg.update_path == "stacked"
+    relu = built(activation="relu")
+    assert isinstance(relu.learner, EagerLearner) and relu.cfg.update_path == "autograd"
+    with pytest.raises(ValueError, match="net_arch"):
+        tiny(net_arch="pi=32")
+
+
+def test_blackjack_tuple_observation_trains():
+    tr, rows = train(tiny(env="Blackjack-v1"))
+    assert tr.plan.layout.keys == ("0", "1", "2") and len(rows) == 3
+
+
+def test_evaluate_and_predict_use_the_masks_and_the_packing(tmp_path):
+    from ppobr.ppo.evaluate import evaluate_run, load_policy
+
+    env_id = register("ppobr-test/EnvMaskEnv-v0", EnvMaskEnv)
+    train(tiny(env=env_id, run_dir=str(tmp_path / "m"), total_timesteps=4 * 32 * 2))
+    # the env raises on an illegal action: greedy and sampled evaluation episodes take none
+    assert evaluate_run(str(tmp_path / "m"), episodes=2)["episodes"] == 2
+    assert len(evaluate_run(str(tmp_path / "m"), episodes=2, deterministic=False)["returns"]) == 2
+    pol = load_policy(tmp_path / "m")
+    env = EnvMaskEnv()
+    obs, _ = env.reset(seed=0)
+    for _ in range(8):
+        a = pol.predict(obs, deterministic=False, action_masks=env.action_masks())
+        assert env.action_masks()[a]
+        obs, *_ = env.step(a)
+    train(tiny(env=register("ppobr-test/DictAction-v0", DictActionEnv), run_dir=str(tmp_path / "d"),
+               total_timesteps=128))
+    act = load_policy(tmp_path / "d").predict(np.zeros(3, np.float32))
+    assert DictActionEnv.action_space.contains(act)

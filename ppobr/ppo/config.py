@@ -74,7 +74,25 @@ class PPOConfig(TrainConfig):
     reward_clip: float = 10.0
     """Clip scaled rewards to [-reward_clip, reward_clip]."""
     hidden_sizes: tuple[int, ...] = (64, 64)
-    """Hidden layers of the MLP actor and critic (separate networks)."""
+    """Hidden layers of the MLP actor and critic (separate networks); --net-arch sets them apart."""
+    net_arch: str | None = None
+    """Hidden layers of the actor (pi) and critic (vf) MLPs: '64,64' for both, or
+    'pi=64,64;vf=256,256'. None: hidden_sizes for both."""
+    activation: Literal["tanh", "relu"] = "tanh"
+    """The MLPs' activation. tanh on a flat Box observation keeps the fast update; relu (and
+    every other network) trains through autograd."""
+    obs_keys: str | None = None
+    """Dict or Tuple observations: the entries the policy sees, comma-separated
+    ('image,direction'); None: all (a Text entry such as MiniGrid's mission must be left out)."""
+    policy: str = "auto"
+    """The network: auto (built from the spaces: MLP, CNN for images, one-hot for discrete
+    observations) or module:function naming a factory (observation_space, action_space) ->
+    torch.nn.Module that follows the protocol of docs/spaces.md. From Python, pass the factory
+    itself: PPOTrainer(config, policy=make_net)."""
+    update_path: Annotated[str | None, tyro.conf.Suppress] = None
+    """(resolved) how the update computes its gradient: fast (the hand-written gradient of the
+    built-in tanh MLP), stacked (the same network through autograd) or autograd (any other
+    network, through its modules); recorded in config.json."""
     sticky_actions: bool = False
     """Atari only: ALE v5's sticky actions (repeat_action_probability 0.25); off matches the
     CleanRL setting behind its Pong figure."""
@@ -133,6 +151,41 @@ class PPOConfig(TrainConfig):
                 raise self._bad(name, "use a finite number > 0")
         if not (len(self.hidden_sizes) >= 1 and all(isinstance(h, int) and h >= 1 for h in self.hidden_sizes)):
             raise self._bad("hidden_sizes", "give one or more positive layer widths")
+        self.arch()
+        if self.activation not in ("tanh", "relu"):
+            raise self._bad("activation", "choose tanh or relu")
+        if self.obs_keys is not None and not all(k.strip() for k in str(self.obs_keys).split(",")):
+            raise self._bad("obs_keys", "give comma-separated key names such as 'image,direction'")
+        if self.policy != "auto" and ":" not in self.policy:
+            raise self._bad("policy", "give auto, or module:function naming a factory "
+                                      "(observation_space, action_space) -> torch.nn.Module")
+
+    def arch(self) -> tuple[tuple[int, ...], tuple[int, ...]]:
+        """(actor, critic) hidden layers, from net_arch ('64,64' or 'pi=64,64;vf=256,256') or
+        hidden_sizes."""
+        if self.net_arch is None:
+            return tuple(self.hidden_sizes), tuple(self.hidden_sizes)
+        if tuple(self.hidden_sizes) != (64, 64):
+            raise self._bad("net_arch", "give net_arch or hidden_sizes, not both")
+        fix = "give widths such as '64,64', or 'pi=64,64;vf=256,256'"
+
+        def widths(text: str) -> tuple[int, ...]:
+            try:
+                out = tuple(int(w) for w in text.split(","))
+            except ValueError:
+                raise self._bad("net_arch", fix) from None
+            if not out or min(out) < 1:
+                raise self._bad("net_arch", fix)
+            return out
+
+        text = self.net_arch.replace(" ", "")
+        if "=" not in text:
+            both = widths(text)
+            return both, both
+        parts = dict(p.partition("=")[::2] for p in text.split(";") if p)
+        if set(parts) != {"pi", "vf"}:
+            raise self._bad("net_arch", fix)
+        return widths(parts["pi"]), widths(parts["vf"])
 
     def schedule_defaults_for(self, name: str) -> dict[str, Any]:
         from ppobr.schedules import SCHEDULES

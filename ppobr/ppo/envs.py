@@ -11,16 +11,15 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from ppobr.errors import UnsupportedSpaceError
+from ppobr.spaces import SpacePlan, space_plan
+
 __all__ = ["UnknownEnvError", "UnsupportedSpaceError", "check_env_id", "env_family", "make_env",
            "check_spaces", "is_atari"]
 
 
 class UnknownEnvError(ValueError):
     """The env id is not registered with Gymnasium."""
-
-
-class UnsupportedSpaceError(ValueError):
-    """The observation or action space is one the trainer cannot handle."""
 
 
 def is_atari(env_id: str) -> bool:
@@ -65,19 +64,14 @@ def env_family(env_id: str, action_space: spaces.Space | None = None) -> str:
     return "mujoco" if continuous else "classic"
 
 
-def check_spaces(obs_space: spaces.Space, act_space: spaces.Space, env_id: str) -> None:
-    if not isinstance(act_space, (spaces.Discrete, spaces.Box)):
-        raise UnsupportedSpaceError(
-            f"{env_id}: action space {act_space} is not supported; ppobr's PPO handles "
-            "Discrete and Box actions (wrap the env to flatten or discretise it)"
-        )
-    if isinstance(act_space, spaces.Box) and len(act_space.shape) != 1:
-        raise UnsupportedSpaceError(f"{env_id}: Box actions must be 1-D, got shape {act_space.shape}")
-    if not isinstance(obs_space, spaces.Box):
-        raise UnsupportedSpaceError(
-            f"{env_id}: observation space {obs_space} is not supported; ppobr's PPO needs a Box "
-            "observation (use gymnasium.wrappers.FlattenObservation for Dict/Tuple/Discrete)"
-        )
+def check_spaces(obs_space: spaces.Space, act_space: spaces.Space, env_id: str, obs_keys: str | None = None,
+                 env: Any = None) -> SpacePlan:
+    """What the trainer builds from the env's spaces (:func:`ppobr.spaces.space_plan`; ``env``:
+    the probe, to find an ``action_masks()`` method), or one line naming what cannot be built."""
+    try:
+        return space_plan(obs_space, act_space, obs_keys, env)
+    except UnsupportedSpaceError as exc:
+        raise UnsupportedSpaceError(f"{env_id}: {exc}") from None
 
 
 class FireOnReset(gym.Wrapper):

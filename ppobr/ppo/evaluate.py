@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -14,8 +15,9 @@ from ppobr.checkpoint import CheckpointError, load_checkpoint, upgrade_checkpoin
 from ppobr.devices import resolve_device
 from ppobr.normalize import ObsNormalizer
 from ppobr.ppo.config import PPOConfig
-from ppobr.ppo.envs import is_atari, make_env
-from ppobr.ppo.networks import build_actor_critic
+from ppobr.ppo.envs import check_spaces, is_atari, make_env
+from ppobr.ppo.networks import build_network, load_policy_factory
+from ppobr.spaces import SpacePlan
 
 __all__ = ["Policy", "load_policy", "evaluate_run"]
 
@@ -24,15 +26,20 @@ class Policy:
     """A trained actor: ``predict(obs)`` maps raw env observations to env actions."""
 
     def __init__(self, net: torch.nn.Module, config: PPOConfig, obs_space: spaces.Box,
-                 action_space: spaces.Space, obs_norm: ObsNormalizer | None) -> None:
+                 action_space: spaces.Space, obs_norm: ObsNormalizer | None, plan: SpacePlan | None = None) -> None:
         self.net = net.eval()
+        self.plan = plan
+        """What the spaces built (:class:`ppobr.spaces.SpacePlan`); None: a flat Box observation."""
         self.config = config
         self.observation_space = obs_space
         self.action_space = action_space
         self.obs_norm = obs_norm
 
-    def predict(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
-        """Action(s) for one observation or a batch; Box actions are clipped to the bounds."""
+    def predict(self, obs: Any, deterministic: bool = True, action_masks: Any = None) -> Any:
+        """Action(s) for one observation or a batch; Box actions are clipped to the bounds. An
+        env whose mask comes from its ``action_masks()`` method passes it as ``action_masks``."""
+        if self.plan is not None and not self.plan.builtin_mlp and not is_atari(self.config.env):
+            return self._predict_stored(obs, deterministic, action_masks)
         obs = np.asarray(obs)
         single = obs.shape == self.observation_space.shape
         batch = obs[None] if single else obs
@@ -47,15 +54,45 @@ class Policy:
             act = np.clip(act, self.action_space.low, self.action_space.high)
         return act[0] if single else act
 
+    def _predict_stored(self, obs: Any, deterministic: bool, action_masks: Any) -> Any:
+        """``predict`` for any other space: a raw observation (a dict, a tuple, an index) is
+        packed as the training envs' wrapper packs it, and gets the env's own action; an
+        already packed one (the wrapped env of :func:`evaluate_policy`) gets the stored action."""
+        layout, dist = self.plan.layout, self.plan.actions
+        packed = isinstance(obs, np.ndarray) and layout.packed and obs.shape[-1:] == layout.store_shape
+        if packed or not layout.packed:
+            arr = np.asarray(obs)
+            single = arr.shape == layout.store_shape
+            batch = arr[None] if single else arr
+        else:
+            single, batch = True, layout.pack(obs, action_masks)[None]
+        batch = np.array(batch, layout.store_dtype, copy=True)
+        if self.obs_norm is not None:
+            flat = batch.reshape(len(batch), -1)
+            cols = layout.continuous_columns
+            flat[:, cols] = self.obs_norm(flat[:, cols])
+        dev = next(self.net.parameters()).device
+        with torch.no_grad():
+            act = self.net.act(torch.from_numpy(batch).to(dev), deterministic).cpu().numpy()
+        if dist.composite and packed:  # the wrapped env takes the stored action
+            return act[0] if single else act
+        if dist.composite:
+            return dist.env_action(act[0]) if single else [dist.env_action(a) for a in act]
+        act = dist.env_actions(act)
+        return act[0] if single else act
+
 
 def _checkpoint_path(path: str | os.PathLike[str]) -> Path:
     p = Path(path)
     return p / "checkpoints" / "latest.pt" if p.is_dir() else p
 
 
-def load_policy(path: str | os.PathLike[str], device: str = "auto") -> Policy:
+def load_policy(path: str | os.PathLike[str], device: str = "auto",
+                policy: Callable[..., torch.nn.Module] | None = None) -> Policy:
     """Load the policy from a run directory or a checkpoint file, onto ``device`` (a checkpoint
-    holds CPU tensors, so any device works; ``auto``: the CPU, fastest one step at a time)."""
+    holds CPU tensors, so any device works; ``auto``: the CPU, fastest one step at a time);
+    ``policy``: the ``policy=`` network factory of a run whose factory has no importable path
+    (docs/spaces.md)."""
     ckpt_path = _checkpoint_path(path)
     ckpt = upgrade_checkpoint(load_checkpoint(ckpt_path))
     if ckpt.get("kind") != "ppo":
@@ -63,17 +100,24 @@ def load_policy(path: str | os.PathLike[str], device: str = "auto") -> Policy:
     cfg = PPOConfig.from_dict(ckpt["config"])
     env = make_env(cfg.env, cfg.env_kwargs_dict(), sticky_actions=cfg.sticky_actions)
     obs_space, act_space = env.observation_space, env.action_space
-    env.close()
-    net = build_actor_critic(obs_space, act_space, atari=is_atari(cfg.env), hidden=tuple(cfg.hidden_sizes))
+    try:
+        plan = check_spaces(obs_space, act_space, cfg.env, cfg.obs_keys, env)
+    finally:
+        env.close()
+    pi, vf = cfg.arch()
+    factory = policy or (load_policy_factory(cfg.policy) if cfg.policy != "auto" else None)
+    net = build_network(plan, atari=is_atari(cfg.env), pi=pi, vf=vf, activation=cfg.activation, policy=factory,
+                        policy_name=cfg.policy)
     try:
         net.load_state_dict(ckpt["model"])
     except RuntimeError as exc:
         raise CheckpointError(f"{ckpt_path}: network weights do not fit ({str(exc).splitlines()[0]})") from None
     obs_norm = None
     if ckpt["extra"].get("obs_norm"):
-        obs_norm = ObsNormalizer(obs_space.shape, cfg.obs_clip)
+        obs_norm = ObsNormalizer(obs_space.shape if plan.layout.is_flat else (len(plan.layout.continuous_columns),),
+                                 cfg.obs_clip)
         obs_norm.load_state_dict(ckpt["extra"]["obs_norm"])
-    return Policy(net.to(resolve_device(device, wants_accelerator=False)), cfg, obs_space, act_space, obs_norm)
+    return Policy(net.to(resolve_device(device, wants_accelerator=False)), cfg, obs_space, act_space, obs_norm, plan)
 
 
 def evaluate_policy(policy: Policy, episodes: int, seed: int, deterministic: bool = True,
@@ -81,6 +125,8 @@ def evaluate_policy(policy: Policy, episodes: int, seed: int, deterministic: boo
     cfg = policy.config
     env = make_env(cfg.env, cfg.env_kwargs_dict(), render_mode="rgb_array" if video else None,
                    sticky_actions=cfg.sticky_actions)
+    if policy.plan is not None and policy.plan.layout.packed:
+        env = policy.plan.wrap(env)  # packed observations with their masks, as in training
     if video:
         from gymnasium.wrappers import RecordVideo
 

@@ -38,7 +38,7 @@ from ppobr.spaces.policy import init_linear as _layer
 from ppobr.spaces.policy import mlp
 
 __all__ = ["MLPActorCritic", "NatureCNNActorCritic", "build_actor_critic", "NumpyStackedPolicy", "stackable",
-           "load_policy_factory", "build_network"]
+           "load_policy_factory", "build_network", "policy_path"]
 
 
 class _Heads:
@@ -255,6 +255,11 @@ def build_network(plan: SpacePlan, *, atari: bool, pi: tuple[int, ...], vf: tupl
         return (builtin or build_actor_critic)(plan.observation_space, plan.action_space, atari=atari, hidden=pi,
                                                **extra)
     return SpacesActorCritic(plan.layout, plan.actions, pi, vf, activation)
+
+
+def policy_path(factory: Callable[..., nn.Module]) -> str:
+    """The ``module:name`` path config.json records for a ``policy=`` factory."""
+    return f"{getattr(factory, '__module__', '?')}:{getattr(factory, '__qualname__', type(factory).__qualname__)}"
 
 
 def load_policy_factory(path: str) -> Callable[..., nn.Module]:

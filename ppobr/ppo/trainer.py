@@ -10,10 +10,10 @@ log, checkpoint.
 
 from __future__ import annotations
 
-import math
 import os
 import random
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from typing import Any
 
@@ -26,16 +26,25 @@ from ppobr.config import RESUME_IGNORED as _SHARED_IGNORED
 from ppobr.devices import resolve_device
 from ppobr.engine import LossSettings, MemberUpdate, explained_variance, update_members
 from ppobr.errors import TrainingDivergedError
+from ppobr.fast import covers as fast_covers
 from ppobr.functional import upper_threshold
 from ppobr.gae import compute_gae
 from ppobr.learners import EagerLearner, StackedLearner, compiled
 from ppobr.normalize import ObsNormalizer, RewardScaler
 from ppobr.ppo.config import PPOConfig
 from ppobr.ppo.envs import check_env_id, check_spaces, env_family, is_atari, make_env
-from ppobr.ppo.networks import NumpyStackedPolicy, build_actor_critic, stackable
+from ppobr.ppo.networks import (
+    NumpyStackedPolicy,
+    build_actor_critic,
+    build_network,
+    load_policy_factory,
+    policy_path,
+    stackable,
+)
 from ppobr.ppo.vector import make_vector_env
 from ppobr.runlog import RunExistsError
 from ppobr.schedules import EpsilonSchedule, TrainingSignals, as_schedule, thresholds
+from ppobr.spaces import SpacePlan
 
 __all__ = ["PPOTrainer", "TrainingDivergedError", "RunExistsError"]
 
@@ -74,14 +83,20 @@ class IterationWork:
 
 def resolve_config(config: PPOConfig) -> PPOConfig:
     """Fill presets from the env's family (probing the env's spaces once) and validate."""
+    return resolve_plan(config)[0]
+
+
+def resolve_plan(config: PPOConfig) -> tuple[PPOConfig, SpacePlan]:
+    """:func:`resolve_config`, and what the spaces build (:class:`ppobr.spaces.SpacePlan`, read
+    from the probe env)."""
     check_env_id(config.env)
     probe = make_env(config.env, config.env_kwargs_dict())
     try:
-        check_spaces(probe.observation_space, probe.action_space, config.env)
+        plan = check_spaces(probe.observation_space, probe.action_space, config.env, config.obs_keys, probe)
         family = config.preset if config.preset != "auto" else env_family(config.env, probe.action_space)
     finally:
         probe.close()
-    return config.resolved(family)
+    return config.resolved(family), plan
 
 
 class PPOTrainer(BaseTrainer):
@@ -90,14 +105,21 @@ class PPOTrainer(BaseTrainer):
     kind = "ppo"
     # sync and async step the same envs and resume exactly on each other; envpool starts fresh
     # episodes, with a warning; the fast update and autograd agree to float rounding
-    resume_ignored = _SHARED_IGNORED + ("vector_env", "fast_update", "population_processes")
+    resume_ignored = _SHARED_IGNORED + ("vector_env", "fast_update", "population_processes", "update_path")
 
     def __init__(self, config: PPOConfig, schedule: float | EpsilonSchedule | None = None, *,
+                 policy: Callable[..., torch.nn.Module] | None = None,
                  _learner: str = "own") -> None:
         if config.seeds:
             raise ValueError("seeds is for a population: train it with ppobr.ppo.PPOPopulation "
                              "(or ppobr train --seeds ...); one PPOTrainer trains one seed")
-        self.cfg = resolve_config(config)
+        # policy: a factory (observation_space, action_space) -> nn.Module (docs/spaces.md);
+        # config.json records its path, from which --resume and evaluate rebuild it
+        self.policy_factory = policy if policy is not None else \
+            load_policy_factory(config.policy) if config.policy != "auto" else None
+        if policy is not None:
+            config = replace(config, policy=policy_path(policy))
+        self.cfg, self.plan = resolve_plan(config)
         self.open_run()
         cfg = self.cfg
         torch.set_num_threads(cfg.torch_threads)
@@ -116,7 +138,8 @@ class PPOTrainer(BaseTrainer):
             kind = "async" if _learner == "deferred" and (os.cpu_count() or 1) > 1 else "sync"
             self.cfg = cfg = replace(cfg, vector_env=kind)
         self.pool = make_vector_env(cfg.vector_env, cfg.env, cfg.num_envs, cfg.seed,
-                                    cfg.env_kwargs_dict(), sticky_actions=cfg.sticky_actions)
+                                    cfg.env_kwargs_dict(), sticky_actions=cfg.sticky_actions,
+                                    wrap=self.plan.wrap if self.plan.wrapped else None)
         try:
             self._init_after_pool(cfg, _learner)
         except BaseException:
@@ -126,13 +149,17 @@ class PPOTrainer(BaseTrainer):
     def _init_after_pool(self, cfg: PPOConfig, learner: str) -> None:
         self.obs_space: spaces.Box = self.pool.single_observation_space
         self.act_space = self.pool.single_action_space
-        self.discrete = isinstance(self.act_space, spaces.Discrete)
-        self.model = self.net = build_actor_critic(self.obs_space, self.act_space, atari=self.atari,
-                                                   hidden=tuple(cfg.hidden_sizes))
+        layout, pi, vf = self.plan.layout, *cfg.arch()
+        self.model = self.net = build_network(self.plan, atari=self.atari, pi=pi, vf=vf, activation=cfg.activation,
+                                              policy=self.policy_factory, policy_name=cfg.policy,
+                                              builtin=build_actor_critic)
         # a population resolves the device for all its members when it attaches them
-        self.device = torch.device(resolve_device(cfg.device, wants_accelerator=self.atari)) \
+        self.device = torch.device(resolve_device(cfg.device, wants_accelerator=self.atari or layout.has_image)) \
             if learner == "own" else torch.device("cpu")
-        self.obs_norm = ObsNormalizer(self.obs_space.shape, cfg.obs_clip) if cfg.normalize_obs else None
+        # normalisation applies to the continuous entries only (not images, one-hots, bits, masks)
+        self.obs_columns = layout.continuous_columns
+        self.obs_norm = ObsNormalizer(self.obs_space.shape if layout.is_flat else (len(self.obs_columns),),
+                                      cfg.obs_clip) if cfg.normalize_obs and len(self.obs_columns) else None
         self.reward_scaler = RewardScaler(cfg.num_envs, cfg.gamma, cfg.reward_clip) if cfg.normalize_reward else None
         self._init_counters()
         self.next_obs = self._prep_obs(self.pool.reset(), update=True)
@@ -148,7 +175,10 @@ class PPOTrainer(BaseTrainer):
         (a population of one when None); the Atari CNN trains eagerly with ``torch.optim.Adam``."""
         if learner is not None:
             self.device = learner.net.flat.device
-        self.cfg = replace(self.cfg, device=str(self.device))  # config.json records the resolved device
+        path = ("fast" if self.cfg.fast_update and fast_covers(self.objective) else "stacked") \
+            if stackable(self.net) else "autograd"
+        # config.json records the resolved device and which update path the run takes
+        self.cfg = replace(self.cfg, device=str(self.device), update_path=path)
         if stackable(self.net):
             self.learner = StackedLearner([self.net], self.cfg.learning_rate, fast=self.cfg.fast_update,
                                           device=self.device, compile=self.cfg.compile) if learner is None else learner
@@ -157,8 +187,8 @@ class PPOTrainer(BaseTrainer):
             self.optimizer.param_groups[0]["lr"] = self.cfg.learning_rate
         else:
             if learner is not None:
-                raise ValueError("populations need ppobr's tanh MLP policies; the Atari CNN (or another "
-                                 "network) trains one run per process")
+                raise ValueError("populations need ppobr's tanh MLP on a flat Box observation; this network "
+                                 f"({type(self.net).__name__}) trains one run per process")
             self.net.to(self.device)
             self.optimizer = torch.optim.Adam(self.net.parameters(), lr=self.cfg.learning_rate, eps=1e-5)
             evaluate = compiled(self.net.evaluate) if self.cfg.compile else self.net.evaluate
@@ -193,17 +223,32 @@ class PPOTrainer(BaseTrainer):
     def _prep_obs(self, obs: np.ndarray, update: bool = False) -> np.ndarray:
         if self.atari:
             return obs  # uint8 frames; the CNN scales them
+        if not self.plan.layout.is_flat:
+            return self._prep_stored(obs, update)
         if not np.isfinite(obs).all():
             raise self.diverged(f"{self.cfg.env} returned a non-finite observation")
         if self.obs_norm is not None:
             return self.obs_norm(obs, update=update)
         return obs.astype(np.float32)
 
+    def _prep_stored(self, obs: np.ndarray, update: bool) -> np.ndarray:
+        """Observations of any other space in their stored form (:class:`ppobr.spaces.ObsLayout`;
+        packed with the action mask by the envs' wrapper): masks checked (``update``: the
+        observations the policy acts on next), continuous columns normalised."""
+        if update:
+            self.plan.check_masks(obs)
+        out = np.array(obs, self.plan.layout.store_dtype, copy=self.obs_norm is not None)
+        if out.dtype == np.float32 and not np.isfinite(out).all():
+            raise self.diverged(f"{self.cfg.env} returned a non-finite observation")
+        if self.obs_norm is not None:
+            flat = out.reshape(len(out), -1)
+            flat[:, self.obs_columns] = self.obs_norm(flat[:, self.obs_columns], update=update)
+        return out
+
     def _env_actions(self, actions: np.ndarray) -> np.ndarray:
-        if self.discrete:
-            return actions
-        # the env gets the clipped action; the buffer keeps the sampled one (its log-prob)
-        return np.minimum(np.maximum(actions, self.act_space.low), self.act_space.high)
+        # a Dict / Tuple action goes to the envs' wrapper as it is stored; otherwise the env gets
+        # the clipped (Box) or shifted (start) action, and the buffer keeps the sampled one
+        return actions if self.plan.actions.composite else self.plan.actions.env_actions(actions)
 
     # ---- rollout ---------------------------------------------------------------------
     def collect(self) -> tuple[Rollout, list[tuple[float, int]]]:
@@ -231,10 +276,10 @@ class PPOTrainer(BaseTrainer):
     def rollout_begin(self) -> tuple[Rollout, list[tuple[float, int]], list[float]]:
         cfg = self.cfg
         T, N = cfg.num_steps, cfg.num_envs
-        act_shape = () if self.discrete else self.act_space.shape
+        layout, dist = self.plan.layout, self.plan.actions
         buf = Rollout(
-            obs=np.zeros((T, N, *self.obs_space.shape), np.uint8 if self.atari else np.float32),
-            actions=np.zeros((T, N, *act_shape), np.int64 if self.discrete else np.float32),
+            obs=np.zeros((T, N, *layout.store_shape), layout.store_dtype),
+            actions=np.zeros((T, N, *dist.store_shape), dist.store_dtype),
             logprobs=np.zeros((T, N), np.float32),
             values=np.zeros((T, N), np.float32),
             rewards=np.zeros((T, N), np.float32),
@@ -324,8 +369,8 @@ class PPOTrainer(BaseTrainer):
             iteration=self.iteration,
             progress=self.iteration / cfg.num_iterations,
             entropy=mean_entropy,
-            max_entropy=math.log(self.act_space.n) if self.discrete else None,
-            action_dims=1 if self.discrete else int(np.prod(self.act_space.shape)),
+            max_entropy=self.max_entropy(buf.obs),
+            action_dims=self.plan.actions.action_dims,
             episode_returns=tuple(r for r, _ in episodes),
             approx_kl=self.last_diag.get("approx_kl"),
             clip_fraction=self.last_diag.get("clip_fraction"),
@@ -334,7 +379,7 @@ class PPOTrainer(BaseTrainer):
                                buf.truncated, cfg.gamma, cfg.gae_lambda)
         B = cfg.batch_size
         batch = {
-            "obs": self.to_device(buf.obs.reshape(B, *self.obs_space.shape)),
+            "obs": self.to_device(buf.obs.reshape(B, *buf.obs.shape[2:])),
             "act": self.to_device(buf.actions.reshape(B, *buf.actions.shape[2:])),
             "logp": self.to_device(buf.logprobs.reshape(B)),
             "value": self.to_device(buf.values.reshape(B)),
@@ -345,6 +390,16 @@ class PPOTrainer(BaseTrainer):
         return IterationWork(t0=t0, prepare_s=time.perf_counter() - t0, buf=buf, episodes=episodes,
                              mean_entropy=mean_entropy, method_s=method_s, epsilon=low, epsilon_high=high,
                              batch=batch, ret=ret)
+
+    def max_entropy(self, obs: np.ndarray) -> float | None:
+        """PPO-BR's entropy normaliser: the sum of the action factors' maximum entropies (None
+        with a Box factor); with an action mask, the mean over these states of the maximum over
+        their legal actions (docs/spaces.md)."""
+        masks = self.plan.layout.masks(obs)
+        if masks is None:
+            return self.plan.actions.max_entropy()
+        per_state = self.plan.actions.max_entropy(torch.from_numpy(masks.reshape(-1, masks.shape[-1])))
+        return None if per_state is None else float(per_state.mean())
 
     def finish(self, work: IterationWork, res: MemberUpdate, update_s: float) -> dict[str, Any]:
         """The iteration after its epochs: KL-PPO's beta step, the counters and the metrics row.
