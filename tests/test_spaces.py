@@ -437,6 +437,37 @@ def test_net_arch_and_activation_choose_the_network_and_the_update_path():
         tiny(net_arch="pi=32")
 
 
+class MixedObsEnv(gym.Env):
+    """A Dict observation with a continuous entry (uint8 counts, not an image) and a Discrete one."""
+
+    observation_space = spaces.Dict({"counts": spaces.Box(0, 200, (2,), np.uint8), "cell": spaces.Discrete(5)})
+    action_space = spaces.Discrete(2)
+
+    def _obs(self):
+        rng = self.np_random
+        return {"counts": rng.integers(100, 200, 2).astype(np.uint8), "cell": int(rng.integers(5))}
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        return self._obs(), {}
+
+    def step(self, action):
+        return self._obs(), float(action), False, False, {}
+
+
+def test_observation_normalisation_touches_continuous_entries_only():
+    from ppobr.ppo import PPOTrainer
+
+    tr = PPOTrainer(tiny(env=register("ppobr-test/MixedObs-v0", MixedObsEnv), normalize_obs=True))
+    tr.close()
+    layout = tr.plan.layout
+    assert layout.keys == ("cell", "counts") and layout.store_dtype == np.float32  # a box column is never uint8
+    assert tr.obs_norm.rms.mean.shape == (2,) and tr.obs_columns.tolist() == [1, 2]
+    cell, counts = tr.next_obs[:, 0], tr.next_obs[:, 1:]
+    assert np.array_equal(cell, np.round(cell)) and cell.min() >= 0 and cell.max() <= 4  # the index, as it is
+    assert np.abs(counts).max() < 5  # normalised: raw counts are 100..199
+
+
 def test_blackjack_tuple_observation_trains():
     tr, rows = train(tiny(env="Blackjack-v1"))
     assert tr.plan.layout.keys == ("0", "1", "2") and len(rows) == 3

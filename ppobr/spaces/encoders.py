@@ -96,13 +96,15 @@ def _kind(space: spaces.Space) -> str | None:
 
 
 def _fits_uint8(space: spaces.Space, kind: str) -> bool:
+    """Whether every value of a leaf is a uint8 as stored. A continuous (box) leaf never is, even
+    a uint8 one: observation normalisation writes floats into its columns."""
     if kind in ("image", "binary"):
         return True
     if kind == "discrete":
         return 0 <= int(space.start) and int(space.start) + int(space.n) <= 256
     if kind == "multi":
         return bool(np.all(space.start >= 0) and np.all(space.start + space.nvec <= 256))
-    return space.dtype == np.uint8
+    return False
 
 
 @dataclass(frozen=True)
