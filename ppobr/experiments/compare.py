@@ -26,6 +26,7 @@ import io
 import json
 import os
 import re
+import sys
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -134,7 +135,8 @@ def add_compare_parser(subparsers: Any) -> argparse.ArgumentParser:
 def compare_main(argv: Sequence[str]) -> int:
     """``ppobr compare ...``."""
     p = _fill_parser(_OneLineParser(prog="ppobr compare", allow_abbrev=False,
-                                    description=__doc__.splitlines()[0],
+                                    description="Train each schedule on every env and seed, then test each "
+                                                "against the first: DIR/report.md (docs/compare.md).",
                                     epilog="Any other ppobr train (or train-marl) flag passes to every run."))
     args, passthrough = p.parse_known_args(list(argv))
     return run_compare(args, passthrough)
@@ -302,9 +304,14 @@ def run_compare(args: argparse.Namespace, passthrough: Sequence[str]) -> int:
     settings["envs"] = list(dict.fromkeys([*settings["envs"], *args.env]))
     settings["schedules"] = list(dict.fromkeys([*settings["schedules"], *args.schedules]))
     (out / SETTINGS_FILE).write_text(json.dumps(settings, indent=2) + "\n")
-    summaries = run_specs(runs, out, jobs=args.jobs or os.cpu_count() or 1, backend=args.backend,
-                          address=args.address, timeout=args.timeout, retry_crashed=args.retry_crashed,
-                          population=args.population)
+    try:
+        summaries = run_specs(runs, out, jobs=args.jobs or os.cpu_count() or 1, backend=args.backend,
+                              address=args.address, timeout=args.timeout, retry_crashed=args.retry_crashed,
+                              population=args.population)
+    except KeyboardInterrupt:
+        print(f"interrupted; run the same command again to go on: finished runs are skipped, the others "
+              f"continue from their last checkpoint ({out})", file=sys.stderr)
+        return 130
     report = build_compare_report(out, [t.name for t in tasks], [(m.name, m.spec) for m in methods],
                                   list(range(1, args.seeds + 1)))
     wanted = {r.run_id for r in runs}
