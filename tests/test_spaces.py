@@ -492,3 +492,22 @@ def test_evaluate_and_predict_use_the_masks_and_the_packing(tmp_path):
                total_timesteps=128))
     act = load_policy(tmp_path / "d").predict(np.zeros(3, np.float32))
     assert DictActionEnv.action_space.contains(act)
+
+
+def test_a_policy_factory_with_a_path_resumes_and_loads_from_config_json(tmp_path):
+    pytest.importorskip("minigrid")
+    import json
+
+    import minigrid  # noqa: F401
+
+    from ppobr.ppo.evaluate import load_policy
+
+    cfg = tiny(env="MiniGrid-Empty-5x5-v0", obs_keys="image,direction", run_dir=str(tmp_path / "r"))
+    train(cfg, max_iterations=1, policy=TinyPolicy)
+    path = json.loads((tmp_path / "r" / "config.json").read_text())["policy"]
+    assert path == f"{TinyPolicy.__module__}:TinyPolicy"
+    resumed, rows = train(replace_cfg(cfg, resume=True))  # no policy=: rebuilt from the recorded path
+    assert isinstance(resumed.net.module, TinyPolicy) and [r["iteration"] for r in rows] == [2, 3]
+    assert isinstance(load_policy(tmp_path / "r").net.module, TinyPolicy)
+    with pytest.raises(ValueError, match="policy='nowhere:make'.*pass the factory itself again"):
+        train(replace_cfg(cfg, run_dir=None, policy="nowhere:make"))

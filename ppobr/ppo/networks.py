@@ -15,6 +15,7 @@ It is a fast path of the same computation, tested against the reference
 
 from __future__ import annotations
 
+import dataclasses
 import importlib
 import math
 from collections.abc import Callable
@@ -33,12 +34,14 @@ from ppobr.functional import (
     np_categorical_entropy,
     np_log_softmax,
 )
+from ppobr.runlog import RunDir
 from ppobr.spaces import ModulePolicy, SpacePlan, SpacesActorCritic
 from ppobr.spaces.policy import init_linear as _layer
 from ppobr.spaces.policy import mlp
 
 __all__ = ["MLPActorCritic", "NatureCNNActorCritic", "build_actor_critic", "NumpyStackedPolicy", "stackable",
-           "load_policy_factory", "build_network", "policy_path"]
+           "load_policy_factory", "build_network", "policy_path",
+           "recorded_policy"]
 
 
 class _Heads:
@@ -260,6 +263,16 @@ def build_network(plan: SpacePlan, *, atari: bool, pi: tuple[int, ...], vf: tupl
 def policy_path(factory: Callable[..., nn.Module]) -> str:
     """The ``module:name`` path config.json records for a ``policy=`` factory."""
     return f"{getattr(factory, '__module__', '?')}:{getattr(factory, '__qualname__', type(factory).__qualname__)}"
+
+
+def recorded_policy(config: Any) -> Any:
+    """``config`` with the network its run was trained with: on ``resume`` with ``policy`` left
+    at auto, the ``policy`` the run's config.json recorded (a factory's path, say)."""
+    if not (config.resume and config.run_dir and config.policy == "auto"):
+        return config
+    run = RunDir(config.run_dir)
+    saved = run.read_config().get("policy", "auto") if run.config_path.is_file() else "auto"
+    return dataclasses.replace(config, policy=saved)
 
 
 def load_policy_factory(path: str) -> Callable[..., nn.Module]:

@@ -39,6 +39,7 @@ from ppobr.ppo.networks import (
     build_network,
     load_policy_factory,
     policy_path,
+    recorded_policy,
     stackable,
 )
 from ppobr.ppo.vector import make_vector_env
@@ -115,10 +116,9 @@ class PPOTrainer(BaseTrainer):
                              "(or ppobr train --seeds ...); one PPOTrainer trains one seed")
         # policy: a factory (observation_space, action_space) -> nn.Module (docs/spaces.md);
         # config.json records its path, from which --resume and evaluate rebuild it
+        config = replace(config, policy=policy_path(policy)) if policy is not None else recorded_policy(config)
         self.policy_factory = policy if policy is not None else \
             load_policy_factory(config.policy) if config.policy != "auto" else None
-        if policy is not None:
-            config = replace(config, policy=policy_path(policy))
         self.cfg, self.plan = resolve_plan(config)
         self.open_run()
         cfg = self.cfg

@@ -220,7 +220,7 @@ class ActionDistribution:
         const = sum(f.head.stop - f.head.start for f in self.factors if f.kind == "bernoulli") * LOG_2
         if mask is None:
             return sum(math.log(n) for f in self.factors for n in f.blocks) + const
-        total = torch.full(mask.shape[:-1], const)
+        total = torch.full(mask.shape[:-1], const, device=mask.device)
         start = 0
         for n in (n for f in self.factors for n in f.blocks):
             total = total + masked_max_entropy(mask[..., start:start + n])
