@@ -511,3 +511,32 @@ def test_a_policy_factory_with_a_path_resumes_and_loads_from_config_json(tmp_pat
     assert isinstance(load_policy(tmp_path / "r").net.module, TinyPolicy)
     with pytest.raises(ValueError, match="policy='nowhere:make'.*pass the factory itself again"):
         train(replace_cfg(cfg, run_dir=None, policy="nowhere:make"))
+
+
+class MultiMaskEnv(gym.Env):
+    """MultiDiscrete([3, 2]) actions masked per entry through action_masks(); an illegal one raises."""
+
+    observation_space = spaces.Box(-1, 1, (1,), np.float32)
+    action_space = spaces.MultiDiscrete([3, 2])
+
+    def action_masks(self):
+        return np.array([self.t % 3 != 0, self.t % 3 != 1, self.t % 3 != 2, self.t % 2 == 0, self.t % 2 == 1])
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.t = 0
+        return np.zeros(1, np.float32), {}
+
+    def step(self, action):
+        m = self.action_masks()
+        assert m[action[0]] and m[3 + action[1]], f"illegal action {action} at t={self.t}"
+        self.t += 1
+        return np.full(1, self.t % 3 / 3, np.float32), 0.0, self.t >= 12, False, {}
+
+
+def test_multidiscrete_masks_per_entry_in_the_trainer():
+    tr, rows = train(tiny(env=register("ppobr-test/MultiMask-v0", MultiMaskEnv)))
+    assert len(rows) == 3  # the env raises on an illegal entry: none was taken
+    # every state: 2 legal values of the first entry, 1 of the second
+    assert tr.max_entropy(tr.next_obs[None]) == pytest.approx(math.log(2), abs=1e-6)
+    assert rows[0]["entropy"] == pytest.approx(math.log(2), abs=1e-3)
