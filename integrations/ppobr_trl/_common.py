@@ -5,6 +5,7 @@
 * :func:`clip_sides` — where the low bound, the high bound and dual-clip's floor are the active
   term of the clipped objective (the ``clip_fraction_low|high`` and ``dual_clip_fraction`` logs);
 * :class:`ClipSteps` — those fractions at every optimizer step, filed on- or off-policy;
+* :func:`one_writer_update` — the schedule step on the main process, broadcast to the others;
 * checkpoint helpers for the schedule state (``SCHEDULE_FILE``).
 """
 
@@ -18,10 +19,11 @@ from typing import Any
 import torch
 
 from ppobr.functional import categorical_entropy, clipped_objective, dual_clip_floor_binds
+from ppobr.schedules import TrainingSignals, checked_update
 
 __all__ = ["SCHEDULE_FILE", "NORMALISERS", "TokenEntropyNormaliser", "token_entropy",
            "restore_schedule", "write_schedule", "save_schedule_with_checkpoint", "check_threshold",
-           "clip_sides", "ClipSteps", "CLIP_SIDES", "check_dual_clip"]
+           "clip_sides", "ClipSteps", "CLIP_SIDES", "check_dual_clip", "one_writer_update"]
 
 CLIP_SIDES = ("clip_fraction_low", "clip_fraction_high", "dual_clip_fraction")
 """The names of :func:`clip_sides`' three shares, as logged and as kept per optimizer step."""
@@ -150,6 +152,38 @@ class ClipSteps:
         self.steps.append({"iteration": int(iteration), "step_in_iteration": within,
                            "on_policy": bool(on_policy), **{k: float(v) for k, v in fractions.items()}})
         self._key, self._n = step_key, 1
+
+
+def one_writer_update(trainer: Any, signals: TrainingSignals) -> float:
+    """``checked_update(trainer.schedule, signals)`` with one writer: on several processes the
+    main one updates the schedule, and its state (with the entropy normaliser's) is broadcast and
+    loaded everywhere else, so every process clips with the same thresholds at every step even
+    where its own inputs or arithmetic would differ (a per-process reward, a schedule that is not
+    deterministic). An error on the main process is raised on every process, none left waiting."""
+    acc = trainer.accelerator
+    if acc.num_processes == 1:
+        return checked_update(trainer.schedule, signals)
+    from accelerate.utils import broadcast_object_list
+
+    message: list[Any] = [None]
+    error: Exception | None = None
+    if acc.is_main_process:
+        try:
+            eps = checked_update(trainer.schedule, signals)
+            message = [{"eps": eps, "schedule": trainer.schedule.state_dict(),
+                        "normaliser": trainer.normaliser.state_dict()}]
+        except Exception as exc:  # noqa: BLE001  (re-raised below, after telling the others)
+            error = exc
+            message = [{"error": f"{type(exc).__name__}: {exc}"}]
+    broadcast_object_list(message, from_process=0)
+    if error is not None:
+        raise error
+    if "error" in message[0]:
+        raise RuntimeError(f"the main process's schedule update failed: {message[0]['error']}")
+    if not acc.is_main_process:
+        trainer.schedule.load_state_dict(message[0]["schedule"])
+        trainer.normaliser.load_state_dict(message[0]["normaliser"])
+    return float(message[0]["eps"])
 
 
 def check_threshold(eps: float) -> float:

@@ -71,7 +71,6 @@ from ppobr.schedules import (
     EpsilonSchedule,
     TrainingSignals,
     as_schedule,
-    checked_update,
     thresholds,
 )
 from ppobr_trl._common import (  # noqa: F401  (SCHEDULE_FILE, token_entropy re-exported)
@@ -81,6 +80,7 @@ from ppobr_trl._common import (  # noqa: F401  (SCHEDULE_FILE, token_entropy re-
     TokenEntropyNormaliser,
     check_threshold,
     clip_sides,
+    one_writer_update,
     restore_schedule,
     save_schedule_with_checkpoint,
     token_entropy,
@@ -226,7 +226,7 @@ class GRPOBRTrainer(GRPOTrainer):  # type: ignore[misc,valid-type]
             iteration=self.ppobr_iteration, progress=min(1.0, self.state.global_step / steps),
             entropy=mean_entropy, max_entropy=self._entropy_scale,
             episode_returns=tuple(rewards.float().cpu().tolist()))
-        self._set_scalar(checked_update(self.schedule, signals))
+        self._set_scalar(one_writer_update(self, signals))
         self.ppobr_iteration += 1
         self._pending_update = False
         self.ppobr_seconds += time.perf_counter() - t0

@@ -76,7 +76,6 @@ from ppobr.schedules import (
     EpsilonSchedule,
     TrainingSignals,
     as_schedule,
-    checked_update,
     thresholds,
 )
 from ppobr_trl._common import (
@@ -86,6 +85,7 @@ from ppobr_trl._common import (
     TokenEntropyNormaliser,
     check_dual_clip,
     clip_sides,
+    one_writer_update,
     restore_schedule,
     save_schedule_with_checkpoint,
     token_entropy,
@@ -387,7 +387,7 @@ class PPOBRLoop:
             iteration=self.ppobr_iteration,
             progress=min(1.0, (update - 1) / max(1, self.args.num_total_batches)),
             entropy=mean_entropy, max_entropy=max_entropy, episode_returns=tuple(scores))
-        eps = checked_update(self.schedule, signals)
+        eps = one_writer_update(self, signals)
         self._last_entropy = mean_entropy
         high = thresholds(self.schedule)[1]
         if not self.token_level:
