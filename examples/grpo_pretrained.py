@@ -108,6 +108,10 @@ def main(argv: list[str] | None = None) -> dict:
     hi = [h["epsilon_max"] for h in logs if "epsilon_max" in h]
     off = [h["clip_fraction/off_policy"] for h in logs if "clip_fraction/off_policy" in h]
     on = [h["clip_fraction/on_policy"] for h in logs if "clip_fraction/on_policy" in h]
+    # which bound clipped, off-policy: every optimizer step, whatever logging_steps is
+    steps = [s for s in trainer.clip_steps.steps if not s["on_policy"]]
+    low = [s["clip_fraction_low"] for s in steps]
+    high = [s["clip_fraction_high"] for s in steps]
     correct = [h["rewards/correct_reward/mean"] for h in logs if "rewards/correct_reward/mean" in h]
     tokens = sum(h.get("completions/mean_length", 0.0) * args.prompts * args.generations
                  for h in logs if "completions/mean_length" in h)
@@ -115,7 +119,8 @@ def main(argv: list[str] | None = None) -> dict:
     print(f"threshold ({key}): first {eps[0]:.3f}, min {min(eps):.3f}, max {max(eps):.3f}, last {eps[-1]:.3f}"
           + (f"; per-token range {min(lo):.3f}-{max(hi):.3f}" if lo else ""))
     print(f"clip fraction: off-policy steps {sum(off) / max(1, len(off)):.4f} (mean of {len(off)}), "
-          f"on-policy steps {sum(on) / max(1, len(on)):.4f} (mean of {len(on)})")
+          f"on-policy steps {sum(on) / max(1, len(on)):.4f} (mean of {len(on)}); off-policy low bound "
+          f"{sum(low) / max(1, len(low)):.4f}, high bound {sum(high) / max(1, len(high)):.4f}")
     k = max(1, min(5, len(correct) // 2))
     print(f"training reward (correct), first {k} batches {sum(correct[:k]) / k:.3f}, last {k} "
           f"{sum(correct[-k:]) / k:.3f}; {tokens:.0f} completion tokens generated; "
@@ -132,7 +137,7 @@ def main(argv: list[str] | None = None) -> dict:
     print(f"whole run: {time.time() - t0:.0f} s wall, {time.process_time():.0f} s CPU "
           f"({args.torch_threads} torch thread(s))")
     return {"before": before, "after": after, "train_s": train_s, "tokens": tokens,
-            "clip_off_policy": off, "epsilon": eps}
+            "clip_off_policy": off, "clip_low_off_policy": low, "clip_high_off_policy": high, "epsilon": eps}
 
 
 if __name__ == "__main__":

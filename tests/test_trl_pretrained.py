@@ -327,6 +327,10 @@ def test_grpo_pretrained_example_runs_on_a_local_model(chat_llama, capsys, extra
     text = capsys.readouterr().out
     assert "model: " in text and "held-out exact accuracy: before " in text
     assert 0.0 <= out["after"][0]["exact"] <= 1.0 and len(out["clip_off_policy"]) == 1
+    # the split shares, one per off-policy optimizer step, never above the clip fraction
+    assert len(out["clip_low_off_policy"]) == len(out["clip_high_off_policy"]) == 1
+    assert out["clip_low_off_policy"][0] + out["clip_high_off_policy"][0] == pytest.approx(
+        out["clip_off_policy"][0], abs=1e-6)
 
 
 def test_ppo_pretrained_example_runs_on_a_local_model(chat_llama, capsys):
@@ -337,5 +341,6 @@ def test_ppo_pretrained_example_runs_on_a_local_model(chat_llama, capsys):
             ["--model", str(chat_llama), "--iterations", "1", "--prompts", "2", "--max-tokens", "3",
              "--held-out", "4", *extra])
         text = capsys.readouterr().out
-        assert "held-out exact accuracy: before " in text
+        assert "held-out exact accuracy: before " in text and "low bound " in text
         assert 0.0 <= out["after"][0]["exact"] <= 1.0
+        assert len(out["clip_low_off_policy"]) == len(out["clip_off_policy"]) == 1
