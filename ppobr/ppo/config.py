@@ -23,6 +23,10 @@ VECTOR_ENVS = ("sync", "async", "envpool", "auto")
 """The ``--vector-env`` backends (``ppobr.ppo.vector.make_vector_env`` builds them)."""
 
 
+POLICIES = ("auto", "mlp", "cnn", "lstm")
+"""The built-in networks --policy names (anything else is a module:function factory)."""
+
+
 @dataclass
 class PPOConfig(TrainConfig):
     """PPO / PPO-BR on a Gymnasium environment."""
@@ -86,9 +90,13 @@ class PPOConfig(TrainConfig):
     ('image,direction'); None: all (a Text entry such as MiniGrid's mission must be left out)."""
     policy: str = "auto"
     """The network: auto (built from the spaces: MLP, CNN for images, one-hot for discrete
-    observations) or module:function naming a factory (observation_space, action_space) ->
-    torch.nn.Module that follows the protocol of docs/spaces.md. From Python, pass the factory
+    observations), mlp or cnn (the same, asserting which), lstm (the space's encoder, then an
+    LSTM: memory for partially observed tasks; --lstm-hidden) or module:function naming a
+    factory (observation_space, action_space) -> torch.nn.Module that follows the protocol of
+    docs/spaces.md. From Python, pass the factory
     itself: PPOTrainer(config, policy=make_net)."""
+    lstm_hidden: int = 128
+    """--policy lstm: the LSTM's width (the state of each env copy is h and c of this size)."""
     update_path: Annotated[str | None, tyro.conf.Suppress] = None
     """(resolved) how the update computes its gradient: fast (the hand-written gradient of the
     built-in tanh MLP), stacked (the same network through autograd) or autograd (any other
@@ -156,9 +164,25 @@ class PPOConfig(TrainConfig):
             raise self._bad("activation", "choose tanh or relu")
         if self.obs_keys is not None and not all(k.strip() for k in str(self.obs_keys).split(",")):
             raise self._bad("obs_keys", "give comma-separated key names such as 'image,direction'")
-        if self.policy != "auto" and ":" not in self.policy:
-            raise self._bad("policy", "give auto, or module:function naming a factory "
+        if self.policy not in POLICIES and ":" not in self.policy:
+            raise self._bad("policy", f"give {', '.join(POLICIES)}, or module:function naming a factory "
                                       "(observation_space, action_space) -> torch.nn.Module")
+        if not (isinstance(self.lstm_hidden, int) and not isinstance(self.lstm_hidden, bool) and self.lstm_hidden >= 1):
+            raise self._bad("lstm_hidden", "use an integer >= 1")
+        if self.policy == "lstm":
+            # what a recurrent policy cannot honour, each named
+            if len(self.seeds) > 1:
+                raise self._bad("policy", "--policy lstm trains one run per process; --seeds (a population of "
+                                          "stacked MLPs) cannot take it: run one seed per command")
+            if self.compile:
+                raise self._bad("policy", "--policy lstm cannot honour --compile (the LSTM unrolls step by "
+                                          "step over a rollout); drop --compile")
+            if self.num_envs is not None and self.num_minibatches is not None \
+                    and self.num_envs % self.num_minibatches:
+                raise self._bad("policy", f"with --policy lstm a minibatch is whole env sequences, so "
+                                          f"num_minibatches={self.num_minibatches} must divide "
+                                          f"num_envs={self.num_envs}")
+
 
     def arch(self) -> tuple[tuple[int, ...], tuple[int, ...]]:
         """(actor, critic) hidden layers, from net_arch ('64,64' or 'pi=64,64;vf=256,256') or

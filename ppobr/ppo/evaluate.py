@@ -34,10 +34,32 @@ class Policy:
         self.observation_space = obs_space
         self.action_space = action_space
         self.obs_norm = obs_norm
+        self._state: torch.Tensor | None = None
+        """A recurrent policy's state (``--policy lstm``) between calls of :meth:`predict`."""
 
-    def predict(self, obs: Any, deterministic: bool = True, action_masks: Any = None) -> Any:
+    def reset(self) -> None:
+        """Forget a recurrent policy's state: call it when an episode starts (a new ``reset()``
+        of the env). Nothing to forget for the other networks."""
+        self._state = None
+
+    def _act(self, x: torch.Tensor, deterministic: bool) -> torch.Tensor:
+        if not getattr(self.net, "recurrent", False):
+            return self.net.act(x, deterministic)
+        n = x.shape[0]
+        starts = torch.zeros(n, device=x.device)
+        if self._state is None or self._state.shape[1] != n:  # a new episode: a zero state
+            self._state, starts = self.net.initial_state(n, x.device), torch.ones(n, device=x.device)
+        actions, _, _, _, self._state = self.net.act_value_recurrent(x, self._state, starts, deterministic)
+        return actions
+
+    def predict(self, obs: Any, deterministic: bool = True, action_masks: Any = None,
+                episode_start: bool = False) -> Any:
         """Action(s) for one observation or a batch; Box actions are clipped to the bounds. An
-        env whose mask comes from its ``action_masks()`` method passes it as ``action_masks``."""
+        env whose mask comes from its ``action_masks()`` method passes it as ``action_masks``.
+        A recurrent policy keeps its state from call to call: ``episode_start=True`` (or
+        :meth:`reset`) starts it afresh for an observation that begins an episode."""
+        if episode_start:
+            self.reset()
         if self.plan is not None and not self.plan.builtin_mlp and not is_atari(self.config.env):
             return self._predict_stored(obs, deterministic, action_masks)
         obs = np.asarray(obs)
@@ -49,7 +71,7 @@ class Policy:
             batch = batch.astype(np.float32)
         dev = next(self.net.parameters()).device
         with torch.no_grad():
-            act = self.net.act(torch.from_numpy(np.ascontiguousarray(batch)).to(dev), deterministic).cpu().numpy()
+            act = self._act(torch.from_numpy(np.ascontiguousarray(batch)).to(dev), deterministic).cpu().numpy()
         if isinstance(self.action_space, spaces.Box):
             act = np.clip(act, self.action_space.low, self.action_space.high)
         return act[0] if single else act
@@ -73,7 +95,7 @@ class Policy:
             flat[:, cols] = self.obs_norm(flat[:, cols])
         dev = next(self.net.parameters()).device
         with torch.no_grad():
-            act = self.net.act(torch.from_numpy(batch).to(dev), deterministic).cpu().numpy()
+            act = self._act(torch.from_numpy(batch).to(dev), deterministic).cpu().numpy()
         if dist.composite and packed:  # the wrapped env takes the stored action
             return act[0] if single else act
         if dist.composite:
@@ -105,9 +127,9 @@ def load_policy(path: str | os.PathLike[str], device: str = "auto",
     finally:
         env.close()
     pi, vf = cfg.arch()
-    factory = policy or (load_policy_factory(cfg.policy) if cfg.policy != "auto" else None)
+    factory = policy or (load_policy_factory(cfg.policy) if ":" in cfg.policy else None)
     net = build_network(plan, atari=is_atari(cfg.env), pi=pi, vf=vf, activation=cfg.activation, policy=factory,
-                        policy_name=cfg.policy)
+                        policy_name=cfg.policy, lstm_hidden=cfg.lstm_hidden)
     try:
         net.load_state_dict(ckpt["model"])
     except RuntimeError as exc:
@@ -135,6 +157,7 @@ def evaluate_policy(policy: Policy, episodes: int, seed: int, deterministic: boo
     try:
         for ep in range(episodes):
             obs, _ = env.reset(seed=seed + ep)
+            policy.reset()
             done, total = False, 0.0
             while not done:
                 obs, r, term, trunc, info = env.step(policy.predict(obs, deterministic))

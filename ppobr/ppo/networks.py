@@ -246,11 +246,24 @@ def build_actor_critic(obs_space: spaces.Box, action_space: spaces.Space, *, ata
 
 def build_network(plan: SpacePlan, *, atari: bool, pi: tuple[int, ...], vf: tuple[int, ...],
                   activation: str = "tanh", policy: Callable[..., nn.Module] | None = None, policy_name: str = "policy",
-                  builtin: Callable[..., nn.Module] | None = None) -> nn.Module:
+                  builtin: Callable[..., nn.Module] | None = None, lstm_hidden: int = 128) -> nn.Module:
     """A run's network: the user's ``policy`` factory's module (:class:`ppobr.spaces.ModulePolicy`);
     else the built-in one of Atari frames or a flat Box observation with Discrete or 1-D Box
     actions (``builtin``, :func:`build_actor_critic` by default; its tanh MLP is what the fast
     update covers); else :class:`ppobr.spaces.SpacesActorCritic`, built from the spaces."""
+    if policy is not None:
+        return ModulePolicy(policy(plan.observation_space, plan.action_space), plan.layout, plan.actions, policy_name)
+    if policy_name == "lstm":
+        from ppobr.spaces.recurrent import RecurrentActorCritic
+
+        return RecurrentActorCritic(plan.layout, plan.actions, lstm_hidden)
+    has_image = atari or plan.layout.has_image
+    if policy_name == "cnn" and not has_image:
+        raise ValueError("policy='cnn' needs an image observation (a uint8 HxWxC or CxHxW Box); this env has "
+                         "none: use --policy auto or mlp")
+    if policy_name == "mlp" and has_image:
+        raise ValueError("policy='mlp' was asked for, but the observation holds an image, which auto encodes "
+                         "with a CNN: use --policy auto (or cnn)")
     if policy is not None:
         return ModulePolicy(policy(plan.observation_space, plan.action_space), plan.layout, plan.actions, policy_name)
     if atari or plan.builtin_mlp:

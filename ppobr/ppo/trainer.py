@@ -22,6 +22,7 @@ import torch
 from gymnasium import spaces
 
 from ppobr.base import BaseTrainer
+from ppobr.checkpoint import CheckpointError
 from ppobr.config import RESUME_IGNORED as _SHARED_IGNORED
 from ppobr.devices import resolve_device
 from ppobr.engine import LossSettings, MemberUpdate, explained_variance, update_members
@@ -118,7 +119,7 @@ class PPOTrainer(BaseTrainer):
         # config.json records its path, from which --resume and evaluate rebuild it
         config = replace(config, policy=policy_path(policy)) if policy is not None else recorded_policy(config)
         self.policy_factory = policy if policy is not None else \
-            load_policy_factory(config.policy) if config.policy != "auto" else None
+            load_policy_factory(config.policy) if ":" in config.policy else None
         self.cfg, self.plan = resolve_plan(config)
         self.open_run()
         cfg = self.cfg
@@ -152,7 +153,11 @@ class PPOTrainer(BaseTrainer):
         layout, pi, vf = self.plan.layout, *cfg.arch()
         self.model = self.net = build_network(self.plan, atari=self.atari, pi=pi, vf=vf, activation=cfg.activation,
                                               policy=self.policy_factory, policy_name=cfg.policy,
-                                              builtin=build_actor_critic)
+                                              builtin=build_actor_critic, lstm_hidden=cfg.lstm_hidden)
+        self.recurrent = bool(getattr(self.net, "recurrent", False))
+        if self.recurrent:  # each env copy's LSTM state, and whether its next observation starts an episode
+            self.lstm_state = self.net.initial_state(cfg.num_envs)
+            self.episode_starts = np.ones(cfg.num_envs, bool)
         # a population resolves the device for all its members when it attaches them
         self.device = torch.device(resolve_device(cfg.device, wants_accelerator=self.atari or layout.has_image)) \
             if learner == "own" else torch.device("cpu")
@@ -192,7 +197,12 @@ class PPOTrainer(BaseTrainer):
             self.net.to(self.device)
             self.optimizer = torch.optim.Adam(self.net.parameters(), lr=self.cfg.learning_rate, eps=1e-5)
             evaluate = compiled(self.net.evaluate) if self.cfg.compile else self.net.evaluate
-            self.learner = EagerLearner(lambda mb: evaluate(mb["obs"], mb["act"]), self.optimizer)
+            if self.recurrent:  # a minibatch is whole env sequences: [copies, T, ...]
+                seq = self.net.evaluate_sequences
+                self.learner = EagerLearner(lambda mb: seq(mb["obs"], mb["act"], mb["start"], mb["state"]),
+                                            self.optimizer)
+            else:
+                self.learner = EagerLearner(lambda mb: evaluate(mb["obs"], mb["act"]), self.optimizer)
             if self.cfg.compile:
                 self.act_value = compiled(self.net.act_value)
 
@@ -263,12 +273,19 @@ class PPOTrainer(BaseTrainer):
         for t in range(self.cfg.num_steps):
             if policy is not None:
                 step = policy.step(self.next_obs[None], [self.rng])[0]
+            elif self.recurrent:
+                step = self._recurrent_step(state, t)
             else:
                 with torch.no_grad():
                     a, lp, v, e = self.act_value(self.to_device(self.next_obs))
                 step = (a.cpu().numpy(), lp.cpu().numpy(), v.cpu().numpy(), e.cpu().numpy())
             self.rollout_step(state, t, *step)
-        last = self._value(self.next_obs) if policy is None else policy.value(self.next_obs[None])[0]
+        if self.recurrent:
+            with torch.no_grad():
+                last = self.net.value_recurrent(self.to_device(self.next_obs), self.lstm_state.to(self.device),
+                                                torch.from_numpy(self.episode_starts).to(self.device)).cpu().numpy()
+        else:
+            last = self._value(self.next_obs) if policy is None else policy.value(self.next_obs[None])[0]
         return self.rollout_end(state, last)
 
     # the rollout in three pieces, so that a population can step its members in lockstep with
@@ -287,7 +304,23 @@ class PPOTrainer(BaseTrainer):
             truncated=np.zeros((T, N), bool),
             next_values=np.zeros((T, N), np.float32),
         )
+        if self.recurrent:  # the update replays each copy's sequence from the rollout's initial state
+            buf.starts = np.zeros((T, N), bool)
+            buf.state0 = self.lstm_state.clone()
         return buf, [], [0.0]
+
+    def _recurrent_step(self, state, t: int):
+        """The LSTM policy's rollout step: actions from each copy's state (reset where an
+        episode starts), the state carried to the next step."""
+        buf = state[0]
+        buf.starts[t] = self.episode_starts
+        with torch.no_grad():
+            starts = torch.from_numpy(self.episode_starts).to(self.device)
+            a, lp, v, e, new = self.net.act_value_recurrent(self.to_device(self.next_obs),
+                                                            self.lstm_state.to(self.device), starts)
+        self.lstm_state = new.cpu()
+        return a.cpu().numpy(), lp.cpu().numpy(), v.cpu().numpy(), e.cpu().numpy()
+
 
     def rollout_send(self, actions: np.ndarray) -> None:
         """Start the envs' step with the policy's actions (a population starts every member's,
@@ -305,6 +338,8 @@ class PPOTrainer(BaseTrainer):
             self.rollout_send(actions)
         res = self.pool.step_wait()
         done = res.terminated | res.truncated
+        if self.recurrent:
+            self.episode_starts = done.copy()
         self.next_obs = self._prep_obs(res.obs, update=True)
         rewards = res.rewards
         if not np.isfinite(rewards).all():
@@ -319,7 +354,7 @@ class PPOTrainer(BaseTrainer):
         buf.truncated[t] = res.truncated
         for i, final in res.final_obs.items():
             if res.truncated[i] and not res.terminated[i]:
-                buf.next_values[t, i] = self._value(self._prep_obs(final[None]))[0]
+                buf.next_values[t, i] = self._final_value(self._prep_obs(final[None]), i)
         episodes.extend(res.episodes)
 
     def rollout_end(self, state, last_values: np.ndarray) -> tuple[Rollout, list[tuple[float, int]]]:
@@ -330,6 +365,15 @@ class PPOTrainer(BaseTrainer):
         buf.next_values = np.where(buf.truncated, buf.next_values, nv)
         buf.entropy_sum = entropy_sum[0]
         return buf, episodes
+
+    def _final_value(self, obs: np.ndarray, i: int) -> float:
+        """V of a truncated episode's final observation (copy ``i``): for the LSTM, from the
+        state the episode reached, before the reset."""
+        if not self.recurrent:
+            return float(self._value(obs)[0])
+        with torch.no_grad():
+            return float(self.net.value_recurrent(self.to_device(obs), self.lstm_state[:, i:i + 1].to(self.device),
+                                                  torch.zeros(1, device=self.device))[0])
 
     def _value(self, obs: np.ndarray) -> np.ndarray:
         with torch.no_grad():
@@ -352,6 +396,8 @@ class PPOTrainer(BaseTrainer):
         return torch.tensor([0.0 if w is None else upper_threshold(w.epsilon, w.epsilon_high) for w in works])
 
     def loss_settings(self) -> LossSettings:
+        if self.recurrent:  # a minibatch is num_envs / num_minibatches whole env sequences
+            return LossSettings.from_config(self.cfg, self.cfg.num_envs // self.cfg.num_minibatches)
         return LossSettings.from_config(self.cfg, self.cfg.minibatch_size)
 
     def prepare(self, rollout: tuple[Rollout, list[tuple[float, int]]] | None = None,  # type: ignore[override]
@@ -378,18 +424,38 @@ class PPOTrainer(BaseTrainer):
         adv, ret = compute_gae(buf.rewards, buf.values, buf.next_values, buf.terminated,
                                buf.truncated, cfg.gamma, cfg.gae_lambda)
         B = cfg.batch_size
-        batch = {
-            "obs": self.to_device(buf.obs.reshape(B, *buf.obs.shape[2:])),
-            "act": self.to_device(buf.actions.reshape(B, *buf.actions.shape[2:])),
-            "logp": self.to_device(buf.logprobs.reshape(B)),
-            "value": self.to_device(buf.values.reshape(B)),
-            "adv": self.to_device(adv.reshape(B).astype(np.float32)),
-            "ret": self.to_device(ret.reshape(B).astype(np.float32)),
-        }
+        if self.recurrent:
+            batch = self._sequence_batch(buf, adv, ret)
+        else:
+            batch = {
+                "obs": self.to_device(buf.obs.reshape(B, *buf.obs.shape[2:])),
+                "act": self.to_device(buf.actions.reshape(B, *buf.actions.shape[2:])),
+                "logp": self.to_device(buf.logprobs.reshape(B)),
+                "value": self.to_device(buf.values.reshape(B)),
+                "adv": self.to_device(adv.reshape(B).astype(np.float32)),
+                "ret": self.to_device(ret.reshape(B).astype(np.float32)),
+            }
         low, high = thresholds(self.schedule)
         return IterationWork(t0=t0, prepare_s=time.perf_counter() - t0, buf=buf, episodes=episodes,
                              mean_entropy=mean_entropy, method_s=method_s, epsilon=low, epsilon_high=high,
                              batch=batch, ret=ret)
+
+    def _sequence_batch(self, buf: Rollout, adv: np.ndarray, ret: np.ndarray) -> dict[str, torch.Tensor]:
+        """The batch of a recurrent policy: env copies first, then time (``[N, T, ...]``), with
+        each step's episode-start flag and each copy's state at the rollout's start."""
+        def seq(x: np.ndarray, dtype=None) -> torch.Tensor:
+            x = np.ascontiguousarray(np.swapaxes(x, 0, 1))
+            return self.to_device(x if dtype is None else x.astype(dtype))
+
+        return {"obs": seq(buf.obs), "act": seq(buf.actions), "logp": seq(buf.logprobs), "value": seq(buf.values),
+                "adv": seq(adv, np.float32), "ret": seq(ret, np.float32), "start": seq(buf.starts, np.float32),
+                "state": buf.state0.transpose(0, 1).contiguous().to(self.device)}
+
+    def _evaluate_batch(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        """The batch's log-probs under the current policy (KL-PPO's step after the epochs)."""
+        if self.recurrent:
+            return self.net.evaluate_sequences(batch["obs"], batch["act"], batch["start"], batch["state"])[0]
+        return self.net.evaluate(batch["obs"], batch["act"])[0]
 
     def max_entropy(self, obs: np.ndarray) -> float | None:
         """PPO-BR's entropy normaliser: the sum of the action factors' maximum entropies (None
@@ -409,8 +475,7 @@ class PPOTrainer(BaseTrainer):
         t_finish = time.perf_counter()
         cfg = self.cfg
         diag = dict(res.stats)
-        kl_diag, kl_s = self.kl_step(lambda: self.net.evaluate(work.batch["obs"], work.batch["act"])[0],
-                                     work.batch["logp"])
+        kl_diag, kl_s = self.kl_step(lambda: self._evaluate_batch(work.batch), work.batch["logp"])
         diag.update(kl_diag)
         method_s = work.method_s + kl_s  # KL-PPO's extra forward pass and beta update count as the method's
         episodes = work.episodes
@@ -452,6 +517,9 @@ class PPOTrainer(BaseTrainer):
             "torch_rng": self.torch_rng.get_state(),
             "obs_norm": None if self.obs_norm is None else self.obs_norm.state_dict(),
             "reward_scaler": None if self.reward_scaler is None else self.reward_scaler.state_dict(),
+            # the LSTM's state of each env copy, and which copies start an episode next: resume is exact
+            "lstm_state": self.lstm_state.clone() if self.recurrent else None,
+            "episode_starts": torch.from_numpy(self.episode_starts.copy()) if self.recurrent else None,
             "envs": {
                 "backend": envs["backend"],
                 "steps": int(envs.get("steps", 0)),
@@ -480,6 +548,11 @@ class PPOTrainer(BaseTrainer):
             "slots": [{**s, "actions": s["actions"].numpy()} for s in envs["slots"]],
         })
         self.next_obs = self._prep_obs(raw, update=False)
+        if self.recurrent:
+            if extra.get("lstm_state") is None:
+                raise CheckpointError("the checkpoint has no LSTM state, but this run uses --policy lstm")
+            self.lstm_state = extra["lstm_state"].clone()
+            self.episode_starts = extra["episode_starts"].numpy().astype(bool)
 
     def close(self) -> None:
         self.pool.close()
