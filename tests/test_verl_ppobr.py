@@ -1,0 +1,123 @@
+"""ppobr_verl against verl's own functions (issue 50, item 4): the registered ``ppobr`` loss
+equals ``compute_policy_loss_vanilla`` at a constant threshold (loss, gradient, metrics), and
+the hook's schedule state over steps, through a checkpoint. Needs verl (``.ci/verl`` builds an
+environment with its pins); skipped elsewhere."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+pytest.importorskip("verl")
+
+import ppobr_verl  # noqa: E402
+from ppobr_verl import PPOBRHook, Thresholds  # noqa: E402
+from verl.trainer.ppo.core_algos import compute_policy_loss_vanilla, get_policy_loss_fn  # noqa: E402
+from verl.workers.config.actor import ActorConfig  # noqa: E402
+
+from ppobr.schedules import ClipHigherSchedule, PPOBRSchedule, TokenProbabilitySchedule  # noqa: E402
+
+
+def _batch(seed=0, b=4, t=6):
+    g = torch.Generator().manual_seed(seed)
+    old = -torch.rand(b, t, generator=g) * 3
+    new = (old + torch.randn(b, t, generator=g) * 0.6).requires_grad_(True)  # ratios well past any clip
+    adv = torch.randn(b, t, generator=g)
+    adv[0, 0] = -2.0
+    with torch.no_grad():
+        new[0, 0] = old[0, 0] + math.log(4.0)  # a ratio of 4 on a negative advantage: dual-clip's floor
+    mask = torch.ones(b, t)
+    mask[1, 4:] = 0
+    mask[3, 2:] = 0
+    return old, new, adv, mask
+
+
+def _config(**kw):
+    return ActorConfig(strategy="fsdp", rollout_n=1, ppo_micro_batch_size=2, **kw)
+
+
+def test_the_loss_is_registered_under_its_name():
+    assert get_policy_loss_fn("ppobr") is ppobr_verl.compute_policy_loss_ppobr
+
+
+@pytest.mark.parametrize("mode", ["token-mean", "seq-mean-token-mean", "seq-mean-token-sum"])
+@pytest.mark.parametrize("low, high", [(0.2, None), (0.2, 0.28)])
+@pytest.mark.parametrize("weights", [False, True])
+def test_constant_threshold_equals_verls_vanilla(mode, low, high, weights):
+    config = _config(clip_ratio=low, clip_ratio_low=low, clip_ratio_high=high if high is not None else low)
+    old, new, adv, mask = _batch()
+    w = torch.rand(old.shape, generator=torch.Generator().manual_seed(1)) + 0.5 if weights else None
+    want, want_m = compute_policy_loss_vanilla(old, new, adv, mask, mode, config, w)
+    (g_want,) = torch.autograd.grad(want, new)
+    ppobr_verl.install(Thresholds(low, high))
+    got, got_m = ppobr_verl.compute_policy_loss_ppobr(old, new, adv, mask, mode, config, w)
+    (g_got,) = torch.autograd.grad(got, new)
+    torch.testing.assert_close(got, want, rtol=1e-6, atol=1e-7)
+    torch.testing.assert_close(g_got, g_want, rtol=1e-6, atol=1e-8)
+    for key in ("actor/pg_clipfrac", "actor/ppo_kl", "actor/pg_clipfrac_lower"):
+        assert got_m[key] == pytest.approx(want_m[key], abs=1e-7), key
+    # the batch exercises every part: both clips and the floor
+    assert want_m["actor/pg_clipfrac"] > 0.2 and want_m["actor/pg_clipfrac_lower"] > 0
+    assert got_m["actor/ppobr_clip_fraction_low"] + got_m["actor/ppobr_clip_fraction_high"] == pytest.approx(
+        got_m["actor/pg_clipfrac"], abs=1e-7)
+
+
+def test_another_threshold_gives_another_loss():
+    config = _config(clip_ratio=0.2)
+    old, new, adv, mask = _batch()
+    want, _ = compute_policy_loss_vanilla(old, new, adv, mask, "token-mean", config)
+    ppobr_verl.install({"low": 0.1, "high": 0.1})
+    got, got_m = ppobr_verl.compute_policy_loss_ppobr(old, new, adv, mask, "token-mean", config)
+    assert abs(float(got) - float(want)) > 1e-4 and got_m["actor/ppobr_epsilon_low"] == 0.1
+
+
+def test_per_token_bounds_from_the_old_token_probabilities():
+    rule = TokenProbabilitySchedule()
+    old, new, adv, mask = _batch()
+    ppobr_verl.install(Thresholds(rule.value, getattr(rule, "value_high", None), token_rule=rule))
+    got, _ = ppobr_verl.compute_policy_loss_ppobr(old, new, adv, mask, "token-mean", _config(clip_ratio=0.2))
+    low, high = rule.elementwise_from_logp(old, mask.bool())
+    ratio = torch.exp(torch.clamp(new - old, -20, 20))
+    obj = torch.minimum(ratio * adv, torch.maximum(torch.minimum(ratio, 1 + high), 1 - low) * adv)
+    obj = torch.where((adv < 0) & (3.0 * adv > obj), 3.0 * adv, obj)
+    assert float(got) == pytest.approx(float(-(obj * mask).sum() / mask.sum()), rel=1e-6)
+
+
+def test_no_thresholds_installed_is_an_error(monkeypatch):
+    monkeypatch.setattr(ppobr_verl.loss, "_INSTALLED", None)
+    old, new, adv, mask = _batch()
+    with pytest.raises(RuntimeError, match="install"):
+        ppobr_verl.compute_policy_loss_ppobr(old, new, adv, mask, "token-mean", _config(clip_ratio=0.2))
+
+
+def _signals(i):
+    return {"entropy": 1.2 - 0.05 * i, "rewards": [0.1 * i, 0.2 * i, 0.05], "step": i, "total_steps": 10}
+
+
+def test_the_hook_steps_the_schedule_and_resumes_it(tmp_path):
+    hook = PPOBRHook(PPOBRSchedule(window=2))
+    first = [hook.step(**_signals(i)) for i in range(4)]
+    assert hook.iteration == 4 and len({t["low"] for t in first}) > 1  # the threshold moves
+    assert all(t["low"] == t["high"] for t in first)  # PPO-BR is symmetric
+    folder = hook.save(str(tmp_path / "global_step_4"))
+    rest = [hook.step(**_signals(i)) for i in range(4, 8)]
+
+    resumed = PPOBRHook(PPOBRSchedule(window=2))
+    resumed.load(str(tmp_path / "global_step_4"))
+    assert resumed.iteration == 4 and folder.endswith("ppobr_schedule.json")
+    assert [resumed.step(**_signals(i)) for i in range(4, 8)] == rest  # the same thresholds, continued
+    fresh = PPOBRHook(PPOBRSchedule(window=2))
+    assert [fresh.step(**_signals(i)) for i in range(4, 8)] != rest  # which a fresh schedule does not give
+    with pytest.raises(FileNotFoundError, match="ppobr_schedule.json"):
+        PPOBRHook(0.2).load(str(tmp_path))
+
+
+def test_the_hook_carries_an_asymmetric_rule_to_the_loss():
+    hook = PPOBRHook(ClipHigherSchedule(0.2, 0.28))
+    t = hook.step(**_signals(0))
+    assert t == {"low": pytest.approx(0.2), "high": pytest.approx(0.28)}
+    assert ppobr_verl.install(t) == Thresholds(0.2, 0.28)
+    with pytest.raises(ValueError, match="entropy"):
+        hook.step(entropy=float("nan"), rewards=[], step=1, total_steps=10)
