@@ -9,7 +9,8 @@ Episodes last ``ep_length`` steps, so a return is at most ``ep_length``.
 
 An agent that read the mask since the last step and still takes an illegal action raises
 :class:`IllegalActionError` (``strict``, the default): a masked run that finishes took no
-illegal action. An agent that never reads it (an unmasked run) gets the -1 and goes on.
+illegal action. An agent that never reads it gets the -1 and goes on. ``mask=False`` hides the
+mask (the env then has no ``action_masks()``): the same task for an unmasked agent.
 """
 
 from __future__ import annotations
@@ -30,7 +31,8 @@ class IllegalActionError(RuntimeError):
 class MaskedChoiceEnv(gym.Env):
     metadata: dict[str, Any] = {"render_modes": []}
 
-    def __init__(self, n: int = 10, n_illegal: int = 6, ep_length: int = 20, strict: bool = True) -> None:
+    def __init__(self, n: int = 10, n_illegal: int = 6, ep_length: int = 20, strict: bool = True,
+                 mask: bool = True) -> None:
         if not 0 <= n_illegal < n:
             raise ValueError(f"n_illegal={n_illegal} must be in [0, n) with n={n}: the target stays legal")
         self.n, self.n_illegal, self.ep_length, self.strict = n, n_illegal, ep_length, strict
@@ -40,6 +42,8 @@ class MaskedChoiceEnv(gym.Env):
         self._target = 0
         self._legal = np.ones(n, dtype=bool)
         self._mask_read = False
+        if not mask:
+            self.action_masks = None  # no callable action_masks(): the agent sees no mask
 
     def _draw(self) -> None:
         self._target = int(self.np_random.integers(self.n))

@@ -27,6 +27,14 @@ def test_masked_choice_raises_only_for_an_agent_that_read_the_mask():
     assert reward == 1.0
 
 
+def test_masked_choice_can_hide_its_mask():
+    from ppobr.spaces.masks import mask_source
+
+    env = MaskedChoiceEnv(mask=False)
+    assert mask_source(env.observation_space, env) is None
+    assert mask_source(env.observation_space, MaskedChoiceEnv()) == "env"
+
+
 def test_masked_choice_is_seeded():
     a, b = MaskedChoiceEnv(), MaskedChoiceEnv()
     assert a.reset(seed=3)[0] == b.reset(seed=3)[0]
