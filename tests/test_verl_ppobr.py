@@ -121,3 +121,49 @@ def test_the_hook_carries_an_asymmetric_rule_to_the_loss():
     assert ppobr_verl.install(t) == Thresholds(0.2, 0.28)
     with pytest.raises(ValueError, match="entropy"):
         hook.step(entropy=float("nan"), rewards=[], step=1, total_steps=10)
+
+
+# ---------------------------------------------------------------------------- same-step delivery
+def _dataproto(thresholds):
+    from ppobr_verl.worker import attach
+    from verl import DataProto
+
+    b, t, p = 4, 3, 2
+    batch = DataProto.from_dict(tensors={
+        "input_ids": torch.randint(0, 10, (b, p + t)), "attention_mask": torch.ones(b, p + t, dtype=torch.long),
+        "position_ids": torch.arange(p + t).repeat(b, 1), "responses": torch.randint(0, 10, (b, t)),
+        "response_mask": torch.ones(b, t), "old_log_probs": torch.zeros(b, t), "advantages": torch.zeros(b, t)})
+    return attach(batch, thresholds)
+
+
+def test_each_steps_thresholds_reach_every_worker_mini_batch_with_the_batch():
+    """The driver's path to the workers, with verl's own functions (DataProto.to_tensordict,
+    left_right_2_no_padding, make_iterator, as RayPPOTrainer._update_actor and the worker use
+    them): every mini-batch's loss call installs that step's thresholds."""
+    pytest.importorskip("uvicorn")  # verl.workers imports its rollout server
+    from ppobr_verl.worker import with_thresholds
+    from verl.utils import tensordict_utils as tu
+    from verl.workers.utils.padding import left_right_2_no_padding
+
+    seen = []
+    loss = with_thresholds(lambda config, model_output, data, dp_group=None: seen.append(ppobr_verl.installed()))
+    hook = PPOBRHook(PPOBRSchedule(window=2))
+    sent = []
+    for step in range(3):
+        sent.append(hook.step(**_signals(step)))
+        td = left_right_2_no_padding(_dataproto(sent[-1]).to_tensordict())
+        for mb in tu.make_iterator(td, mini_batch_size=2, epochs=1, seed=0, dataloader_kwargs={"shuffle": True}):
+            loss(config=None, model_output=None, data=mb)
+    assert len(seen) == 6 and len({t["low"] for t in sent}) > 1
+    assert [(t.low, t.high) for t in seen] == [(s["low"], s["high"]) for s in sent for _ in range(2)]
+
+
+def test_importing_the_worker_module_wraps_verls_ppo_loss_once():
+    pytest.importorskip("uvicorn")
+    import ppobr_verl.worker as worker
+    import verl.workers.engine_workers as workers
+
+    assert getattr(workers.ppo_loss, "_ppobr_thresholds", False)
+    before = workers.ppo_loss
+    worker.patch_engine_workers()
+    assert workers.ppo_loss is before  # idempotent: never wrapped twice
