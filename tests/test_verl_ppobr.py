@@ -6,6 +6,7 @@ environment with its pins); skipped elsewhere."""
 from __future__ import annotations
 
 import math
+import os
 
 import pytest
 import torch
@@ -167,3 +168,77 @@ def test_importing_the_worker_module_wraps_verls_ppo_loss_once():
     before = workers.ppo_loss
     worker.patch_engine_workers()
     assert workers.ppo_loss is before  # idempotent: never wrapped twice
+
+
+# ---------------------------------------------------------------------------- the driver loop
+class _VerlLoopStub:
+    """The four RayPPOTrainer methods the mixin changes, as verl's fit() uses them (no Ray, no
+    model): enough to check the order, the signals and the checkpoint round trip."""
+
+    def __init__(self, folder, total_steps=6):
+        from types import SimpleNamespace
+
+        self.config = SimpleNamespace(trainer=SimpleNamespace(default_local_dir=str(folder)))
+        self.global_steps, self.total_training_steps, self.sent = 0, total_steps, []
+
+    def _compute_old_log_prob(self, batch):
+        from verl import DataProto
+
+        b, t = batch.batch["response_mask"].shape
+        ent = torch.full((b, t), 1.0 - 0.1 * self.global_steps)
+        return DataProto.from_dict(tensors={"old_log_probs": torch.zeros(b, t), "entropys": ent}), 0.0
+
+    def _update_actor(self, batch):
+        from verl import DataProto
+
+        self.sent.append(dict(batch.meta_info["ppobr_thresholds"]))
+        return DataProto(meta_info={"metrics": {}})
+
+    def _save_checkpoint(self):
+        os.makedirs(os.path.join(self.config.trainer.default_local_dir, f"global_step_{self.global_steps}"),
+                    exist_ok=True)
+
+    def _load_checkpoint(self):
+        pass
+
+
+def _fit(trainer, steps):
+    from verl import DataProto
+
+    out = []
+    for _ in range(steps):
+        trainer.global_steps += 1
+        batch = DataProto.from_dict(tensors={"response_mask": torch.ones(4, 3),
+                                             "token_level_scores": torch.rand(4, 3) * trainer.global_steps})
+        trainer._compute_old_log_prob(batch)
+        out.append(trainer._update_actor(batch).meta_info["metrics"])
+    return out
+
+
+def test_the_trainer_mixin_steps_once_per_update_and_resumes(tmp_path):
+    pytest.importorskip("uvicorn")
+    from ppobr_verl.trainer import PPOBRTrainerMixin
+
+    class Trainer(PPOBRTrainerMixin, _VerlLoopStub):
+        pass
+
+    torch.manual_seed(0)
+    full = Trainer(tmp_path / "a", ppobr_hook=PPOBRHook(PPOBRSchedule(window=2)))
+    metrics = _fit(full, 3)
+    full._save_checkpoint()
+    assert (tmp_path / "a" / "global_step_3" / "ppobr_schedule.json").is_file()
+    metrics += _fit(full, 3)
+    assert full.ppobr_hook.iteration == 6 and len(full.sent) == 6
+    assert [m["ppobr/epsilon_low"] for m in metrics] == [s["low"] for s in full.sent]
+    assert len({s["low"] for s in full.sent}) > 1
+
+    torch.manual_seed(0)
+    _fit(Trainer(tmp_path / "scratch", ppobr_hook=PPOBRHook(PPOBRSchedule(window=2))), 3)  # same draws as above
+    resumed = Trainer(tmp_path / "a", ppobr_hook=PPOBRHook(PPOBRSchedule(window=2)))
+    resumed.global_steps = 3  # what verl's _load_checkpoint sets from global_step_3
+    resumed._load_checkpoint()
+    assert resumed.ppobr_hook.iteration == 3
+    _fit(resumed, 3)
+    assert resumed.sent == full.sent[3:]  # the same thresholds as the uninterrupted run
+    with pytest.raises(RuntimeError, match="bypass_mode"):
+        resumed._update_actor(None)
