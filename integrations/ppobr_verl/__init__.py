@@ -6,12 +6,13 @@
   or per token from the old token probabilities) installed in the process by :func:`install`.
 * :mod:`ppobr_verl.hook` — :class:`PPOBRHook`, the driver's side: each step it turns the
   actor's token entropy, the rewards and the step into the next thresholds through an
-  ``EpsilonSchedule``, and keeps the schedule state in verl's checkpoint folder.
+  ``EpsilonSchedule``, and keeps the schedule state in verl's checkpoint folder;
+* :mod:`ppobr_verl.worker` — the thresholds travel with the batch to every actor worker
+  (``attach``; the worker wraps verl's ``ppo_loss`` to install them on each call);
+* :mod:`ppobr_verl.trainer` — ``PPOBRTrainerMixin`` for verl's ``RayPPOTrainer``.
 
-Not done yet: carrying the hook's thresholds to the actor workers on the same step inside a
-running verl trainer (verl 0.9.1 hands a policy loss only tensors and the frozen
-``ActorConfig``, so each worker process must call :func:`install` before its update; see
-docs/verl.md), the example launch and an end-to-end run.
+Not done: an end-to-end run (verl 0.9.1 generates only through vLLM, SGLang or TensorRT-LLM
+servers, none of which runs on a CPU-only machine), the GPU example launch; see docs/verl.md.
 
 verl pins ``transformers>=5.5.3,<5.11``: it lives in an environment of its own (``.ci/verl``).
 """
