@@ -48,7 +48,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                         help="one Markdown table: each method vs what it is compared against, over results dirs")
     sm.add_argument("results", nargs="+")
     pk = sub.add_parser("park", help="pack RESULTS' unfinished, checkpointed runs into RESULTS/parked/ "
-                                     "(committed), so a run in a fresh clone resumes them")
+                                     "(ignored by git) and onto the side branch 'parked' (replaced, never "
+                                     "appended to); push it and a run in a fresh clone resumes them")
     pk.add_argument("results")
     sub.add_parser("list", help="suites, tasks and methods")
     args = p.parse_args(list(sys.argv[1:] if argv is None else argv))
@@ -96,7 +97,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             parked = park(args.results)
             for path in parked:
                 print(f"parked {path}")
-            print(f"{len(parked)} unfinished runs parked in {args.results}/parked")
+            print(f"{len(parked)} unfinished runs parked in {args.results}/parked and on the branch "
+                  "'parked' (git push --force origin parked carries them)")
             return 0
         if args.cmd == "report":
             from benchmarks.report import build_report

@@ -10,10 +10,15 @@ Layout::
       summaries/<task>__<method>__seed<k>.json   what a report reads
       configs/<task>__<method>__seed<k>.json     the run's resolved config.json, kept with it
 
-Run directories are not meant to be committed. To carry an unfinished run to another machine or
-a fresh clone, :func:`park` packs each checkpointed run without a summary into
-``RESULTS/parked/<task>__<method>__seed<k>.tar.gz``; the runner unpacks it and resumes from its
-checkpoint, and deletes the archive once the run has finished.
+Run directories are not meant to be committed, and neither are checkpoints: history would keep
+every archive forever. To carry an unfinished run to another machine or a fresh clone,
+:func:`park` packs each checkpointed run without a summary into
+``RESULTS/parked/<task>__<method>__seed<k>.tar.gz`` (ignored by git) and, in a git checkout,
+puts the archives of every results directory on the side branch ``parked``: one commit with no
+parent, *replaced* at each park (:func:`publish_parked`), so main never holds an archive and the
+branch holds only the runs in flight. The runner unpacks an archive from the directory or, in
+a fresh clone, from that branch (``parked`` or ``origin/parked``), resumes from its checkpoint,
+and drops the archive once the run has finished.
 
 A run is anything shaped like :class:`RunLike` (the benchmark suite's ``RunSpec``, compare's
 ``CompareRun``): the runner reads only the attributes the protocol names.
@@ -43,7 +48,8 @@ from ppobr.experiments import stats
 from ppobr.versions import package_versions
 
 __all__ = ["RunLike", "summarize_run", "summary_path", "run_dir_of", "config_path", "keep_config",
-           "machine_info", "cpu_model", "git_commit", "park", "unpark", "parked_path", "siblings",
+           "machine_info", "cpu_model", "git_commit", "park", "unpark", "parked_path", "publish_parked",
+           "fetch_parked", "PARKED_BRANCH", "siblings",
            "existing_manifest", "check_manifest", "ResultsMismatchError", "ParkedRunError"]
 
 
@@ -157,15 +163,16 @@ def run_dir_of(results: Path, spec: RunLike) -> Path:
 
 
 def parked_path(results: Path, spec: RunLike) -> Path:
-    """Where :func:`park` puts the run's unfinished run directory (an archive that is committed)."""
+    """Where :func:`park` puts the run's unfinished run directory (an archive git ignores)."""
     return _parked_file(results, _spec_stem(spec))
 
 
 def park(results: str | os.PathLike[str]) -> list[Path]:
     """Pack every run of ``results`` that has a checkpoint but no finished summary into
     ``results/parked/`` (config, metrics, TensorBoard events, output log and the last
-    checkpoint), so that committing ``results`` carries it to a fresh clone, where ``run``
-    resumes it. Archives of runs that have since finished are removed. Returns the archives
+    checkpoint) and onto the side branch (:func:`publish_parked`), so that pushing that branch
+    carries them to a fresh clone, where ``run`` resumes them; main is never asked to hold an
+    archive. Archives of runs that have since finished are removed. Returns the archives
     written. Safe while the runs train: each archive holds a checkpoint and the metrics up
     to it or beyond (a resume drops the rows written after its checkpoint)."""
     import tarfile
@@ -194,7 +201,76 @@ def park(results: str | os.PathLike[str]) -> list[Path]:
                     tar.addfile(tar.gettarinfo(arcname=str(f.relative_to(run_dir)), fileobj=fh), fh)
         os.replace(tmp, target)
         written.append(target)
+    publish_parked(results)
     return written
+
+
+PARKED_BRANCH = "parked"
+"""The side branch :func:`publish_parked` replaces with the archives of the runs in flight."""
+
+
+def _git(args: list[str], cwd: Path, env: dict[str, str] | None = None, data: bytes | None = None) -> str:
+    out = subprocess.run(["git", *args], cwd=cwd, capture_output=True, input=data, check=True,
+                         env=None if env is None else {**os.environ, **env})
+    return out.stdout.decode().strip()
+
+
+def _repo_root(path: Path) -> Path | None:
+    try:
+        return Path(_git(["rev-parse", "--show-toplevel"], path.resolve()))
+    except (subprocess.CalledProcessError, FileNotFoundError, NotADirectoryError):
+        return None
+
+
+def publish_parked(results: Path, branch: str = PARKED_BRANCH) -> str | None:
+    """Replace ``branch`` with one parentless commit holding every parked archive of the
+    repository: those of ``results`` as they are on disk now (a finished run's archive is
+    gone), those of other results directories as the branch held them. Returns the commit, or
+    None outside a git checkout. Push it with ``git push --force origin parked``."""
+    import tempfile
+
+    root = _repo_root(results)
+    if root is None:
+        return None
+    here = (results.resolve() / "parked").relative_to(root).as_posix()
+    with tempfile.TemporaryDirectory() as tmp:
+        env = {"GIT_INDEX_FILE": str(Path(tmp) / "index")}
+        try:
+            _git(["read-tree", f"refs/heads/{branch}^{{tree}}"], root, env)
+        except subprocess.CalledProcessError:
+            _git(["read-tree", "--empty"], root, env)
+        old = [p for p in _git(["ls-files"], root, env).splitlines() if p.startswith(here + "/")]
+        if old:
+            _git(["update-index", "--force-remove", "--", *old], root, env)
+        for f in sorted((results / "parked").glob("*.tar.gz")):
+            blob = _git(["hash-object", "-w", str(f)], root)
+            _git(["update-index", "--add", "--cacheinfo", f"100644,{blob},{here}/{f.name}"], root, env)
+        tree = _git(["write-tree"], root, env)
+        commit = _git(["commit-tree", tree, "-m", "runs in flight: parked archives (replaced at each park)"], root)
+        _git(["update-ref", f"refs/heads/{branch}", commit], root)
+    return commit
+
+
+def fetch_parked(results: Path, spec: RunLike, branch: str = PARKED_BRANCH) -> Path | None:
+    """The run's archive on disk, or copied there from ``branch`` (local, else ``origin/``) in
+    a fresh clone; None if neither holds it."""
+    target = parked_path(results, spec)
+    if target.is_file():
+        return target
+    root = _repo_root(results) if results.exists() else None
+    if root is None:
+        return None
+    rel = target.resolve().relative_to(root).as_posix() if target.parent.exists() else \
+        (results.resolve() / "parked" / target.name).relative_to(root).as_posix()
+    for ref in (branch, f"origin/{branch}"):
+        try:
+            data = subprocess.run(["git", "show", f"{ref}:{rel}"], cwd=root, capture_output=True, check=True).stdout
+        except subprocess.CalledProcessError:
+            continue
+        target.parent.mkdir(parents=True, exist_ok=True)
+        target.write_bytes(data)
+        return target
+    return None
 
 
 def unpark(archive: Path, run_dir: Path) -> None:

@@ -32,6 +32,7 @@ from ppobr.experiments.results import (
     RunLike,
     check_manifest,
     existing_manifest,
+    fetch_parked,
     git_commit,
     keep_config,
     parked_path,
@@ -318,9 +319,9 @@ def run_specs(specs: list[RunLike], results: str | os.PathLike[str], *, jobs: in
         todo.append(spec)
     for spec in todo:  # parked elsewhere (and not started here): unpacked before anything starts
         run_dir = run_dir_of(results, spec)
-        if parked_path(results, spec).is_file() and not (run_dir / "checkpoints" / "latest.pt").exists():
+        if not (run_dir / "checkpoints" / "latest.pt").exists() and (archive := fetch_parked(results, spec)):
             shutil.rmtree(run_dir, ignore_errors=True)
-            unpark(parked_path(results, spec), run_dir)
+            unpark(archive, run_dir)
     # a resume that runs nothing and reads nothing new leaves suite.json as it was
     if old is None or todo or recorded != old.get("read_with", []):
         check_manifest(results, suite, scale, read_with)
