@@ -60,3 +60,17 @@ def test_a_peer_run_writes_a_ppobr_run_directory(tmp_path):
     assert cfg["kind"] == "sb3" and cfg["policy"] == "MlpPolicy" and cfg["ignored_flags"] == ["--no-progress"]
     rows = [json.loads(x) for x in (tmp_path / "metrics.jsonl").read_text().splitlines()]
     assert rows and rows[-1]["global_step"] >= 128 and rows[-1]["episode_return_last100"] is not None
+
+
+def test_ppobr_trains_on_it_masked_and_unmasked():
+    """A Discrete observation whose episodes are truncated (the final observation an int) and
+    the mask from action_masks(): the masked run never takes an illegal action (it would raise)."""
+    from ppobr.ppo import PPOConfig, PPOTrainer
+
+    for kwargs in ('{"ep_length": 8}', '{"ep_length": 8, "mask": false}'):
+        tr = PPOTrainer(PPOConfig(env="benchmarks.generic_envs:MaskedChoice-v0", env_kwargs=kwargs, num_envs=2,
+                                  num_steps=32, total_timesteps=128, progress=False, tensorboard=False))
+        try:
+            assert len(tr.train()) == 2
+        finally:
+            tr.close()

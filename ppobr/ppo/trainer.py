@@ -354,7 +354,7 @@ class PPOTrainer(BaseTrainer):
         buf.truncated[t] = res.truncated
         for i, final in res.final_obs.items():
             if res.truncated[i] and not res.terminated[i]:
-                buf.next_values[t, i] = self._final_value(self._prep_obs(final[None]), i)
+                buf.next_values[t, i] = self._final_value(self._prep_obs(np.asarray(final)[None]), i)
         episodes.extend(res.episodes)
 
     def rollout_end(self, state, last_values: np.ndarray) -> tuple[Rollout, list[tuple[float, int]]]:
