@@ -1,6 +1,6 @@
 """The shape of the tree: the module map in docs/architecture.md names every module, and the
 layering holds (arrows point down, the library never imports its benchmarks, small modules,
-and a wheel of three packages)."""
+and a wheel of four packages)."""
 
 from __future__ import annotations
 
@@ -88,14 +88,14 @@ def test_modules_are_small_and_long_functions_say_why():
                         "and no comment that says why it must be that long"
 
 
-def test_the_wheel_ships_only_the_three_packages():
+def test_the_wheel_ships_only_its_four_packages():
     from setuptools import find_packages
 
     cfg = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"]["find"]
     tops = set()
     for where in cfg["where"]:
         tops |= {p.split(".")[0] for p in find_packages(str(ROOT / where), include=cfg["include"])}
-    assert tops == {"ppobr", "ppobr_trl", "ppobr_sb3"}
+    assert tops == {"ppobr", "ppobr_trl", "ppobr_sb3", "ppobr_verl"}
 
 
 def _mapped() -> set[str]:
