@@ -1,6 +1,6 @@
 """Multi-agent throughput on simple_spread: ppobr train-marl vs SB3 PPO + SuperSuit vs the env alone.
 
-    python -m benchmarks.marl_speed [--repeats 3] [--iterations 20] [--json FILE]
+    python -m benchmarks.marl_speed [--repeats 3] [--iterations 20] [--kinds ...] [--json FILE]
 
 Equal settings for both trainers (``benchmarks.marl_spread.COMMON``): 8 env copies x 128 steps,
 4 epochs x 4 minibatches (ppobr: 256 env steps = 768 agent samples; SB3: batch 768 of its
@@ -10,24 +10,30 @@ agents through SuperSuit (``pettingzoo_env_to_vec_env_v1`` + ``concat_vec_envs_v
 through parameter sharing with a one-hot agent id (its defaults: IPPO, per-agent PPO-BR).
 
 What is measured, each in its own process, interleaved (the order alternates per repeat),
-median of repeats; only the training loop is timed (imports and construction are not):
+median of repeats:
 
-* ``env``: random actions through ppobr's own vectoriser (``MultiAgentVecEnv`` with the
-  trainer's settings): the ceiling for any trainer using it;
-* ``ppobr-ippo`` / ``ppobr-mappo``: ``ppobr train-marl --env mpe2.simple_spread`` with the
-  settings above (the config is parsed by the CLI's own parser);
+* ``env`` / ``env-async``: random actions through ppobr's own vectoriser (``--vector-env sync``
+  or ``async``, the trainer's settings): the ceiling for any trainer using it;
+* ``ppobr-ippo`` / ``ppobr-mappo`` (``--vector-env sync``) and ``ppobr-ippo-async`` /
+  ``ppobr-mappo-async``: ``ppobr train-marl --env mpe2.simple_spread`` with the settings above
+  (the config is parsed by the CLI's own parser);
 * ``sb3``: SB3 PPO + SuperSuit.
 
-Wall-clock steps/s depends on what else the machine runs; env steps per CPU-second of the
-process (``time.process_time``: all its threads) is the steadier figure on a shared machine
-and fair between trainers that use threads differently. Both are reported; the ratios use
-per-CPU-second. One env step is one parallel transition of one copy (three agent steps).
+Two spans: the training loop alone (the loop's own wall clock; its CPU time is that of the
+process and, for async, of its worker processes, which are joined inside the span), and the
+whole process (from starting the interpreter to its exit: imports, construction, the loop,
+teardown; wall clock and the CPU time of the process tree). One env step is one parallel
+transition of one copy (three agent steps). Wall-clock rates depend on what else the machine
+runs (each row records the load average around its runs); async trades CPU time for wall
+time, so it shows in the wall-clock columns only where a core is free.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
+import resource
 import statistics
 import subprocess
 import sys
@@ -40,10 +46,13 @@ from benchmarks.marl_spread import COMMON, ENV
 ROOT = Path(__file__).resolve().parent.parent
 NUM_MINIBATCHES = 4
 HIDDEN = 64
-KINDS = ("env", "ppobr-ippo", "ppobr-mappo", "sb3")
-LABELS = {"env": "env only (ppobr's vectoriser, random actions)",
-          "ppobr-ippo": "ppobr train-marl, IPPO, per-agent PPO-BR",
-          "ppobr-mappo": "ppobr train-marl, MAPPO, per-agent PPO-BR",
+KINDS = ("env", "env-async", "ppobr-ippo", "ppobr-ippo-async", "ppobr-mappo", "ppobr-mappo-async", "sb3")
+LABELS = {"env": "env only (ppobr's vectoriser, sync, random actions)",
+          "env-async": "env only (ppobr's vectoriser, async, random actions)",
+          "ppobr-ippo": "ppobr train-marl, IPPO, per-agent PPO-BR, --vector-env sync",
+          "ppobr-ippo-async": "ppobr train-marl, IPPO, per-agent PPO-BR, --vector-env async",
+          "ppobr-mappo": "ppobr train-marl, MAPPO, per-agent PPO-BR, --vector-env sync",
+          "ppobr-mappo-async": "ppobr train-marl, MAPPO, per-agent PPO-BR, --vector-env async",
           "sb3": "SB3 PPO + SuperSuit, shared policy"}
 
 __all__ = ["rows", "markdown", "measure", "KINDS"]
@@ -53,9 +62,10 @@ def _steps(iterations: int) -> int:
     return COMMON["num_envs"] * COMMON["num_steps"] * iterations
 
 
-def _cli_args(algo: str, steps: int) -> list[str]:
+def _cli_args(algo: str, steps: int, vector_env: str = "sync") -> list[str]:
     c = COMMON
     return ["--env", ENV, "--algo", algo, "--total-timesteps", str(steps), "--seed", "1",
+            "--vector-env", vector_env,
             "--num-envs", str(c["num_envs"]), "--num-steps", str(c["num_steps"]),
             "--update-epochs", str(c["update_epochs"]), "--num-minibatches", str(NUM_MINIBATCHES),
             "--learning-rate", str(c["learning_rate"]), "--gamma", str(c["gamma"]),
@@ -64,26 +74,34 @@ def _cli_args(algo: str, steps: int) -> list[str]:
             "--no-progress", "--no-tensorboard"]
 
 
+def _cpu_s(who: int = resource.RUSAGE_SELF) -> float:
+    use = resource.getrusage(who)
+    return use.ru_utime + use.ru_stime
+
+
 def _timed(fn) -> tuple[float, float]:
-    w0, c0 = time.perf_counter(), time.process_time()
+    """Wall and CPU seconds of ``fn``: this process's and its children's that ended inside it
+    (the async workers: ``fn`` closes the vectoriser, which joins them)."""
+    w0, c0 = time.perf_counter(), _cpu_s() + _cpu_s(resource.RUSAGE_CHILDREN)
     fn()
-    return time.perf_counter() - w0, time.process_time() - c0
+    return time.perf_counter() - w0, _cpu_s() + _cpu_s(resource.RUSAGE_CHILDREN) - c0
 
 
-def run_env_only(steps: int) -> dict[str, float]:
+def run_env_only(steps: int, vector_env: str = "sync") -> dict[str, float]:
     import numpy as np
 
     from ppobr.marl.cli import parse_config
     from ppobr.marl.envs import describe_env, load_env_factory
-    from ppobr.marl.vecenv import MultiAgentVecEnv
+    from ppobr.marl.vecenv_async import VECTORISERS
 
-    cfg = parse_config(_cli_args("ippo", steps)).resolved()
+    cfg = parse_config(_cli_args("ippo", steps, vector_env)).resolved()
     make = load_env_factory(cfg.env, cfg.env_kwargs_dict())
     probe = make()
     spec = describe_env(probe)
     probe.close()
-    vec = MultiAgentVecEnv(make, cfg.num_envs, spec, seed=cfg.seed + 1,
-                           fresh_env_per_episode=cfg.fresh_env_per_episode, lean_aec_step=cfg.lean_aec_step)
+    vec = VECTORISERS[vector_env](make, cfg.num_envs, spec, seed=cfg.seed + 1,
+                                  fresh_env_per_episode=cfg.fresh_env_per_episode,
+                                  lean_aec_step=cfg.lean_aec_step)
     vec.reset()
     rng = np.random.default_rng(0)
     n_act = np.asarray(spec.action_dims)
@@ -92,19 +110,24 @@ def run_env_only(steps: int) -> dict[str, float]:
     def loop() -> None:
         for _ in range(T):
             vec.step(rng.integers(0, n_act, size=(E, spec.num_agents)))
+        vec.close()
 
     wall, cpu = _timed(loop)
-    vec.close()
     return {"env_steps": T * E, "wall_s": wall, "cpu_s": cpu}
 
 
-def run_ppobr(algo: str, steps: int) -> dict[str, float]:
+def run_ppobr(algo: str, steps: int, vector_env: str = "sync") -> dict[str, float]:
     from ppobr.marl.cli import parse_config
     from ppobr.marl.trainer import MARLTrainer
 
-    trainer = MARLTrainer(parse_config(_cli_args(algo, steps)))
-    wall, cpu = _timed(trainer.train)
-    trainer.close()
+    trainer = MARLTrainer(parse_config(_cli_args(algo, steps, vector_env)))
+    assert trainer.vec.backend == vector_env
+
+    def loop() -> None:
+        trainer.train()
+        trainer.close()
+
+    wall, cpu = _timed(loop)
     return {"env_steps": trainer.global_step, "wall_s": wall, "cpu_s": cpu}
 
 
@@ -135,57 +158,96 @@ def run_sb3(steps: int) -> dict[str, float]:
 
 
 def _one(kind: str, steps: int) -> dict[str, float]:
-    if kind == "env":
-        return run_env_only(steps)
-    if kind in ("ppobr-ippo", "ppobr-mappo"):
-        return run_ppobr(kind.split("-")[1], steps)
+    backend = "async" if kind.endswith("-async") else "sync"
+    if kind in ("env", "env-async"):
+        return run_env_only(steps, backend)
+    if kind.startswith("ppobr-"):
+        return run_ppobr(kind.split("-")[1], steps, backend)
     if kind == "sb3":
         return run_sb3(steps)
     raise ValueError(f"unknown measurement {kind!r}; choose from {KINDS}")
 
 
 def measure(kind: str, iterations: int = 20) -> dict[str, float]:
-    """One measurement in a fresh process: env steps, wall seconds and CPU seconds of the loop."""
+    """One measurement in a fresh process: env steps, wall and CPU seconds of the loop, and of
+    the whole process (its tree's CPU time, from the rusage of the children this one reaped)."""
+    load0, cpu0, t0 = os.getloadavg()[0], _cpu_s(resource.RUSAGE_CHILDREN), time.perf_counter()
     out = subprocess.run([sys.executable, "-W", "ignore", "-m", "benchmarks.marl_speed", "--one", kind,
                           "--iterations", str(iterations)], capture_output=True, text=True, check=True,
                          cwd=ROOT)
-    return json.loads(out.stdout.strip().splitlines()[-1])
+    row = json.loads(out.stdout.strip().splitlines()[-1])
+    row.update(process_wall_s=time.perf_counter() - t0,
+               process_cpu_s=_cpu_s(resource.RUSAGE_CHILDREN) - cpu0,
+               load=(load0 + os.getloadavg()[0]) / 2)
+    return row
 
 
 def rows(repeats: int = 3, iterations: int = 20, kinds: tuple[str, ...] = KINDS) -> list[dict[str, Any]]:
     """One row per measured kind: medians over ``repeats`` interleaved runs of ``iterations``
-    rollouts each, and the ppobr rows' ratios against SB3 and the env alone (per CPU-second)."""
+    rollouts each, and the ppobr rows' ratios against SB3 and the env alone."""
     raw: dict[str, list[dict[str, float]]] = {k: [] for k in kinds}
     for rep in range(repeats):
         for kind in (kinds if rep % 2 == 0 else tuple(reversed(kinds))):
             raw[kind].append(measure(kind, iterations))
+    return summarise(raw)
+
+
+def summarise(raw: dict[str, list[dict[str, float]]]) -> list[dict[str, Any]]:
+    """The rows of :func:`rows` from the measurements of each kind (``raw`` keeps them, so that
+    batches of repeats run at different times merge: ``--merge``)."""
     out = []
-    for kind in kinds:
-        wall = [r["env_steps"] / r["wall_s"] for r in raw[kind]]
-        cpu = [r["env_steps"] / r["cpu_s"] for r in raw[kind]]
-        out.append({"env": ENV, "what": kind, "label": LABELS[kind], "env_steps": raw[kind][0]["env_steps"],
+    for kind, runs in raw.items():
+        wall = [r["env_steps"] / r["wall_s"] for r in runs]
+        cpu = [r["env_steps"] / r["cpu_s"] for r in runs]
+        proc = [r["process_wall_s"] for r in runs]
+        proc_cpu = [r["process_cpu_s"] for r in runs]
+        out.append({"env": ENV, "what": kind, "label": LABELS[kind], "env_steps": runs[0]["env_steps"],
                     "env_steps_per_s": statistics.median(wall), "runs": wall,
-                    "env_steps_per_cpu_s": statistics.median(cpu), "runs_cpu": cpu})
-    med = {r["what"]: r["env_steps_per_cpu_s"] for r in out}
+                    "env_steps_per_cpu_s": statistics.median(cpu), "runs_cpu": cpu,
+                    "process_wall_s": statistics.median(proc), "runs_process_wall_s": proc,
+                    "process_cpu_s": statistics.median(proc_cpu), "runs_process_cpu_s": proc_cpu,
+                    "load": [r["load"] for r in runs], "raw": runs})
+    med = {r["what"]: r for r in out}
     for r in out:
-        if r["what"].startswith("ppobr"):
-            if "sb3" in med:
-                r["vs_sb3_cpu"] = r["env_steps_per_cpu_s"] / med["sb3"]
-            if "env" in med:
-                r["vs_env_cpu"] = r["env_steps_per_cpu_s"] / med["env"]
+        if not r["what"].startswith("ppobr"):
+            continue
+        if "sb3" in med:
+            sb3 = med["sb3"]
+            r["vs_sb3_wall"] = r["env_steps_per_s"] / sb3["env_steps_per_s"]
+            r["vs_sb3_cpu"] = r["env_steps_per_cpu_s"] / sb3["env_steps_per_cpu_s"]
+            r["vs_sb3_process_wall"] = sb3["process_wall_s"] / r["process_wall_s"]
+        env = med.get("env-async" if r["what"].endswith("-async") else "env")
+        if env is not None:
+            r["vs_env_cpu"] = r["env_steps_per_cpu_s"] / env["env_steps_per_cpu_s"]
     return out
 
 
+def merge(paths: list[str]) -> list[dict[str, Any]]:
+    """The rows of several ``--json`` files of this script, their measurements pooled per kind."""
+    raw: dict[str, list[dict[str, float]]] = {}
+    for path in paths:
+        with open(path) as fh:
+            for row in json.load(fh):
+                if "raw" not in row:
+                    raise ValueError(f"{path} has no raw measurements (written before --merge existed)")
+                raw.setdefault(row["what"], []).extend(row["raw"])
+    return summarise(raw)
+
+
 def markdown(table_rows: list[dict[str, Any]]) -> str:
-    lines = ["| what | env steps/s, wall (median; runs) | env steps per CPU-second (median; runs) | "
-             "ppobr / SB3 (CPU) | ppobr / env only (CPU) |", "|---|---|---|---|---|"]
+    lines = ["| what | loop: env steps/s, wall (median; runs) | loop: env steps per CPU-second (median; runs) | "
+             "whole process: s, wall (median; runs) | whole process: CPU s (median) | ppobr / SB3: loop wall, "
+             "loop CPU, whole-process wall | load average (runs) |", "|---|---|---|---|---|---|---|"]
     for r in table_rows:
         runs = ", ".join(f"{x:.0f}" for x in r["runs"])
         runs_cpu = ", ".join(f"{x:.0f}" for x in r["runs_cpu"])
-        vs_sb3 = f"{r['vs_sb3_cpu']:.2f}x" if "vs_sb3_cpu" in r else "–"
-        vs_env = f"{r['vs_env_cpu']:.0%}" if "vs_env_cpu" in r else "–"
+        runs_proc = ", ".join(f"{x:.1f}" for x in r["runs_process_wall_s"])
+        vs = (f"{r['vs_sb3_wall']:.2f}x, {r['vs_sb3_cpu']:.2f}x, {r['vs_sb3_process_wall']:.2f}x"
+              if "vs_sb3_wall" in r else "–")
+        load = ", ".join(f"{x:.1f}" for x in r["load"])
         lines.append(f"| {r['label']} | {r['env_steps_per_s']:.0f} ({runs}) | "
-                     f"{r['env_steps_per_cpu_s']:.0f} ({runs_cpu}) | {vs_sb3} | {vs_env} |")
+                     f"{r['env_steps_per_cpu_s']:.0f} ({runs_cpu}) | {r['process_wall_s']:.1f} ({runs_proc}) | "
+                     f"{r['process_cpu_s']:.1f} | {vs} | {load} |")
     return "\n".join(lines)
 
 
@@ -196,12 +258,18 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--kinds", nargs="+", default=list(KINDS), choices=KINDS)
     p.add_argument("--one", choices=KINDS, help=argparse.SUPPRESS)
     p.add_argument("--json", default=None, help="also write the rows here")
+    p.add_argument("--merge", nargs="+", default=None, metavar="JSON",
+                   help="measure nothing: pool the runs of these --json files into one table")
     args = p.parse_args(argv)
     if args.one:
         print(json.dumps(_one(args.one, _steps(args.iterations))))
         return
-    table_rows = rows(args.repeats, args.iterations, tuple(args.kinds))
-    print(f"{ENV}: {_steps(args.iterations)} env steps per run, median of {args.repeats}\n")
+    if args.merge:
+        table_rows = merge(args.merge)
+    else:
+        table_rows = rows(args.repeats, args.iterations, tuple(args.kinds))
+    n = len(table_rows[0]["runs"])
+    print(f"{ENV}: {table_rows[0]['env_steps']} env steps per run, median of {n} runs per row\n")
     print(markdown(table_rows))
     if args.json:
         with open(args.json, "w") as fh:

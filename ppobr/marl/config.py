@@ -15,7 +15,10 @@ from typing import Any, ClassVar, Literal
 from ppobr.config import RESUME_IGNORED, TrainConfig
 from ppobr.presets import MARL_FAMILIES, MARL_PRESETS, marl_family
 
-__all__ = ["MARLConfig", "RESUME_IGNORED"]
+__all__ = ["MARLConfig", "RESUME_IGNORED", "VECTOR_ENVS"]
+
+VECTOR_ENVS = ("sync", "async", "auto")
+"""The ``--vector-env`` backends of ``ppobr train-marl``."""
 
 
 @dataclass
@@ -73,6 +76,12 @@ class MARLConfig(TrainConfig):
     lean_aec_step: bool = True
     """Step AEC envs behind PettingZoo's aec_to_parallel wrapper without its redundant second
     observe() per agent (same transitions, ~30% cheaper steps); off: call env.step as is."""
+    vector_env: Literal["sync", "async", "auto"] = "sync"
+    """How the env copies are stepped: sync (in this process), async (in blocks, one per core:
+    this process steps one, a worker process each other; the same results as sync, seed for
+    seed; it pays only where a core is free, see docs/marl.md), or auto: async on a machine
+    with more than one core when num_envs >= 2, sync otherwise. A resume may switch it (both
+    restore the same checkpoints); config.json records the resolved backend."""
     hidden_size: int = 64
     """Width of the two hidden layers of every actor and critic."""
     check_env: bool = False
@@ -100,6 +109,8 @@ class MARLConfig(TrainConfig):
             raise self._bad("dead_agents", "choose mask or zero-state")
         if self.fresh_env_per_episode is not None and not isinstance(self.fresh_env_per_episode, bool):
             raise self._bad("fresh_env_per_episode", "use true or false (or leave it to the preset)")
+        if self.vector_env not in VECTOR_ENVS:
+            raise self._bad("vector_env", f"choose one of {', '.join(VECTOR_ENVS)}")
         if not isinstance(self.hidden_size, int) or isinstance(self.hidden_size, bool) or self.hidden_size < 1:
             raise self._bad("hidden_size", "use an integer >= 1")
 

@@ -43,7 +43,8 @@ from ppobr.marl.envs import (
     same_env_family,
 )
 from ppobr.marl.networks import ActorCritic, NumpyActorCritic, ValueNorm
-from ppobr.marl.vecenv import MultiAgentVecEnv, VecStep
+from ppobr.marl.vecenv import VecStep
+from ppobr.marl.vecenv_async import make_vectoriser
 from ppobr.runlog import RunDir
 from ppobr.schedules import EpsilonSchedule, TrainingSignals, as_schedule, thresholds
 
@@ -115,7 +116,7 @@ class MARLTrainer(BaseTrainer):
     """
 
     kind = "marl"
-    resume_ignored = RESUME_IGNORED
+    resume_ignored = RESUME_IGNORED + ("vector_env",)  # sync and async restore the same snapshots
 
     def __init__(self, config: MARLConfig, make_env: Callable[[], Any] | None = None,
                  schedule: SchedulesArg = None) -> None:
@@ -135,24 +136,24 @@ class MARLTrainer(BaseTrainer):
         self.np_rng = np.random.default_rng(cfg.seed)  # minibatch order
         A = self.spec.num_agents
         self.centralized = cfg.algo == "mappo"
-        self.vec = MultiAgentVecEnv(self.make_env, cfg.num_envs, self.spec, seed=cfg.seed + 1,
-                                    with_state=self.centralized,
-                                    fresh_env_per_episode=cfg.fresh_env_per_episode,
-                                    lean_aec_step=cfg.lean_aec_step)
-        # small MLPs: auto is the CPU (ppobr.devices); the rollout's numpy policy reads host weights
-        self.device = torch.device(resolve_device(cfg.device, wants_accelerator=False))
-        self.cfg = cfg = replace(cfg, device=str(self.device))  # config.json records the resolved device
-        self.model = self.agent = ActorCritic(self.spec, centralized=self.centralized,
-                                              share=cfg.share_parameters, hidden=cfg.hidden_size).to(self.device)
-        self.optimizer = _adam(self.agent.parameters(), lr=cfg.learning_rate)
-        self.value_norm = ValueNorm(A, shared=cfg.share_parameters, enabled=cfg.value_norm)
-        self.objective = cfg.build_objective()
-        self.schedules: list[EpsilonSchedule] = self._build_schedules(schedule)
-        self.schedules_from_config = schedule is None
-        self._init_counters()
-        if not cfg.resume:  # a resumed run's envs are restored from its checkpoint instead
-            self.current = self.vec.reset()
-        self.start_run()
+        self.vec = make_vectoriser(cfg.vector_env, self.make_env, cfg.num_envs, self.spec, seed=cfg.seed + 1,
+                                   with_state=self.centralized, lean_aec_step=cfg.lean_aec_step,
+                                   fresh_env_per_episode=cfg.fresh_env_per_episode)
+        with self.vec.closed_on_error():
+            # small MLPs: auto is the CPU (ppobr.devices); the rollout's numpy policy reads host weights
+            self.device = torch.device(resolve_device(cfg.device, wants_accelerator=False))
+            self.cfg = cfg = replace(cfg, device=str(self.device), vector_env=self.vec.backend)  # recorded as resolved
+            self.model = self.agent = ActorCritic(self.spec, centralized=self.centralized,
+                                                  share=cfg.share_parameters, hidden=cfg.hidden_size).to(self.device)
+            self.optimizer = _adam(self.agent.parameters(), lr=cfg.learning_rate)
+            self.value_norm = ValueNorm(A, shared=cfg.share_parameters, enabled=cfg.value_norm)
+            self.objective = cfg.build_objective()
+            self.schedules: list[EpsilonSchedule] = self._build_schedules(schedule)
+            self.schedules_from_config = schedule is None
+            self._init_counters()
+            if not cfg.resume:  # a resumed run's envs are restored from its checkpoint instead
+                self.current = self.vec.reset()
+            self.start_run()
 
     def _build_schedules(self, schedule: SchedulesArg) -> list[EpsilonSchedule]:
         cfg, agents = self.cfg, self.spec.agents

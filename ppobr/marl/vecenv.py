@@ -13,16 +13,23 @@ Conventions (same-step autoreset, as in the single-agent trainer):
   left), it is reset within the same call: the returned observation starts the new episode, and
   ``final_obs`` / ``final_state`` hold the observation the ending step really reached, so the
   trainer can bootstrap truncated agents from it.
-* Every reset gets a seed drawn from the vectoriser's own generator, and (by default) a new env
-  instance, since some envs keep state across ``reset()``. An env copy's state is then fully
-  given by (that seed, the actions taken since), which is how :meth:`snapshot` and
-  :meth:`restore` resume a run exactly: replay the episode so far and verify the observation.
+* Every reset gets a seed drawn from the vectoriser's own generator, one per reset in copy
+  order, and (by default) a new env instance, since some envs keep state across ``reset()``. An
+  env copy's state is then fully given by (that seed, the actions taken since), which is how
+  :meth:`snapshot` and :meth:`restore` resume a run exactly: replay the episode so far and
+  verify the observation.
+
+:class:`VecEnvLayout` is the part every backend keeps in the trainer's process (the seed
+generator, the current arrays, the action checks); ``--vector-env async``
+(:mod:`ppobr.marl.vecenv_async`) runs blocks of copies as ``MultiAgentVecEnv`` objects of their
+own, with their resets deferred (:meth:`MultiAgentVecEnv.step_sent`) until the seeds come.
 """
 
 from __future__ import annotations
 
+import contextlib
 from collections import defaultdict
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -37,7 +44,7 @@ from pettingzoo.utils.wrappers import (
 from ppobr.checkpoint import CheckpointError, numpy_rng_from_json, numpy_rng_to_json
 from ppobr.marl.envs import EnvSpec
 
-__all__ = ["MultiAgentVecEnv", "VecStep", "EpisodeRecord", "AgentNameError", "lean_aec_step"]
+__all__ = ["MultiAgentVecEnv", "VecEnvLayout", "VecStep", "EpisodeRecord", "AgentNameError", "lean_aec_step"]
 
 
 # PettingZoo wrappers that only check (or, for in-bounds actions, leave unchanged) what passes
@@ -120,19 +127,21 @@ class VecStep:
     """[E] bool: the copy's episode ended at this step and it was reset."""
 
 
-class MultiAgentVecEnv:
-    """``num_envs`` copies of a Parallel env; see the module docstring for the conventions."""
+class VecEnvLayout:
+    """What every vectoriser over a Parallel env keeps in the parent process, whether it steps
+    the copies itself (:class:`MultiAgentVecEnv`) or in workers
+    (:class:`ppobr.marl.vecenv_async.AsyncMultiAgentVecEnv`): the spec, the seed generator
+    of the resets, the current observation / alive / state arrays, and the action checks."""
 
-    def __init__(self, make_env: Callable[[], Any], num_envs: int, spec: EnvSpec, seed: int,
-                 with_state: bool = False, fresh_env_per_episode: bool = True,
-                 lean_aec_step: bool = True) -> None:
-        self.make_env = make_env
+    backend = "sync"
+
+    def __init__(self, spec: EnvSpec, num_envs: int, seed: int, with_state: bool = False,
+                 fresh_env_per_episode: bool = True, lean_aec_step: bool = True) -> None:
         self.lean_aec_step = lean_aec_step
         self.fresh_env_per_episode = fresh_env_per_episode
         self.spec = spec
         self.num_envs = int(num_envs)
         self.with_state = with_state
-        self.envs = [make_env() for _ in range(self.num_envs)]
         self.rng = np.random.default_rng(seed)
         self.index = {a: i for i, a in enumerate(spec.agents)}
         A, D = spec.num_agents, spec.max_obs_dim
@@ -140,14 +149,6 @@ class MultiAgentVecEnv:
         self._obs = np.zeros((E, A, D), np.float32)
         self._alive = np.zeros((E, A), bool)
         self._state = np.zeros((E, spec.critic_state_dim), np.float32) if with_state else None
-        # per copy: the reset seed of the current episode, its actions so far, its running stats
-        self._seeds = [0] * E
-        self._history: list[list[np.ndarray]] = [[] for _ in range(E)]
-        self._ep_return = np.zeros((E, A), np.float64)
-        self._ep_present = np.zeros((E, A), bool)
-        self._ep_len = np.zeros(E, np.int64)
-        self._names = frozenset(spec.agents)
-        self._alive_rows: dict[tuple[str, ...], np.ndarray] = {}  # alive agents -> their [A] row
         if spec.discrete:
             self._n_actions = np.asarray(spec.action_dims, np.int64)
         else:
@@ -157,6 +158,84 @@ class MultiAgentVecEnv:
             for i, d in enumerate(spec.action_dims):
                 self._low_pad[i, :d] = spec.action_low[i]
                 self._high_pad[i, :d] = spec.action_high[i]
+
+    def close(self) -> None:
+        raise NotImplementedError
+
+    def __enter__(self) -> VecEnvLayout:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    @contextlib.contextmanager
+    def closed_on_error(self) -> Iterator[None]:
+        """Close the copies if the block raises (async workers must not outlive the trainer
+        that failed to start with them)."""
+        try:
+            yield
+        except BaseException:
+            self.close()
+            raise
+
+    def draw_seed(self) -> int:
+        """The seed of the next reset; every backend draws them in copy order, one per reset."""
+        return int(self.rng.integers(0, 2**31 - 1))
+
+    def _first_step(self) -> VecStep:
+        """The arrays after a reset or a restore: nothing was stepped yet."""
+        E, A = self._alive.shape
+        zeros = np.zeros((E, A), np.float32)
+        return VecStep(self._obs.copy(), self._alive.copy(),
+                       None if self._state is None else self._state.copy(),
+                       zeros, zeros.astype(bool), zeros.astype(bool), np.zeros_like(self._obs),
+                       None if self._state is None else np.zeros_like(self._state))
+
+    def _sent_actions(self, actions: np.ndarray) -> np.ndarray:
+        """[E, A(, max_action_dim)]: the actions the envs get (for replay too): zero for agents
+        that are not alive and for padding dimensions, continuous ones clipped to the bounds.
+        Raises ValueError for an action outside its agent's space, which PettingZoo's own
+        checking wrappers would have refused (the lean step goes past them)."""
+        actions = np.asarray(actions)
+        if self.spec.discrete:
+            sent = np.where(self._alive, actions, 0).astype(np.int64)
+            if ((sent < 0) | (sent >= self._n_actions)).any():
+                bad = np.argwhere((sent < 0) | (sent >= self._n_actions))[0]
+                raise ValueError(f"action {sent[tuple(bad)]} of agent {self.spec.agents[bad[1]]!r} "
+                                 f"(env copy {bad[0]}) is outside Discrete({self._n_actions[bad[1]]})")
+            return sent
+        sent = np.clip(actions.astype(np.float32), self._low_pad, self._high_pad) * self._alive[..., None]
+        if not np.isfinite(sent).all():
+            bad = np.argwhere(~np.isfinite(sent).all(-1))[0]
+            raise ValueError(f"agent {self.spec.agents[bad[1]]!r} (env copy {bad[0]}) got a non-finite "
+                             "action; the policy has diverged")
+        return sent
+
+
+class MultiAgentVecEnv(VecEnvLayout):
+    """``num_envs`` copies of a Parallel env; see the module docstring for the conventions.
+
+    ``first_copy``: the index of copy 0 in a larger vectoriser (an async worker's block of
+    copies), for the messages only."""
+
+    def __init__(self, make_env: Callable[[], Any], num_envs: int, spec: EnvSpec, seed: int,
+                 with_state: bool = False, fresh_env_per_episode: bool = True,
+                 lean_aec_step: bool = True, first_copy: int = 0) -> None:
+        super().__init__(spec, num_envs, seed, with_state, fresh_env_per_episode, lean_aec_step)
+        self.make_env = make_env
+        self.first_copy = int(first_copy)
+        self.envs = [make_env() for _ in range(self.num_envs)]
+        E, A = self._alive.shape
+        # per copy: the reset seed of the current episode, its actions so far, its running stats
+        self._seeds = [0] * E
+        self._history: list[list[np.ndarray]] = [[] for _ in range(E)]
+        self._ep_return = np.zeros((E, A), np.float64)
+        self._ep_present = np.zeros((E, A), bool)
+        self._ep_len = np.zeros(E, np.int64)
+        self._names = frozenset(spec.agents)
+        self._alive_rows: dict[tuple[str, ...], np.ndarray] = {}  # alive agents -> their [A] row
+        self.current_copy = 0
+        """The copy being stepped, reset or replayed (an async worker names it when it raises)."""
 
     # ---------------------------------------------------------------- reading env output
     def _index_of(self, agent: str, where: str) -> int:
@@ -197,8 +276,10 @@ class MultiAgentVecEnv:
         # no state(): the observations of all agents side by side (zeros for absent agents)
         return np.concatenate([obs_row[i, :d] for i, d in enumerate(self.spec.obs_dims)])
 
-    def _reset_copy(self, e: int, rebuild: bool = True) -> None:
-        seed = int(self.rng.integers(0, 2**31 - 1))
+    def _reset_copy(self, e: int, rebuild: bool = True, seed: int | None = None) -> None:
+        """A new episode of copy ``e``, with ``seed`` (None: the next one :meth:`draw_seed` gives)."""
+        self.current_copy = e
+        seed = self.draw_seed() if seed is None else int(seed)
         self._seeds[e] = seed
         self._history[e] = []
         if rebuild and self.fresh_env_per_episode:
@@ -225,37 +306,14 @@ class MultiAgentVecEnv:
         self._ep_present[e] = self._alive[e]
         self._ep_len[e] = 0
 
-    def reset(self) -> VecStep:
+    def reset(self, seeds: list[int] | None = None) -> VecStep:
+        """Every copy's first episode; ``seeds``: one per copy (None: drawn in copy order)."""
         for e in range(self.num_envs):
-            self._reset_copy(e, rebuild=False)  # the instances are new already
-        E, A = self._alive.shape
-        zeros = np.zeros((E, A), np.float32)
-        return VecStep(self._obs.copy(), self._alive.copy(),
-                       None if self._state is None else self._state.copy(),
-                       zeros, zeros.astype(bool), zeros.astype(bool), np.zeros_like(self._obs),
-                       None if self._state is None else np.zeros_like(self._state))
+            # the instances are new already
+            self._reset_copy(e, rebuild=False, seed=None if seeds is None else seeds[e])
+        return self._first_step()
 
     # ---------------------------------------------------------------- stepping
-    def _sent_actions(self, actions: np.ndarray) -> np.ndarray:
-        """[E, A(, max_action_dim)]: the actions the envs get (for replay too): zero for agents
-        that are not alive and for padding dimensions, continuous ones clipped to the bounds.
-        Raises ValueError for an action outside its agent's space, which PettingZoo's own
-        checking wrappers would have refused (the lean step goes past them)."""
-        actions = np.asarray(actions)
-        if self.spec.discrete:
-            sent = np.where(self._alive, actions, 0).astype(np.int64)
-            if ((sent < 0) | (sent >= self._n_actions)).any():
-                bad = np.argwhere((sent < 0) | (sent >= self._n_actions))[0]
-                raise ValueError(f"action {sent[tuple(bad)]} of agent {self.spec.agents[bad[1]]!r} "
-                                 f"(env copy {bad[0]}) is outside Discrete({self._n_actions[bad[1]]})")
-            return sent
-        sent = np.clip(actions.astype(np.float32), self._low_pad, self._high_pad) * self._alive[..., None]
-        if not np.isfinite(sent).all():
-            bad = np.argwhere(~np.isfinite(sent).all(-1))[0]
-            raise ValueError(f"agent {self.spec.agents[bad[1]]!r} (env copy {bad[0]}) got a non-finite "
-                             "action; the policy has diverged")
-        return sent
-
     def _action_dict(self, e: int, sent: np.ndarray, agents: list[str]) -> dict[str, Any]:
         """The env's action dict for copy ``e`` from its row of :meth:`_sent_actions`."""
         index = self.index
@@ -273,6 +331,13 @@ class MultiAgentVecEnv:
     def step(self, actions: np.ndarray) -> VecStep:
         """``actions``: [E, A] ints (discrete) or [E, A, max_action_dim] floats; entries of
         agents that are not alive are ignored."""
+        return self.step_sent(self._sent_actions(actions))
+
+    def step_sent(self, sent_all: np.ndarray, defer_resets: bool = False) -> VecStep:
+        """One step of every copy with checked actions (:meth:`_sent_actions`). A copy whose
+        episode ends is reset at once, or with ``defer_resets`` left for :meth:`reset_copies`
+        (an async worker's copies wait for the seeds the parent draws in copy order); its
+        ``reset_mask`` entry is True either way and its row of ``obs`` is then stale."""
         E, A = self._alive.shape
         index, dims = self.index, self.spec.obs_dims
         # per copy, plain lists first (a list write is a fraction of a numpy scalar write)
@@ -283,8 +348,8 @@ class MultiAgentVecEnv:
         final_state = None if self._state is None else np.zeros_like(self._state)
         episodes: list[EpisodeRecord] = []
         was_reset = np.zeros(E, bool)
-        sent_all = self._sent_actions(actions)
         for e in range(E):
+            self.current_copy = e
             env = self.envs[e]
             acted = list(env.agents)
             self._history[e].append(sent_all[e])
@@ -332,11 +397,20 @@ class MultiAgentVecEnv:
                              if self._ep_present[e, i]},
                     length=int(self._ep_len[e])))
                 was_reset[e] = True
-                self._reset_copy(e)
+                if not defer_resets:
+                    self._reset_copy(e)
         return VecStep(self._obs.copy(), self._alive.copy(),
                        None if self._state is None else self._state.copy(),
                        np.array(rewards, np.float32), np.array(terms, bool), np.array(truncs, bool),
                        final_obs, final_state, episodes, was_reset)
+
+    def reset_copies(self, copies: list[int], seeds: list[int]) -> tuple[np.ndarray, ...]:
+        """Reset the copies a deferred step ended, with the parent's seeds; their new rows of
+        obs, alive and state (None without states)."""
+        for e, seed in zip(copies, seeds):
+            self._reset_copy(e, seed=seed)
+        return (self._obs[copies], self._alive[copies],
+                None if self._state is None else self._state[copies])
 
     def _step_env(self, env: Any, actions: dict[str, Any]):
         if self.lean_aec_step and type(env) is aec_to_parallel_wrapper:
@@ -350,6 +424,10 @@ class MultiAgentVecEnv:
     # ---------------------------------------------------------------- exact resume
     def snapshot(self) -> dict[str, Any]:
         """Everything needed to rebuild the copies exactly: JSON-able numbers and numpy arrays."""
+        return {"rng": numpy_rng_to_json(self.rng), "copies": self.copy_snapshots()}
+
+    def copy_snapshots(self) -> list[dict[str, Any]]:
+        """Per copy: the seed of its episode, the actions since, its running stats, its obs."""
         import torch
 
         copies = []
@@ -363,14 +441,21 @@ class MultiAgentVecEnv:
                 "ep_len": int(self._ep_len[e]),
                 "obs": torch.from_numpy(self._obs[e].copy()),
             })
-        return {"rng": numpy_rng_to_json(self.rng), "copies": copies}
+        return copies
 
     def restore(self, snap: dict[str, Any]) -> VecStep:
         """Rebuild every copy by replaying its episode so far; verify the observation matches."""
         copies = snap["copies"]
         if len(copies) != self.num_envs:
             raise CheckpointError(f"checkpoint has {len(copies)} env copies, this run {self.num_envs}")
+        self.restore_copies(copies)
+        self.rng = numpy_rng_from_json(snap["rng"])
+        return self._first_step()
+
+    def restore_copies(self, copies: list[dict[str, Any]]) -> tuple[np.ndarray, ...]:
+        """:meth:`restore` without the seed generator; the copies' obs, alive and state."""
         for e, c in enumerate(copies):
+            self.current_copy = e
             env = self.envs[e]
             self._seeds[e] = int(c["seed"])
             obs, _ = env.reset(seed=self._seeds[e])
@@ -384,13 +469,13 @@ class MultiAgentVecEnv:
                 self._history[e].append(sent.copy())
                 obs, *_ = self._step_env(env, act_dict)
             if not env.agents:
-                raise CheckpointError(f"replaying env copy {e} ended its episode early; the env "
+                raise CheckpointError(f"replaying env copy {self.first_copy + e} ended its episode early; the env "
                                       "is not deterministic given its seed and actions")
             self._write_obs(e, obs, list(env.agents), self._obs)
             self._set_alive(e, list(env.agents))
             if not np.array_equal(self._obs[e], c["obs"].numpy()):
                 raise CheckpointError(
-                    f"replaying env copy {e} from its seed and actions gave a different "
+                    f"replaying env copy {self.first_copy + e} from its seed and actions gave a different "
                     "observation than the checkpoint recorded; the env is not deterministic "
                     "given (seed, actions), so this run cannot be resumed exactly"
                 )
@@ -399,11 +484,4 @@ class MultiAgentVecEnv:
             self._ep_return[e] = np.asarray(c["ep_return"], np.float64)
             self._ep_present[e] = np.asarray(c["ep_present"], bool)
             self._ep_len[e] = int(c["ep_len"])
-        self.rng = numpy_rng_from_json(snap["rng"])
-        E, A = self._alive.shape
-        zeros = np.zeros((E, A), np.float32)
-        return VecStep(self._obs.copy(), self._alive.copy(),
-                       None if self._state is None else self._state.copy(),
-                       zeros, zeros.astype(bool), zeros.astype(bool), np.zeros_like(self._obs),
-                       None if self._state is None else np.zeros_like(self._state))
-
+        return self._obs.copy(), self._alive.copy(), None if self._state is None else self._state.copy()
