@@ -26,9 +26,10 @@ class MARLConfig(TrainConfig):
     """Multi-agent PPO (IPPO / MAPPO) with PPO-BR clipping thresholds over a PettingZoo Parallel env."""
 
     env: str = "mpe2.simple_spread"
-    """Import path of a module with ``parallel_env`` (e.g. ``mpe2.simple_spread``,
-    ``pettingzoo.sisl.multiwalker``; without ``_vN`` the newest installed version), or
-    ``module:function`` returning a ParallelEnv."""
+    """Import path of a module with ``parallel_env`` (e.g. ``mpe2.simple_spread`` or
+    ``mpe2:simple_spread``, ``pettingzoo.sisl.multiwalker``; without ``_vN`` the newest installed
+    version), or ``module:function`` returning a ParallelEnv. A factory handed to
+    ``MARLTrainer(config, env_fn=...)`` is recorded here by its ``module:function`` path."""
     env_kwargs: str = "{}"
     """Keyword arguments for the env constructor, as a JSON object string (e.g. '{"N": 3}')."""
     total_timesteps: int | None = 200_000

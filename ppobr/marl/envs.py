@@ -1,7 +1,10 @@
 """Finding a PettingZoo Parallel env by import path, and describing its agents' spaces.
 
 ``--env mpe2.simple_spread_v4`` imports the module and calls its ``parallel_env(**kwargs)``;
-``--env package.module:factory`` calls ``factory(**kwargs)``. A name without its ``_vN`` suffix
+``--env package.module:factory`` calls ``factory(**kwargs)``; ``--env mpe2:simple_spread``
+(Gymnasium's ``module:EnvId`` spelling) is ``mpe2.simple_spread``. A factory handed to
+``MARLTrainer(config, env_fn=...)`` is recorded by its ``module:function`` path, which
+``ppobr evaluate`` and ``--resume`` rebuild (:func:`factory_env`). A name without its ``_vN`` suffix
 (``--env mpe2.simple_spread``) resolves to the newest ``simple_spread_vN`` the installed package
 ships (:func:`resolve_env_path`): upstream bumps env versions often, and a run records the
 resolved name so that resuming or evaluating it uses the same env. What the trainer needs to know
@@ -17,14 +20,19 @@ import importlib.util
 import math
 import pkgutil
 import re
+import sys
 from collections.abc import Callable
 from dataclasses import dataclass
+from types import ModuleType
 from typing import Any
 
 import numpy as np
 
+from ppobr.env_sources import PIP_PACKAGES, callable_path, check_path, missing_package, pip_hint
+from ppobr.runlog import RunDir
+
 __all__ = ["EnvSpec", "load_env_factory", "resolve_env_path", "env_versions", "same_env_family",
-           "describe_env", "check_parallel_api"]
+           "describe_env", "check_parallel_api", "factory_env", "module_form", "run_env"]
 
 _VERSIONED = re.compile(r"^(?P<base>.+)_v(?P<n>\d+)$")
 
@@ -83,13 +91,29 @@ def env_versions(package: str, base: str) -> list[str]:
     return [name for _, name in sorted(found)]
 
 
+def module_form(path: str) -> str:
+    """``package:env`` (Gymnasium's ``module:EnvId`` spelling) as the module path it names,
+    ``package.env``, when ``env`` is one of the package's env modules (``mpe2:simple_spread``,
+    ``pettingzoo.sisl:multiwalker_v9``); a ``module:function`` path is returned as it is."""
+    mod_name, sep, attr = path.partition(":")
+    if not sep or not attr.isidentifier():
+        return path
+    m = _VERSIONED.match(attr)
+    if env_versions(mod_name, m.group("base") if m else attr) or \
+            isinstance(getattr(sys.modules.get(mod_name), attr, None), ModuleType):
+        return f"{mod_name}.{attr}"
+    return path
+
+
 def resolve_env_path(path: str) -> str:
     """The env ``path`` names, with the newest installed ``_vN`` filled in when it has none.
 
-    ``mpe2.simple_spread`` -> ``mpe2.simple_spread_v4`` (whatever is newest here); a versioned
-    name is returned as given if it imports, and refused naming the versions that exist if not;
-    a name with no versioned siblings (a user's own module) is returned unchanged.
+    ``mpe2.simple_spread`` (or ``mpe2:simple_spread``) -> ``mpe2.simple_spread_v4`` (whatever is
+    newest here); a versioned name is returned as given if it imports, and refused naming the
+    versions that exist if not; a name with no versioned siblings (a user's own module) is
+    returned unchanged.
     """
+    path = module_form(path)
     mod_name, sep, attr = path.partition(":")
     package, _, leaf = mod_name.rpartition(".")
     suffix = sep + attr
@@ -115,7 +139,7 @@ def resolve_env_path(path: str) -> str:
 
 def same_env_family(requested: str, resolved: str) -> bool:
     """True when ``requested`` is the unversioned name of which ``resolved`` is a version."""
-    req_mod, _, req_attr = requested.partition(":")
+    req_mod, _, req_attr = module_form(requested).partition(":")
     res_mod, _, res_attr = resolved.partition(":")
     package, _, leaf = res_mod.rpartition(".")
     m = _VERSIONED.match(leaf)
@@ -130,16 +154,20 @@ def load_env_factory(path: str, kwargs: dict[str, Any] | None = None) -> Callabl
     kwargs = dict(kwargs or {})
     path = resolve_env_path(path)
     mod_name, _, attr = path.partition(":")
+    if attr:
+        check_path(path)  # a lambda's or a local function's recorded path says so, in one line
     try:
         module = importlib.import_module(mod_name)
     except ImportError as exc:
-        raise ImportError(
-            f"cannot import env module {mod_name!r} ({exc}); name a module that has "
-            "parallel_env, e.g. --env mpe2.simple_spread or --env pettingzoo.sisl.multiwalker "
-            "(installed with pip install -e '.[marl]')"
-        ) from None
+        missing = missing_package(exc)
+        fix = pip_hint(missing) if missing in PIP_PACKAGES else (
+            "name a module that has parallel_env, e.g. --env mpe2.simple_spread or --env "
+            "pettingzoo.sisl.multiwalker (installed with pip install -e '.[marl]')")
+        raise ImportError(f"cannot import env module {mod_name!r} ({exc}); {fix}") from None
     name = attr or "parallel_env"
-    fn = getattr(module, name, None)
+    fn: Any = module
+    for part in name.split("."):  # a class's method or a nested name: module:Class.make
+        fn = getattr(fn, part, None)
     if fn is None:
         if not attr and (hasattr(module, "env") or hasattr(module, "raw_env")):
             raise ValueError(
@@ -168,10 +196,51 @@ def _require_parallel(env: Any, path: str) -> None:
     if isinstance(env, AECEnv) or (not isinstance(env, ParallelEnv) and hasattr(env, "agent_selection")):
         raise ValueError(f"{path} built an AEC env ({type(env).__name__}); the trainer needs a "
                          "ParallelEnv: convert it with pettingzoo.utils.conversions.aec_to_parallel")
+    kind = type(env)
+    got = "None" if env is None else f"a {kind.__module__}.{kind.__qualname__}"
+    if hasattr(env, "unwrapped") and hasattr(env, "observation_space") and not callable(env.observation_space):
+        raise ValueError(f"{path} built {got}, a single-agent env; MARLTrainer needs a PettingZoo "
+                         "ParallelEnv (single-agent envs train with ppobr.ppo.PPOTrainer)")
     for attr in ("possible_agents", "reset", "step", "observation_space", "action_space"):
         if not hasattr(env, attr):
-            raise ValueError(f"{path} built a {type(env).__name__}, which is not a PettingZoo "
-                             f"ParallelEnv (no {attr})")
+            raise ValueError(f"{path} built {got}, which is not a PettingZoo ParallelEnv (no {attr}); "
+                             "MARLTrainer needs a ParallelEnv")
+
+
+def factory_env(fn: Callable[..., Any], kwargs: dict[str, Any] | None = None) -> tuple[str, Callable[[], Any]]:
+    """A user's factory as the trainer uses it: its ``module:function`` path (what config.json
+    records as the env, and what ``--env`` rebuilds where it is importable) and a builder that
+    calls it with ``kwargs`` (as ``--env module:function`` does) and checks that it built a
+    ParallelEnv."""
+    if not callable(fn):
+        raise ValueError(f"env_fn must be a function that returns a PettingZoo ParallelEnv, got a "
+                         f"{type(fn).__qualname__}")
+    path, kwargs = callable_path(fn), dict(kwargs or {})
+
+    def make() -> Any:
+        env = fn(**kwargs)
+        _require_parallel(env, f"env_fn {path}")
+        return env
+
+    return path, make
+
+
+def run_env(cfg: Any, env_fn: Callable[..., Any] | None = None,
+            make_env: Callable[..., Any] | None = None) -> tuple[str, Callable[[], Any] | None]:
+    """What a run records as its env, and the factory that builds it (None: build it from that
+    name): a factory's ``module:function`` path (``env_fn``; ``make_env`` is its older name),
+    or the versioned module path the name resolves to; on resume, the one the run started with."""
+    if make_env is not None and env_fn is not None:
+        raise ValueError("give env_fn or make_env (its older name), not both")
+    if env_fn is not None or make_env is not None:
+        return factory_env(env_fn or make_env, cfg.env_kwargs_dict())
+    if cfg.resume and cfg.run_dir and RunDir(cfg.run_dir).config_path.is_file():
+        saved = RunDir(cfg.run_dir).read_config().get("env")
+        # `--env mpe2.simple_spread --resume` continues on the version the run began with,
+        # even if a newer one has been installed since
+        if isinstance(saved, str) and (saved == cfg.env or same_env_family(cfg.env, saved)):
+            return saved, None
+    return resolve_env_path(cfg.env), None
 
 
 def describe_env(env: Any) -> EnvSpec:

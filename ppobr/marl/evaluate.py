@@ -8,6 +8,7 @@ data only), and played for a number of episodes on a fresh env copy, each reset 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -17,7 +18,7 @@ import torch
 from ppobr.checkpoint import CheckpointError, load_checkpoint, upgrade_checkpoint
 from ppobr.devices import resolve_device
 from ppobr.marl.config import MARLConfig
-from ppobr.marl.envs import describe_env, load_env_factory
+from ppobr.marl.envs import describe_env, factory_env, load_env_factory
 from ppobr.marl.networks import ActorCritic
 from ppobr.runlog import RunDir
 
@@ -52,8 +53,16 @@ class MARLPolicy:
         return out
 
 
-def load_policy(run_dir: str | Path, device: str = "auto") -> tuple[MARLPolicy, MARLConfig]:
-    """The actor of the run's latest checkpoint (on ``device``; ``auto``: the CPU), and the run's config."""
+def _env_builder(cfg: MARLConfig, kwargs: dict[str, Any], env_fn: Callable[..., Any] | None):
+    """What builds the run's env: the recorded module path (a factory's ``module:function``
+    included), or ``env_fn``, the factory of a run whose own has no importable path."""
+    return factory_env(env_fn, kwargs)[1] if env_fn is not None else load_env_factory(cfg.env, kwargs)
+
+
+def load_policy(run_dir: str | Path, device: str = "auto",
+                env_fn: Callable[..., Any] | None = None) -> tuple[MARLPolicy, MARLConfig]:
+    """The actor of the run's latest checkpoint (on ``device``; ``auto``: the CPU), and the run's
+    config; ``env_fn``: the factory the run was trained with, where its path does not import."""
     rd = RunDir(run_dir)
     data = rd.read_config()
     if data.get("kind") != "marl":
@@ -62,7 +71,7 @@ def load_policy(run_dir: str | Path, device: str = "auto") -> tuple[MARLPolicy, 
     ck = upgrade_checkpoint(load_checkpoint(rd.latest_checkpoint))
     if ck.get("kind") != "marl":
         raise CheckpointError(f"{rd.latest_checkpoint} is not a multi-agent checkpoint")
-    env = load_env_factory(cfg.env, cfg.env_kwargs_dict())()
+    env = _env_builder(cfg, cfg.env_kwargs_dict(), env_fn)()
     try:
         spec = describe_env(env)
     finally:
@@ -132,13 +141,15 @@ def _write_video(frames: list[np.ndarray], directory: Path) -> None:
 
 
 def evaluate_run(run_dir: str, episodes: int = 10, video: str | None = None, seed: int = 10_000,
-                 deterministic: bool = True, device: str = "auto") -> dict[str, Any]:
-    """``ppobr evaluate`` for runs whose config.json has ``"kind": "marl"``."""
-    policy, cfg = load_policy(run_dir, device)
+                 deterministic: bool = True, device: str = "auto",
+                 env_fn: Callable[..., Any] | None = None) -> dict[str, Any]:
+    """``ppobr evaluate`` for runs whose config.json has ``"kind": "marl"`` (``env_fn``: see
+    :func:`load_policy`)."""
+    policy, cfg = load_policy(run_dir, device, env_fn)
     kwargs = cfg.env_kwargs_dict()
     if video is not None:
         kwargs["render_mode"] = "rgb_array"
-    make_env = load_env_factory(cfg.env, kwargs)
+    make_env = _env_builder(cfg, kwargs, env_fn)
     result = evaluate_policy(policy, make_env, episodes, seed, deterministic, video)
     result["run_dir"] = str(run_dir)
     return result

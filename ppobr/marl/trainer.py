@@ -39,8 +39,7 @@ from ppobr.marl.envs import (
     check_parallel_api,
     describe_env,
     load_env_factory,
-    resolve_env_path,
-    same_env_family,
+    run_env,
 )
 from ppobr.marl.networks import ActorCritic, NumpyActorCritic, ValueNorm
 from ppobr.marl.vecenv import VecStep
@@ -119,12 +118,13 @@ class MARLTrainer(BaseTrainer):
     resume_ignored = RESUME_IGNORED + ("vector_env",)  # sync and async restore the same snapshots
 
     def __init__(self, config: MARLConfig, make_env: Callable[[], Any] | None = None,
-                 schedule: SchedulesArg = None) -> None:
-        self.cfg = self._resumed_defaults(replace(config, env=self._resolved_env(config))).resolved()
+                 schedule: SchedulesArg = None, *, env_fn: Callable[..., Any] | None = None) -> None:
+        env, factory = run_env(config, env_fn, make_env)  # env_fn (make_env: its older name): a ParallelEnv's
+        self.cfg = self._resumed_defaults(replace(config, env=env)).resolved()
         self.open_run()
         cfg = self.cfg
         torch.set_num_threads(cfg.torch_threads)
-        self.make_env = make_env or load_env_factory(cfg.env, cfg.env_kwargs_dict())
+        self.make_env = factory or load_env_factory(cfg.env, cfg.env_kwargs_dict())
         probe = self.make_env()
         try:
             self.spec: EnvSpec = describe_env(probe)
@@ -189,17 +189,6 @@ class MARLTrainer(BaseTrainer):
         return [as_schedule(s) for s in items]
 
     # ------------------------------------------------------------------ helpers
-    @staticmethod
-    def _resolved_env(cfg: MARLConfig) -> str:
-        """The versioned env the run uses: on resume, the one it was started with."""
-        if cfg.resume and cfg.run_dir and RunDir(cfg.run_dir).config_path.is_file():
-            saved = RunDir(cfg.run_dir).read_config().get("env")
-            # `--env mpe2.simple_spread --resume` continues on the version the run began with,
-            # even if a newer one has been installed since
-            if isinstance(saved, str) and (saved == cfg.env or same_env_family(cfg.env, saved)):
-                return saved
-        return resolve_env_path(cfg.env)
-
     @staticmethod
     def _resumed_defaults(cfg: MARLConfig) -> MARLConfig:
         """On resume, the preset fields of :data:`KEPT_ON_RESUME` left unset take the values the

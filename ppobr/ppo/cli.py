@@ -7,6 +7,7 @@ from dataclasses import replace
 
 from ppobr.config import auto_run_dir, cli_config
 from ppobr.ppo.config import PPOConfig
+from ppobr.ppo.envs import split_env
 
 
 def train_main(argv: Sequence[str]) -> int:
@@ -15,7 +16,10 @@ def train_main(argv: Sequence[str]) -> int:
     if config.seeds:
         return _train_population(config)
     if config.run_dir is None:
-        config = replace(config, run_dir=auto_run_dir(config.env, config.schedule, config.objective, str(config.seed)))
+        # the directory is named by the env's id (no module: a colon is no file name on Windows)
+        # or the factory's function name
+        label = config.env_fn.rpartition(":")[2] if config.env_fn else split_env(config.env)[1]
+        config = replace(config, run_dir=auto_run_dir(label, config.schedule, config.objective, str(config.seed)))
     from ppobr.ppo.trainer import PPOTrainer
 
     trainer = PPOTrainer(config)

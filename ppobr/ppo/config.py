@@ -32,7 +32,13 @@ class PPOConfig(TrainConfig):
     """PPO / PPO-BR on a Gymnasium environment."""
 
     env: str = "CartPole-v1"
-    """Gymnasium env id (ALE ids like ALE/Pong-v5 need the atari extra)."""
+    """Gymnasium env id, or module:EnvId to import the module that registers it first
+    (minigrid:MiniGrid-Empty-5x5-v0); ALE ids like ALE/Pong-v5 need the atari extra. config.json
+    records a third-party env with its package (popgym:popgym-PositionOnlyCartPoleEasy-v0)."""
+    env_fn: str | None = None
+    """module:function returning a gymnasium.Env, used instead of --env (from Python, pass the
+    function itself: PPOTrainer(config, env_fn=make_env)); config.json records its path, and
+    env then holds the built env's id or class name."""
     env_kwargs: str = "{}"
     """JSON object of keyword arguments for gymnasium.make, e.g. '{"continuous": true}'."""
     total_timesteps: int | None = None
@@ -182,7 +188,6 @@ class PPOConfig(TrainConfig):
                 raise self._bad("policy", f"with --policy lstm a minibatch is whole env sequences, so "
                                           f"num_minibatches={self.num_minibatches} must divide "
                                           f"num_envs={self.num_envs}")
-
 
     def arch(self) -> tuple[tuple[int, ...], tuple[int, ...]]:
         """(actor, critic) hidden layers, from net_arch ('64,64' or 'pi=64,64;vf=256,256') or

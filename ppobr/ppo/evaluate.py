@@ -15,7 +15,7 @@ from ppobr.checkpoint import CheckpointError, load_checkpoint, upgrade_checkpoin
 from ppobr.devices import resolve_device
 from ppobr.normalize import ObsNormalizer
 from ppobr.ppo.config import PPOConfig
-from ppobr.ppo.envs import check_spaces, is_atari, make_env
+from ppobr.ppo.envs import EnvSource, check_spaces, env_source, is_atari
 from ppobr.ppo.networks import build_network, load_policy_factory
 from ppobr.spaces import SpacePlan
 
@@ -26,11 +26,14 @@ class Policy:
     """A trained actor: ``predict(obs)`` maps raw env observations to env actions."""
 
     def __init__(self, net: torch.nn.Module, config: PPOConfig, obs_space: spaces.Box,
-                 action_space: spaces.Space, obs_norm: ObsNormalizer | None, plan: SpacePlan | None = None) -> None:
+                 action_space: spaces.Space, obs_norm: ObsNormalizer | None,
+                 env_source: EnvSource | None = None, plan: SpacePlan | None = None) -> None:
         self.net = net.eval()
         self.plan = plan
         """What the spaces built (:class:`ppobr.spaces.SpacePlan`); None: a flat Box observation."""
         self.config = config
+        self.env_source = env_source
+        """What builds the run's env (its name, or the factory it was trained with)."""
         self.observation_space = obs_space
         self.action_space = action_space
         self.obs_norm = obs_norm
@@ -110,17 +113,19 @@ def _checkpoint_path(path: str | os.PathLike[str]) -> Path:
 
 
 def load_policy(path: str | os.PathLike[str], device: str = "auto",
+                env_fn: Callable[[], Any] | None = None,
                 policy: Callable[..., torch.nn.Module] | None = None) -> Policy:
     """Load the policy from a run directory or a checkpoint file, onto ``device`` (a checkpoint
-    holds CPU tensors, so any device works; ``auto``: the CPU, fastest one step at a time);
-    ``policy``: the ``policy=`` network factory of a run whose factory has no importable path
-    (docs/spaces.md)."""
+    holds CPU tensors, so any device works; ``auto``: the CPU, fastest one step at a time).
+    The env is rebuilt from what config.json recorded (a name with its module, or the
+    factory's path); ``env_fn``: the factory a run without an importable one was trained with;
+    ``policy``: the same for a ``policy=`` network factory (docs/spaces.md)."""
     ckpt_path = _checkpoint_path(path)
     ckpt = upgrade_checkpoint(load_checkpoint(ckpt_path))
     if ckpt.get("kind") != "ppo":
         raise CheckpointError(f"{ckpt_path} is not a single-agent ppobr checkpoint")
     cfg = PPOConfig.from_dict(ckpt["config"])
-    env = make_env(cfg.env, cfg.env_kwargs_dict(), sticky_actions=cfg.sticky_actions)
+    source, env = env_source(cfg.env, env_fn or cfg.env_fn, cfg.env_kwargs_dict(), cfg.sticky_actions)
     obs_space, act_space = env.observation_space, env.action_space
     try:
         plan = check_spaces(obs_space, act_space, cfg.env, cfg.obs_keys, env)
@@ -139,14 +144,15 @@ def load_policy(path: str | os.PathLike[str], device: str = "auto",
         obs_norm = ObsNormalizer(obs_space.shape if plan.layout.is_flat else (len(plan.layout.continuous_columns),),
                                  cfg.obs_clip)
         obs_norm.load_state_dict(ckpt["extra"]["obs_norm"])
-    return Policy(net.to(resolve_device(device, wants_accelerator=False)), cfg, obs_space, act_space, obs_norm, plan)
+    return Policy(net.to(resolve_device(device, wants_accelerator=False)), cfg, obs_space, act_space, obs_norm,
+                  source, plan)
 
 
 def evaluate_policy(policy: Policy, episodes: int, seed: int, deterministic: bool = True,
                     video: str | None = None) -> list[float]:
     cfg = policy.config
-    env = make_env(cfg.env, cfg.env_kwargs_dict(), render_mode="rgb_array" if video else None,
-                   sticky_actions=cfg.sticky_actions)
+    source = policy.env_source or EnvSource(cfg.env, None, None, cfg.env_kwargs_dict(), cfg.sticky_actions)
+    env = source.factory(render_mode="rgb_array" if video else None)()
     if policy.plan is not None and policy.plan.layout.packed:
         env = policy.plan.wrap(env)  # packed observations with their masks, as in training
     if video:
@@ -172,8 +178,10 @@ def evaluate_policy(policy: Policy, episodes: int, seed: int, deterministic: boo
 
 
 def evaluate_run(run_dir: str, episodes: int = 10, video: str | None = None, seed: int = 10_000,
-                 deterministic: bool = True, device: str = "auto") -> dict[str, Any]:
-    policy = load_policy(run_dir, device)
+                 deterministic: bool = True, device: str = "auto",
+                 env_fn: Callable[[], Any] | None = None) -> dict[str, Any]:
+    """``ppobr evaluate`` of a single-agent run (``env_fn``: see :func:`load_policy`)."""
+    policy = load_policy(run_dir, device, env_fn)
     returns = evaluate_policy(policy, episodes, seed, deterministic, video)
     return {
         "env": policy.config.env,

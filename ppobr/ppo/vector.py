@@ -13,7 +13,7 @@ from typing import Any
 
 import gymnasium as gym
 
-from ppobr.ppo.envs import env_factory
+from ppobr.ppo.envs import EnvSource, env_factory
 from ppobr.ppo.vecenv import EnvPool, VectorEnv
 from ppobr.ppo.vecenv_async import AsyncEnvPool
 from ppobr.ppo.vecenv_envpool import EnvpoolVecEnv
@@ -28,18 +28,18 @@ def _wrapped(make: Callable[[], gym.Env], wrap: Wrap) -> gym.Env:
     return wrap(make())
 
 
-def _factory(env_id: str, env_kwargs: dict[str, Any], sticky_actions: bool,
+def _factory(env_id: str | EnvSource, env_kwargs: dict[str, Any], sticky_actions: bool,
              wrap: Wrap | None) -> Callable[[], gym.Env]:
     make = env_factory(env_id, env_kwargs, sticky_actions=sticky_actions)
     return make if wrap is None else functools.partial(_wrapped, make, wrap)  # a partial: it pickles
 
 
-def _build_sync(env_id: str, env_kwargs: dict[str, Any], sticky_actions: bool, num_envs: int,
+def _build_sync(env_id: str | EnvSource, env_kwargs: dict[str, Any], sticky_actions: bool, num_envs: int,
                 seed: int, wrap: Wrap | None = None) -> VectorEnv:
     return EnvPool(_factory(env_id, env_kwargs, sticky_actions, wrap), num_envs, seed)
 
 
-def _build_async(env_id: str, env_kwargs: dict[str, Any], sticky_actions: bool, num_envs: int,
+def _build_async(env_id: str | EnvSource, env_kwargs: dict[str, Any], sticky_actions: bool, num_envs: int,
                  seed: int, wrap: Wrap | None = None) -> VectorEnv:
     return AsyncEnvPool(_factory(env_id, env_kwargs, sticky_actions, wrap), num_envs, seed)
 
@@ -56,11 +56,17 @@ VECTOR_ENV_BUILDERS: dict[str, Callable[..., VectorEnv]] = {
     "sync": _build_sync, "async": _build_async, "envpool": _build_envpool}
 
 
-def make_vector_env(kind: str, env_id: str, num_envs: int, seed: int,
+def make_vector_env(kind: str, env_id: str | EnvSource, num_envs: int, seed: int,
                     env_kwargs: dict[str, Any] | None = None, sticky_actions: bool = False,
                     wrap: Wrap | None = None) -> VectorEnv:
-    """The ``--vector-env`` backend ``kind`` over ``num_envs`` copies of ``env_id``.
+    """The ``--vector-env`` backend ``kind`` over ``num_envs`` copies of ``env_id`` (a name, or
+    an :class:`~ppobr.ppo.envs.EnvSource`, whose factory envpool cannot use: it builds by name).
     ``wrap``: applied outermost to each copy (:class:`ppobr.spaces.SpacesWrapper`)."""
+    if isinstance(env_id, EnvSource) and kind == "envpool":
+        if env_id.fn is not None:
+            raise ValueError("vector_env='envpool' builds its own envs by name; an env from env_fn steps "
+                             "with --vector-env sync or async")
+        env_id = env_id.env
     try:
         build = VECTOR_ENV_BUILDERS[kind]
     except KeyError:
