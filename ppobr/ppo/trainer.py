@@ -33,9 +33,8 @@ from ppobr.gae import compute_gae
 from ppobr.learners import EagerLearner, StackedLearner, compiled
 from ppobr.normalize import ObsNormalizer, RewardScaler
 from ppobr.ppo.config import PPOConfig
-from ppobr.ppo.envs import EnvSource, check_spaces, env_family, env_family_of, env_source, is_atari, recorded_env
+from ppobr.ppo.envs import check_env_id, check_spaces, env_family, is_atari, make_env
 from ppobr.ppo.networks import (
-    NumpyStackedPolicy,
     build_actor_critic,
     build_network,
     load_policy_factory,
@@ -43,27 +42,13 @@ from ppobr.ppo.networks import (
     recorded_policy,
     stackable,
 )
+from ppobr.ppo.rollout import Rollout, RolloutMixin
 from ppobr.ppo.vector import make_vector_env
-from ppobr.runlog import RunDir, RunExistsError
+from ppobr.runlog import RunExistsError
 from ppobr.schedules import EpsilonSchedule, TrainingSignals, as_schedule, thresholds
 from ppobr.spaces import SpacePlan
 
 __all__ = ["PPOTrainer", "TrainingDivergedError", "RunExistsError"]
-
-
-@dataclass
-class Rollout:
-    """Time-major buffers of one iteration, shape [num_steps, num_envs, ...]."""
-
-    obs: np.ndarray
-    actions: np.ndarray
-    logprobs: np.ndarray
-    values: np.ndarray
-    rewards: np.ndarray
-    terminated: np.ndarray
-    truncated: np.ndarray
-    next_values: np.ndarray
-    entropy_sum: float = 0.0
 
 
 @dataclass
@@ -83,33 +68,25 @@ class IterationWork:
     ret: np.ndarray
 
 
-def resolve_config(config: PPOConfig, env_fn: Callable[[], Any] | None = None) -> PPOConfig:
+def resolve_config(config: PPOConfig) -> PPOConfig:
     """Fill presets from the env's family (probing the env's spaces once) and validate."""
-    return resolve_source(config, env_fn)[0]
+    return resolve_plan(config)[0]
 
 
-def resolve_source(config: PPOConfig, env_fn: Callable[[], Any] | None = None
-                   ) -> tuple[PPOConfig, EnvSource, SpacePlan]:
-    """Where the envs come from (the config records it: the env's name with its module, or the
-    factory's path; a resumption keeps the run's), then :func:`resolve_config`'s presets, and
-    what the spaces build (:class:`ppobr.spaces.SpacePlan`, read from the probe env)."""
-    run = RunDir(config.run_dir) if config.resume and config.run_dir else None
-    saved = run.read_config() if run is not None and run.config_path.is_file() else {}
-    env = recorded_env(config.env, saved.get("env"))
-    fn = env_fn or config.env_fn or saved.get("env_fn")  # a factory's run resumes on its factory
-    source, probe = env_source(env, fn, config.env_kwargs_dict(), config.sticky_actions)
+def resolve_plan(config: PPOConfig) -> tuple[PPOConfig, SpacePlan]:
+    """:func:`resolve_config`, and what the spaces build (:class:`ppobr.spaces.SpacePlan`, read
+    from the probe env)."""
+    check_env_id(config.env)
+    probe = make_env(config.env, config.env_kwargs_dict())
     try:
-        plan = check_spaces(probe.observation_space, probe.action_space, source.env, config.obs_keys, probe)
-        if config.preset != "auto":
-            family = config.preset
-        else:  # a factory's env may have no registered id: its family comes from the env itself
-            family = env_family(source.env, probe.action_space) if source.fn is None else env_family_of(probe)
+        plan = check_spaces(probe.observation_space, probe.action_space, config.env, config.obs_keys, probe)
+        family = config.preset if config.preset != "auto" else env_family(config.env, probe.action_space)
     finally:
         probe.close()
-    return replace(config, env=source.env, env_fn=source.env_fn).resolved(family), source, plan
+    return config.resolved(family), plan
 
 
-class PPOTrainer(BaseTrainer):
+class PPOTrainer(RolloutMixin, BaseTrainer):
     """PPO with a clip threshold given as ``float | EpsilonSchedule`` (or by ``config.schedule``)."""
 
     kind = "ppo"
@@ -118,18 +95,17 @@ class PPOTrainer(BaseTrainer):
     resume_ignored = _SHARED_IGNORED + ("vector_env", "fast_update", "population_processes", "update_path")
 
     def __init__(self, config: PPOConfig, schedule: float | EpsilonSchedule | None = None, *,
-                 env_fn: Callable[[], Any] | None = None, policy: Callable[..., torch.nn.Module] | None = None,
+                 policy: Callable[..., torch.nn.Module] | None = None,
                  _learner: str = "own") -> None:
         if config.seeds:
             raise ValueError("seeds is for a population: train it with ppobr.ppo.PPOPopulation "
                              "(or ppobr train --seeds ...); one PPOTrainer trains one seed")
-        # env_fn: a function returning a gymnasium.Env, instead of config.env (see ppobr.ppo.envs)
         # policy: a factory (observation_space, action_space) -> nn.Module (docs/spaces.md);
         # config.json records its path, from which --resume and evaluate rebuild it
         config = replace(config, policy=policy_path(policy)) if policy is not None else recorded_policy(config)
         self.policy_factory = policy if policy is not None else \
             load_policy_factory(config.policy) if ":" in config.policy else None
-        self.cfg, self.env_source, self.plan = resolve_source(config, env_fn)
+        self.cfg, self.plan = resolve_plan(config)
         self.open_run()
         cfg = self.cfg
         torch.set_num_threads(cfg.torch_threads)
@@ -147,7 +123,7 @@ class PPOTrainer(BaseTrainer):
         if cfg.vector_env == "auto":  # a population's envs step at once in workers where cores allow
             kind = "async" if _learner == "deferred" and (os.cpu_count() or 1) > 1 else "sync"
             self.cfg = cfg = replace(cfg, vector_env=kind)
-        self.pool = make_vector_env(cfg.vector_env, self.env_source, cfg.num_envs, cfg.seed,
+        self.pool = make_vector_env(cfg.vector_env, cfg.env, cfg.num_envs, cfg.seed,
                                     cfg.env_kwargs_dict(), sticky_actions=cfg.sticky_actions,
                                     wrap=self.plan.wrap if self.plan.wrapped else None)
         try:
@@ -268,124 +244,6 @@ class PPOTrainer(BaseTrainer):
         # a Dict / Tuple action goes to the envs' wrapper as it is stored; otherwise the env gets
         # the clipped (Box) or shifted (start) action, and the buffer keeps the sampled one
         return actions if self.plan.actions.composite else self.plan.actions.env_actions(actions)
-
-    # ---- rollout ---------------------------------------------------------------------
-    def collect(self) -> tuple[Rollout, list[tuple[float, int]]]:
-        # a diverging policy overflows numpy (exp of a huge log-std) before its loss turns NaN:
-        # the finiteness checks below say so in one line, numpy's warnings would only add noise
-        with np.errstate(over="ignore", invalid="ignore"):
-            return self._collect()
-
-    def _collect(self) -> tuple[Rollout, list[tuple[float, int]]]:
-        policy = NumpyStackedPolicy([self.net]) if stackable(self.net) else None
-        state = self.rollout_begin()
-        for t in range(self.cfg.num_steps):
-            if policy is not None:
-                step = policy.step(self.next_obs[None], [self.rng])[0]
-            elif self.recurrent:
-                step = self._recurrent_step(state, t)
-            else:
-                with torch.no_grad():
-                    a, lp, v, e = self.act_value(self.to_device(self.next_obs))
-                step = (a.cpu().numpy(), lp.cpu().numpy(), v.cpu().numpy(), e.cpu().numpy())
-            self.rollout_step(state, t, *step)
-        if self.recurrent:
-            with torch.no_grad():
-                last = self.net.value_recurrent(self.to_device(self.next_obs), self.lstm_state.to(self.device),
-                                                torch.from_numpy(self.episode_starts).to(self.device)).cpu().numpy()
-        else:
-            last = self._value(self.next_obs) if policy is None else policy.value(self.next_obs[None])[0]
-        return self.rollout_end(state, last)
-
-    # the rollout in three pieces, so that a population can step its members in lockstep with
-    # one policy call for all of them
-    def rollout_begin(self) -> tuple[Rollout, list[tuple[float, int]], list[float]]:
-        cfg = self.cfg
-        T, N = cfg.num_steps, cfg.num_envs
-        layout, dist = self.plan.layout, self.plan.actions
-        buf = Rollout(
-            obs=np.zeros((T, N, *layout.store_shape), layout.store_dtype),
-            actions=np.zeros((T, N, *dist.store_shape), dist.store_dtype),
-            logprobs=np.zeros((T, N), np.float32),
-            values=np.zeros((T, N), np.float32),
-            rewards=np.zeros((T, N), np.float32),
-            terminated=np.zeros((T, N), bool),
-            truncated=np.zeros((T, N), bool),
-            next_values=np.zeros((T, N), np.float32),
-        )
-        if self.recurrent:  # the update replays each copy's sequence from the rollout's initial state
-            buf.starts = np.zeros((T, N), bool)
-            buf.state0 = self.lstm_state.clone()
-        return buf, [], [0.0]
-
-    def _recurrent_step(self, state, t: int):
-        """The LSTM policy's rollout step: actions from each copy's state (reset where an
-        episode starts), the state carried to the next step."""
-        buf = state[0]
-        buf.starts[t] = self.episode_starts
-        with torch.no_grad():
-            starts = torch.from_numpy(self.episode_starts).to(self.device)
-            a, lp, v, e, new = self.net.act_value_recurrent(self.to_device(self.next_obs),
-                                                            self.lstm_state.to(self.device), starts)
-        self.lstm_state = new.cpu()
-        return a.cpu().numpy(), lp.cpu().numpy(), v.cpu().numpy(), e.cpu().numpy()
-
-    def rollout_send(self, actions: np.ndarray) -> None:
-        """Start the envs' step with the policy's actions (a population starts every member's,
-        so worker processes step them at once, then ends each with :meth:`rollout_step`)."""
-        self.pool.step_async(self._env_actions(actions))
-
-    def rollout_step(self, state, t: int, actions: np.ndarray, logp: np.ndarray, values: np.ndarray,
-                     ent: np.ndarray, sent: bool = False) -> None:
-        """Step the envs with the policy's output for observation ``self.next_obs`` (``sent``:
-        :meth:`rollout_send` started the step already)."""
-        buf, episodes, entropy_sum = state
-        buf.obs[t] = self.next_obs
-        entropy_sum[0] += float(ent.sum())
-        if not sent:
-            self.rollout_send(actions)
-        res = self.pool.step_wait()
-        done = res.terminated | res.truncated
-        if self.recurrent:
-            self.episode_starts = done.copy()
-        self.next_obs = self._prep_obs(res.obs, update=True)
-        rewards = res.rewards
-        if not np.isfinite(rewards).all():
-            raise self.diverged(f"{self.cfg.env} returned a non-finite reward {rewards}")
-        if self.reward_scaler is not None:
-            rewards = self.reward_scaler(rewards, done)
-        buf.actions[t] = actions
-        buf.logprobs[t] = logp
-        buf.values[t] = values
-        buf.rewards[t] = rewards
-        buf.terminated[t] = res.terminated
-        buf.truncated[t] = res.truncated
-        for i, final in res.final_obs.items():
-            if res.truncated[i] and not res.terminated[i]:
-                buf.next_values[t, i] = self._final_value(self._prep_obs(np.asarray(final)[None]), i)
-        episodes.extend(res.episodes)
-
-    def rollout_end(self, state, last_values: np.ndarray) -> tuple[Rollout, list[tuple[float, int]]]:
-        buf, episodes, entropy_sum = state
-        # V(s_{t+1}): the next step's value, except where the step ended an episode (truncated:
-        # the final obs's value, filled above; terminated: masked out by GAE)
-        nv = np.concatenate([buf.values[1:], last_values[None].astype(np.float32)], 0)
-        buf.next_values = np.where(buf.truncated, buf.next_values, nv)
-        buf.entropy_sum = entropy_sum[0]
-        return buf, episodes
-
-    def _final_value(self, obs: np.ndarray, i: int) -> float:
-        """V of a truncated episode's final observation (copy ``i``): for the LSTM, from the
-        state the episode reached, before the reset."""
-        if not self.recurrent:
-            return float(self._value(obs)[0])
-        with torch.no_grad():
-            return float(self.net.value_recurrent(self.to_device(obs), self.lstm_state[:, i:i + 1].to(self.device),
-                                                  torch.zeros(1, device=self.device))[0])
-
-    def _value(self, obs: np.ndarray) -> np.ndarray:
-        with torch.no_grad():
-            return self.net.value(self.to_device(obs)).cpu().numpy()
 
     # ---- one PPO iteration -----------------------------------------------------------
     def update(self, work: IterationWork) -> MemberUpdate:
