@@ -7,8 +7,8 @@ suite's callers (``python -m benchmarks``, the report, the tests); it defines no
 
 from __future__ import annotations
 
+from ppobr.experiments.parked import ParkedRunError, park, parked_path
 from ppobr.experiments.results import (
-    ParkedRunError,
     ResultsMismatchError,
     check_manifest,
     config_path,
@@ -16,8 +16,6 @@ from ppobr.experiments.results import (
     git_commit,
     keep_config,
     machine_info,
-    park,
-    parked_path,
     reward_term_stats,
     run_dir_of,
     siblings,

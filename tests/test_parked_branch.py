@@ -6,7 +6,7 @@ import json
 import subprocess
 from types import SimpleNamespace
 
-from ppobr.experiments.results import fetch_parked, park, parked_path, publish_parked
+from ppobr.experiments.parked import fetch_parked, park, parked_path, publish_parked
 
 
 def _git(repo, *args):

@@ -28,19 +28,17 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from ppobr.experiments.parked import fetch_parked, parked_path, unpark
 from ppobr.experiments.results import (
     RunLike,
     check_manifest,
     existing_manifest,
-    fetch_parked,
     git_commit,
     keep_config,
-    parked_path,
     run_dir_of,
     siblings,
     summarize_run,
     summary_path,
-    unpark,
 )
 
 __all__ = ["run_specs", "group_specs", "population_key", "population_main", "execute_group"]
