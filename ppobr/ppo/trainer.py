@@ -33,7 +33,7 @@ from ppobr.gae import compute_gae
 from ppobr.learners import EagerLearner, StackedLearner, compiled
 from ppobr.normalize import ObsNormalizer, RewardScaler
 from ppobr.ppo.config import PPOConfig
-from ppobr.ppo.envs import check_env_id, check_spaces, env_family, is_atari, make_env
+from ppobr.ppo.envs import EnvSource, check_spaces, env_family, env_family_of, env_source, is_atari, recorded_env
 from ppobr.ppo.networks import (
     build_actor_critic,
     build_network,
@@ -44,7 +44,7 @@ from ppobr.ppo.networks import (
 )
 from ppobr.ppo.rollout import Rollout, RolloutMixin
 from ppobr.ppo.vector import make_vector_env
-from ppobr.runlog import RunExistsError
+from ppobr.runlog import RunDir, RunExistsError
 from ppobr.schedules import EpsilonSchedule, TrainingSignals, as_schedule, thresholds
 from ppobr.spaces import SpacePlan
 
@@ -68,22 +68,30 @@ class IterationWork:
     ret: np.ndarray
 
 
-def resolve_config(config: PPOConfig) -> PPOConfig:
+def resolve_config(config: PPOConfig, env_fn: Callable[[], Any] | None = None) -> PPOConfig:
     """Fill presets from the env's family (probing the env's spaces once) and validate."""
-    return resolve_plan(config)[0]
+    return resolve_source(config, env_fn)[0]
 
 
-def resolve_plan(config: PPOConfig) -> tuple[PPOConfig, SpacePlan]:
-    """:func:`resolve_config`, and what the spaces build (:class:`ppobr.spaces.SpacePlan`, read
-    from the probe env)."""
-    check_env_id(config.env)
-    probe = make_env(config.env, config.env_kwargs_dict())
+def resolve_source(config: PPOConfig, env_fn: Callable[[], Any] | None = None
+                   ) -> tuple[PPOConfig, EnvSource, SpacePlan]:
+    """Where the envs come from (the config records it: the env's name with its module, or the
+    factory's path; a resumption keeps the run's), then :func:`resolve_config`'s presets, and
+    what the spaces build (:class:`ppobr.spaces.SpacePlan`, read from the probe env)."""
+    run = RunDir(config.run_dir) if config.resume and config.run_dir else None
+    saved = run.read_config() if run is not None and run.config_path.is_file() else {}
+    env = recorded_env(config.env, saved.get("env"))
+    fn = env_fn or config.env_fn or saved.get("env_fn")  # a factory's run resumes on its factory
+    source, probe = env_source(env, fn, config.env_kwargs_dict(), config.sticky_actions)
     try:
-        plan = check_spaces(probe.observation_space, probe.action_space, config.env, config.obs_keys, probe)
-        family = config.preset if config.preset != "auto" else env_family(config.env, probe.action_space)
+        plan = check_spaces(probe.observation_space, probe.action_space, source.env, config.obs_keys, probe)
+        if config.preset != "auto":
+            family = config.preset
+        else:  # a factory's env may have no registered id: its family comes from the env itself
+            family = env_family(source.env, probe.action_space) if source.fn is None else env_family_of(probe)
     finally:
         probe.close()
-    return config.resolved(family), plan
+    return replace(config, env=source.env, env_fn=source.env_fn).resolved(family), source, plan
 
 
 class PPOTrainer(RolloutMixin, BaseTrainer):
@@ -95,17 +103,18 @@ class PPOTrainer(RolloutMixin, BaseTrainer):
     resume_ignored = _SHARED_IGNORED + ("vector_env", "fast_update", "population_processes", "update_path")
 
     def __init__(self, config: PPOConfig, schedule: float | EpsilonSchedule | None = None, *,
-                 policy: Callable[..., torch.nn.Module] | None = None,
+                 env_fn: Callable[[], Any] | None = None, policy: Callable[..., torch.nn.Module] | None = None,
                  _learner: str = "own") -> None:
         if config.seeds:
             raise ValueError("seeds is for a population: train it with ppobr.ppo.PPOPopulation "
                              "(or ppobr train --seeds ...); one PPOTrainer trains one seed")
+        # env_fn: a function returning a gymnasium.Env, instead of config.env (see ppobr.ppo.envs)
         # policy: a factory (observation_space, action_space) -> nn.Module (docs/spaces.md);
         # config.json records its path, from which --resume and evaluate rebuild it
         config = replace(config, policy=policy_path(policy)) if policy is not None else recorded_policy(config)
         self.policy_factory = policy if policy is not None else \
             load_policy_factory(config.policy) if ":" in config.policy else None
-        self.cfg, self.plan = resolve_plan(config)
+        self.cfg, self.env_source, self.plan = resolve_source(config, env_fn)
         self.open_run()
         cfg = self.cfg
         torch.set_num_threads(cfg.torch_threads)
@@ -123,7 +132,7 @@ class PPOTrainer(RolloutMixin, BaseTrainer):
         if cfg.vector_env == "auto":  # a population's envs step at once in workers where cores allow
             kind = "async" if _learner == "deferred" and (os.cpu_count() or 1) > 1 else "sync"
             self.cfg = cfg = replace(cfg, vector_env=kind)
-        self.pool = make_vector_env(cfg.vector_env, cfg.env, cfg.num_envs, cfg.seed,
+        self.pool = make_vector_env(cfg.vector_env, self.env_source, cfg.num_envs, cfg.seed,
                                     cfg.env_kwargs_dict(), sticky_actions=cfg.sticky_actions,
                                     wrap=self.plan.wrap if self.plan.wrapped else None)
         try:
