@@ -210,6 +210,12 @@ GENERIC_METHODS = {
         Method("ppo-unmasked", "gym", ("--schedule", "constant", "--env-kwargs", '{"mask": false}'),
                "PPO on the same env with its action mask hidden (MaskedChoice's mask=False)", role="variant",
                versus=("ppo",)),
+        # the implementation apart from the defaults: ppobr's PPO at SB3's PPO hyperparameters (one
+        # env, 2048 steps, minibatches of 64, 10 epochs, lr 3e-4 held, no entropy bonus, no value clip)
+        Method("ppo-sb3hp", "gym", ("--schedule", "constant", "--num-envs", "1", "--num-steps", "2048",
+                                    "--num-minibatches", "32", "--update-epochs", "10", "--learning-rate", "3e-4",
+                                    "--no-anneal-lr", "--ent-coef", "0.0", "--no-clip-vloss"),
+               "PPO at SB3's default hyperparameters instead of CleanRL's", role="variant", versus=("ppo",)),
         Method("sb3-ppo", "gym", ("--algo", "ppo"),
                "Stable-Baselines3 PPO at its defaults, MultiInputPolicy / CnnPolicy / MlpPolicy by space",
                role="peer", versus=("ppo",), runner="sb3"),
@@ -430,13 +436,15 @@ SUITES["lm-pretrained"] = Suite(
     "DAPO, GRPO with a constant 0.276 clip, GRPO with per-token bounds from the old token probability, "
     "TRL PPO and PPO + PPO-BR; held-out exact accuracy")
 SUITES.update({s.name: s for s in [
-    Suite("generic-dict", ("DoorKey-5x5", "PointMaze-UMaze-dense"), {"gym": ("ppo", "ppobr-plateau", "sb3-ppo")},
+    Suite("generic-dict", ("DoorKey-5x5", "PointMaze-UMaze-dense"),
+          {"gym": ("ppo", "ppobr-plateau", "ppo-sb3hp", "sb3-ppo")},
           "Dict observations (an image and a direction; a goal-conditioned maze): ppobr's encoders against "
           "SB3's MultiInputPolicy, and PPO-BR against PPO"),
     Suite("generic-memory", ("PositionOnlyCartPole",),
           {"gym": ("ppo", "ppo-lstm", "ppobr-lstm", "sb3-recurrent-ppo")},
           "a partially observed task: ppobr's LSTM policy against its MLP and sb3-contrib's RecurrentPPO"),
-    Suite("generic-masked", ("MaskedChoice",), {"gym": ("ppo", "ppo-unmasked", "ppobr-plateau", "sb3-maskable-ppo")},
+    Suite("generic-masked", ("MaskedChoice",),
+          {"gym": ("ppo", "ppo-unmasked", "ppobr-plateau", "ppo-sb3hp", "sb3-maskable-ppo")},
           "action masks (action_masks()): masked against unmasked PPO and sb3-contrib's MaskablePPO"),
     Suite("generic-pixels", ("CarRacing",), {"gym": ("ppo", "sb3-ppo")},
           "pixels outside Atari: CarRacing-v3 through the CNN encoder, one seed"),
