@@ -214,7 +214,7 @@ GENERIC_METHODS = {
         # env, 2048 steps, minibatches of 64, 10 epochs, lr 3e-4 held, no entropy bonus, no value clip)
         Method("ppo-sb3hp", "gym", ("--schedule", "constant", "--num-envs", "1", "--num-steps", "2048",
                                     "--num-minibatches", "32", "--update-epochs", "10", "--learning-rate", "3e-4",
-                                    "--no-anneal-lr", "--ent-coef", "0.0", "--no-clip-vloss"),
+                                    "--no-anneal-lr", "--ent-coef", "0.0", "--clip-vloss", "False"),
                "PPO at SB3's default hyperparameters instead of CleanRL's", role="variant", versus=("ppo",)),
         Method("sb3-ppo", "gym", ("--algo", "ppo"),
                "Stable-Baselines3 PPO at its defaults, MultiInputPolicy / CnnPolicy / MlpPolicy by space",
