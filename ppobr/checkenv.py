@@ -25,17 +25,27 @@ __all__ = ["check_env_main", "is_multi_agent"]
 
 
 def is_multi_agent(env: str) -> bool:
-    """A PettingZoo module path (``mpe2.simple_spread``) rather than a Gymnasium id: a dotted
-    name, no ``module:EnvId``, not in Gymnasium's registry, and importable as a module."""
-    if ":" in env or "." not in env:
-        return False
+    """A PettingZoo env rather than a Gymnasium one: a dotted module path (``mpe2.simple_spread``)
+    or ``package:env`` (``mpe2:simple_spread``) that Gymnasium's registry does not hold (after
+    importing the package, as ``gym.make`` would) and that names an importable module."""
     import gymnasium as gym
 
-    if env in gym.registry:
-        return False
+    module, sep, name = env.partition(":")
+    if sep:
+        try:
+            importlib.import_module(module)
+        except ImportError:
+            return False  # the trainer's own error names the package to install
+        if name in gym.registry:
+            return False
+        path = f"{module}.{name}"
+    else:
+        if "." not in env or env in gym.registry:
+            return False
+        path = env
+    base = path.rsplit("_v", 1)[0] if "_v" in path.rsplit(".", 1)[-1] else path
     try:
-        return importlib.util.find_spec(env.rsplit("_v", 1)[0] if "_v" in env else env) is not None \
-            or importlib.util.find_spec(env) is not None
+        return any(importlib.util.find_spec(p) is not None for p in (path, base))
     except (ImportError, ValueError):
         return False
 

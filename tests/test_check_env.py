@@ -49,6 +49,14 @@ def test_a_pettingzoo_env_is_detected_and_api_tested(capsys):
     assert "pettingzoo parallel_api_test: passed" in out
 
 
+def test_a_package_colon_env_pettingzoo_name_is_multi_agent():
+    pytest.importorskip("mpe2")
+    from ppobr.checkenv import is_multi_agent
+
+    assert is_multi_agent("mpe2:simple_spread") and is_multi_agent("mpe2.simple_spread")
+    assert not is_multi_agent("CartPole-v1") and not is_multi_agent("popgym:popgym-RepeatPreviousEasy-v0")
+
+
 def test_an_unknown_env_is_one_line(capsys):
     rc, _, err = _run(capsys, "NoSuchEnv-v9")
     assert rc == 2 and err.startswith("error: ") and len(err.strip().splitlines()) == 1
