@@ -268,3 +268,12 @@ def test_marl_accepts_gymnasium_style_module_syntax(tmp_path):
     assert resolve_env_path("mpe2:simple_spread") == resolve_env_path("mpe2.simple_spread")
     assert resolve_env_path("pettingzoo.sisl:multiwalker").startswith("pettingzoo.sisl.multiwalker_v")
     assert resolve_env_path("ppobr.marl.toy:parallel_env") == "ppobr.marl.toy:parallel_env"  # a function
+
+
+def test_a_named_module_is_recorded_as_named():
+    """``benchmarks.generic_envs:MaskedChoice-v0``: the module the user named registers the env;
+    its top-level package (``benchmarks``) would not."""
+    from ppobr.ppo.envs import qualified_env
+
+    assert qualified_env("benchmarks.generic_envs:MaskedChoice-v0") == "benchmarks.generic_envs:MaskedChoice-v0"
+    assert qualified_env("CartPole-v1") == "CartPole-v1"

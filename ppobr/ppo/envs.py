@@ -121,9 +121,12 @@ def qualified_env(env_id: str) -> str:
     """The name a run records: the id, with the top-level package of the env's entry point in
     front when that is a third-party package (``popgym:popgym-PositionOnlyCartPoleEasy-v0``),
     so that ``ppobr evaluate`` and ``--resume`` rebuild it in a process that never imported it.
-    Gymnasium's and ALE's own envs, and envs defined in a script (``__main__``), keep the bare id."""
+    Gymnasium's and ALE's own envs, and envs defined in a script (``__main__``), keep the bare id;
+    a ``module:EnvId`` the user named keeps that module (the one whose import registers it)."""
     top = _entry_module(check_env_id(env_id)).split(".")[0]
-    name = split_env(env_id)[1]
+    module, name = split_env(env_id)
+    if module is not None and top not in _BUILTIN_PACKAGES:
+        return env_id
     if top in _BUILTIN_PACKAGES:
         return name
     if not top or top == "__main__":
