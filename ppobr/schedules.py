@@ -408,9 +408,13 @@ def parse_schedule(spec: str, **defaults: Any) -> EpsilonSchedule:
     return ScheduleSpec.parse(spec).build(**defaults)
 
 
-def as_schedule(epsilon: float | EpsilonSchedule | type) -> EpsilonSchedule:
-    """A float means a constant schedule (PPO); a schedule is returned as it is; a schedule
-    class is built with its defaults (``schedule=PPOBRSchedule``)."""
+def as_schedule(epsilon: float | str | EpsilonSchedule | type) -> EpsilonSchedule:
+    """A float means a constant schedule (PPO); a string is a ``--schedule`` spec
+    (``"ppobr"``, ``"ppobr:lambda1=0.7"``, ``"kl-target"``, ``"0.2"``: what a YAML file such as
+    rl-zoo3's can carry); a schedule is returned as it is; a schedule class is built with its
+    defaults (``schedule=PPOBRSchedule``)."""
+    if isinstance(epsilon, str):
+        return parse_schedule(epsilon)
     if isinstance(epsilon, type):
         if not isinstance(epsilon, type) or not all(hasattr(epsilon, a) for a in ("update", "state_dict")):
             raise TypeError(f"{epsilon.__name__} is not an EpsilonSchedule class")

@@ -127,7 +127,9 @@ def test_saved_model_loads_without_the_callback(tmp_path):
 
 def test_bad_inputs():
     with pytest.raises(TypeError, match="EpsilonSchedule"):
-        PPOBRCallback("ppobr")
+        PPOBRCallback(["ppobr"])
+    with pytest.raises(ValueError, match="unknown schedule 'ppobrr'"):
+        PPOBRCallback("ppobrr")  # a spec string is parsed as --schedule's
     with pytest.raises(TypeError, match="clip range"):
         small_ppo(algo=A2C).learn(16, callback=PPOBRCallback(0.2))
     assert PPOBRCallback(0.1).schedule.value == 0.1

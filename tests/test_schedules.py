@@ -260,7 +260,7 @@ def test_registry_and_parse():
         make_schedule("ppobr", lambda3=1.0)
     assert isinstance(as_schedule(0.2), ConstantSchedule)
     with pytest.raises(TypeError, match="EpsilonSchedule"):
-        as_schedule("0.2")  # type: ignore[arg-type]
+        as_schedule([0.2])  # type: ignore[arg-type]
 
 
 @pytest.mark.parametrize("name", sorted(SCHEDULES))
@@ -363,3 +363,18 @@ def test_phi_is_one_formula_for_floats_arrays_and_tensors():
         assert all(isinstance(x, float) for x in scalars)
         assert np.allclose(normalized_entropy(np.array(hs), **kw), scalars)
         assert np.allclose(normalized_entropy(torch.tensor(hs, dtype=torch.float64), **kw).numpy(), scalars)
+
+
+def test_every_python_entry_takes_a_schedule_spec_string():
+    """rl-zoo3's YAML carries strings: PPOBRCallback("ppobr") must work as --schedule ppobr does."""
+    from ppobr.schedules import PPOBRSchedule, as_schedule
+
+    s = as_schedule("ppobr:lambda1=0.7")
+    assert isinstance(s, PPOBRSchedule) and s.lambda1 == 0.7
+    assert as_schedule("0.25").value == 0.25
+    with pytest.raises(ValueError, match="unknown schedule 'nope'"):
+        as_schedule("nope")
+    pytest.importorskip("stable_baselines3")
+    from ppobr_sb3 import PPOBRCallback
+
+    assert isinstance(PPOBRCallback("ppobr").schedule, PPOBRSchedule)

@@ -133,7 +133,7 @@ class PPOBRCallback(BaseCallback):
         entropy_batch_size: chunk size of the extra no-grad forward pass that measures entropy.
     """
 
-    def __init__(self, schedule: float | EpsilonSchedule, entropy_batch_size: int = 4096,
+    def __init__(self, schedule: float | str | EpsilonSchedule, entropy_batch_size: int = 4096,
                  verbose: int = 0) -> None:
         super().__init__(verbose)
         self.schedule: EpsilonSchedule = as_schedule(schedule)
