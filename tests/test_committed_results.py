@@ -21,8 +21,15 @@ from benchmarks.report import build_report, summary_table
 
 ROOT = Path(__file__).resolve().parent.parent
 RESULTS = ROOT / "benchmarks" / "results"
-SUITE_DIRS = sorted(p.parent.name for p in RESULTS.glob("*/suite.json"))
+SUITE_DIRS = sorted(p.parent.relative_to(RESULTS).as_posix()
+                    for p in [*RESULTS.glob("*/suite.json"), *RESULTS.glob("generic/*/suite.json")])
 SMALL_DIRS = ["small-control", "small-mujoco", "small-humanoid", "small-marl", "small-lm"]
+
+
+def test_the_generic_evidence_page_is_generated_output():
+    from benchmarks.generic_report import main
+
+    assert main(["--check"]) == 0, "benchmarks/results/generic/README.md: run python -m benchmarks.generic_report"
 
 
 def test_the_small_results_are_committed():
@@ -33,7 +40,7 @@ def test_the_small_results_are_committed():
 def test_committed_report_regenerates_from_its_summaries(tmp_path, name):
     src = RESULTS / name
     dst = tmp_path / name
-    dst.mkdir()
+    dst.mkdir(parents=True)
     shutil.copy(src / "suite.json", dst / "suite.json")
     shutil.copytree(src / "summaries", dst / "summaries")
     for sibling in json.loads((src / "suite.json").read_text()).get("read_with", []):  # read with it
