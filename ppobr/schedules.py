@@ -61,6 +61,8 @@ __all__ = [
     "Schedule",
     "ScheduleSpec",
     "ScheduleError",
+    "ParamRange",
+    "declared_ranges",
     "checked_update",
     "schedule_diagnostics",
     "register_schedule",
@@ -83,16 +85,79 @@ __all__ = [
 ]
 
 
+@dataclass(frozen=True)
+class ParamRange:
+    """The values a schedule parameter may take, as data: the schedule's validation checks it,
+    and ``ppobr tune`` searches ``search`` (a window inside it; None: not tuned), on a log
+    scale where ``log``. ``low``/``high`` None: unbounded on that side."""
+
+    low: float | None = None
+    high: float | None = None
+    low_open: bool = False
+    """``low`` itself is excluded (``> low``)."""
+    high_open: bool = False
+    integer: bool = False
+    search: tuple[float, float] | None = None
+    log: bool = False
+    note: str = ""
+    """Why the bound is there, appended to the error."""
+
+    def __post_init__(self) -> None:
+        if self.search is not None:
+            lo, hi = self.search
+            if not (lo < hi and self.contains(lo) and self.contains(hi)) or (self.log and lo <= 0):
+                raise ValueError(f"search window {self.search} must lie inside {self.describe()}")
+
+    def contains(self, value: Any) -> bool:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            return False
+        if self.integer and not isinstance(value, int):
+            return False
+        if not math.isfinite(value):
+            return False
+        if self.low is not None and (value < self.low or (self.low_open and value == self.low)):
+            return False
+        return not (self.high is not None and (value > self.high or (self.high_open and value == self.high)))
+
+    def describe(self) -> str:
+        kind = "an integer" if self.integer else "a finite number"
+        if self.low is not None and self.high is not None:
+            text = f"in {'(' if self.low_open else '['}{self.low:g}, {self.high:g}{')' if self.high_open else ']'}"
+        elif self.low is not None:
+            text = f"{kind} {'>' if self.low_open else '>='} {self.low:g}"
+        elif self.high is not None:
+            text = f"{kind} {'<' if self.high_open else '<='} {self.high:g}"
+        else:
+            text = kind
+        return f"{text} ({self.note})" if self.note else text
+
+    def check(self, name: str, value: Any) -> None:
+        require(self.contains(value), name, value, self.describe())
+
+
+POSITIVE = ParamRange(0, low_open=True)
+"""A finite number > 0 (eps0, and any other scale)."""
+
+
+def declared_ranges(name: str) -> dict[str, ParamRange]:
+    """The parameter ranges the registry schedule ``name`` declares (its class's ``ranges``);
+    a schedule that declares none (its validation is code only) gives ``{}``."""
+    if name not in SCHEDULES:
+        raise ValueError(f"unknown schedule {name!r}; choose one of {sorted(SCHEDULES)}")
+    return dict(getattr(SCHEDULES[name], "ranges", {}))
+
+
 class ConstantSchedule(Schedule):
     """Plain PPO: the threshold never changes."""
 
     name = "constant"
+    ranges: ClassVar[dict[str, ParamRange]] = {"epsilon": ParamRange(0, low_open=True, search=(0.05, 0.4))}
 
     def __init__(self, epsilon: float | None = None, eps0: float = 0.2) -> None:
         """``epsilon`` is the threshold; left out, it is the trainer's ``eps0``."""
         super().__init__()
         epsilon = eps0 if epsilon is None else epsilon
-        require(math.isfinite(epsilon) and epsilon > 0, "epsilon", epsilon, "a finite number > 0")
+        self.ranges["epsilon"].check("epsilon", epsilon)
         self.epsilon = float(epsilon)
         self._value = self.epsilon
 
@@ -110,10 +175,11 @@ class LinearAnnealSchedule(Schedule):
     """
 
     name = "anneal"
+    ranges: ClassVar[dict[str, ParamRange]] = {"eps0": POSITIVE}
 
     def __init__(self, eps0: float = 0.2, eps_end: float = 0.0) -> None:
         super().__init__()
-        require(math.isfinite(eps0) and eps0 > 0, "eps0", eps0, "a finite number > 0")
+        self.ranges["eps0"].check("eps0", eps0)
         require(0 <= eps_end <= eps0, "eps_end", eps_end, f"in [0, eps0={eps0}]")
         self.eps0 = float(eps0)
         self.eps_end = float(eps_end)
@@ -151,6 +217,16 @@ class PPOBRSchedule(Schedule):
 
     name = "ppobr"
     contraction_modes: ClassVar[tuple[str, ...]] = ("plateau", "progress")
+    ranges: ClassVar[dict[str, ParamRange]] = {
+        "eps0": POSITIVE,
+        "lambda1": ParamRange(0, search=(0.0, 1.0)),
+        "lambda2": ParamRange(0, 1, high_open=True, search=(0.0, 0.9),
+                              note="lambda2 >= 1 lets the threshold reach 0"),
+        "window": ParamRange(1, integer=True),
+        "temperature": ParamRange(0, low_open=True, search=(0.02, 1.0), log=True),
+        "return_scale_floor": POSITIVE,
+    }
+    """What each numeric parameter may be; lambda1, lambda2 and tau (temperature) are tuned."""
 
     def __init__(
         self,
@@ -165,18 +241,12 @@ class PPOBRSchedule(Schedule):
         return_scale_floor: float = 1e-8,
     ) -> None:
         super().__init__()
-        require(math.isfinite(eps0) and eps0 > 0, "eps0", eps0, "a finite number > 0")
-        require(math.isfinite(lambda1) and lambda1 >= 0, "lambda1", lambda1, "a finite number >= 0")
-        require(math.isfinite(lambda2) and 0 <= lambda2 < 1, "lambda2", lambda2,
-                 "in [0, 1) (lambda2 >= 1 lets the threshold reach 0)")
-        require(isinstance(window, int) and not isinstance(window, bool) and window >= 1,
-                 "window", window, "an integer >= 1")
+        # the checks every parameter's declared range makes (ppobr tune searches the same ranges)
+        for key, val in (("eps0", eps0), ("lambda1", lambda1), ("lambda2", lambda2), ("window", window),
+                         ("temperature", temperature), ("return_scale_floor", return_scale_floor)):
+            PPOBRSchedule.ranges[key].check(key, val)
         require(contraction in self.contraction_modes, "contraction", contraction,
                  f"one of {self.contraction_modes}")
-        require(math.isfinite(temperature) and temperature > 0, "temperature", temperature,
-                 "a finite number > 0")
-        require(math.isfinite(return_scale_floor) and return_scale_floor > 0,
-                 "return_scale_floor", return_scale_floor, "a finite number > 0")
         lo = eps0 * (1 - lambda2) if eps_min is None else eps_min
         hi = eps0 * (1 + lambda1) if eps_max is None else eps_max
         require(math.isfinite(lo) and lo > 0, "eps_min", eps_min, "a finite number > 0")
@@ -282,6 +352,8 @@ class EntropyOnlySchedule(PPOBRSchedule):
     """Ablation: PPO-BR without reward-guided contraction (lambda2 = 0)."""
 
     name = "entropy"
+    ranges: ClassVar[dict[str, ParamRange]] = {  # lambda2 is fixed at 0, so tau has no effect
+        k: v for k, v in PPOBRSchedule.ranges.items() if k not in ("lambda2", "temperature")}
 
     def __init__(self, eps0: float = 0.2, lambda1: float = 0.5, **kwargs: Any) -> None:
         if kwargs.get("lambda2", 0.0) != 0.0:
@@ -294,6 +366,7 @@ class RewardOnlySchedule(PPOBRSchedule):
     """Ablation: PPO-BR without entropy-driven expansion (lambda1 = 0)."""
 
     name = "reward"
+    ranges: ClassVar[dict[str, ParamRange]] = {k: v for k, v in PPOBRSchedule.ranges.items() if k != "lambda1"}
 
     def __init__(self, eps0: float = 0.2, lambda2: float = 0.3, **kwargs: Any) -> None:
         if kwargs.get("lambda1", 0.0) != 0.0:
