@@ -7,6 +7,7 @@
     ppobr bench        ...                                        the benchmark suite
     ppobr compare      --env E [E ...] --schedules ppo ppobr ...  schedules over seeds: report.md
     ppobr check-env    ENV [--obs-keys K,...]                     what the trainer builds, or what to change
+    ppobr tune         --env E --schedule S --trials N --storage URL --out DIR   Optuna search: best.json
 
 Bad input (unknown env, bad config, corrupt checkpoint, ...) prints one ``error:`` line and
 exits with status 2; ``PPOBR_DEBUG=1`` shows the traceback instead.
@@ -31,6 +32,7 @@ COMMANDS: dict[str, str] = {
     "plot": "ppobr.plot:main",
     "bench": "ppobr.cli:bench_main",
     "compare": "ppobr.experiments.compare:compare_main",
+    "tune": "ppobr.experiments.tune:tune_main",
     "check-env": "ppobr.checkenv:check_env_main",
 }
 
