@@ -75,7 +75,7 @@ def run(method: str, iterations: int, seed: int, run_dir: str, torch_threads: in
     import torch
     import transformers
 
-    from benchmarks.lm_task import _rows_from_logs, method_schedule, optimizer_steps
+    from benchmarks.lm_common import method_schedule, optimizer_steps, rows_from_logs
     from ppobr_trl import load_pretrained
     from ppobr_trl.chat_arith import correct_reward, format_reward, problems
     from ppobr_trl.pretrained import display_name
@@ -150,7 +150,7 @@ def run(method: str, iterations: int, seed: int, run_dir: str, torch_threads: in
         policy = trainer.accelerator.unwrap_model(trainer.model)
         after = _held_out(policy if grpo else policy.policy, tok, test, seed)
     logs = trainer.state.log_history
-    rows = _rows_from_logs(logs, grpo, t0)
+    rows = rows_from_logs(logs, grpo, t0)
     batch = config["batch"]
     gen_logs = [h for h in logs if ("reward" if grpo else "objective/scores") in h]
     for r, h in zip(rows, gen_logs, strict=True):

@@ -108,7 +108,7 @@ def run(method: str, iterations: int, seed: int, run_dir: str, probe_every: int 
     import torch
     import transformers
 
-    from benchmarks.lm_task import BATCH, _rows_from_logs, method_schedule, optimizer_steps
+    from benchmarks.lm_common import BATCH, method_schedule, optimizer_steps, rows_from_logs
     from ppobr_trl.rlhf_toy import RLHFProbe, evaluate
     from ppobr_trl.toy import char_tokenizer, prompt_dataset, sum_prompts, tiny_value_model
 
@@ -172,7 +172,7 @@ def run(method: str, iterations: int, seed: int, run_dir: str, probe_every: int 
         model = trainer.accelerator.unwrap_model(trainer.model)
         model = model if grpo else model.policy
         after = evaluate(model, reward_model, tok, final_prompts, reference=probe.reference)
-    rows = _rows_from_logs(trainer.state.log_history, grpo, t0)
+    rows = rows_from_logs(trainer.state.log_history, grpo, t0)
     by_iteration = {h["step"] // (grpo_epochs if grpo else 1): h for h in probe.history}
     own = float(getattr(trainer, "ppobr_seconds", 0.0))
     first = by_iteration.get(0)

@@ -815,3 +815,52 @@ def test_dual_clip_floor_share_reaches_the_summary_and_the_report(tmp_path):
     rare = {**summary, "status": "ok", "method": "dual-clip",
             "clip_fraction": {**summary["clip_fraction"], "dual_clip_fraction": {"mean": 7.7e-7, "final": 0.0}}}
     assert _clip_binding({"Hopper-v5": [rare]}, ["dual-clip"])[-2].endswith("| <0.001 / 0.000 |")
+
+
+def _benchmark_imports() -> dict[str, set[str]]:
+    """Every benchmarks module and the benchmarks modules it imports (inside functions too)."""
+    import ast
+
+    mods = {}
+    for f in sorted((ROOT / "benchmarks").rglob("*.py")):
+        parts = f.relative_to(ROOT).with_suffix("").parts
+        mods[".".join(parts[:-1] if parts[-1] == "__init__" else parts)] = f
+    edges = {}
+    for name, f in mods.items():
+        found = set()
+        for node in ast.walk(ast.parse(f.read_text())):
+            names = [a.name for a in node.names] if isinstance(node, ast.Import) else \
+                [node.module or ""] + [f"{node.module}.{a.name}" for a in node.names] \
+                if isinstance(node, ast.ImportFrom) else []
+            found |= {n for n in names if n in mods}
+        # a package re-exporting its own submodules is no circle
+        edges[name] = {d for d in found if d != name and not d.startswith(name + ".") and not name.startswith(d + ".")}
+    return edges
+
+
+def test_no_two_benchmark_modules_import_each_other():
+    edges = _benchmark_imports()
+    assert "benchmarks.lm_common" in edges["benchmarks.lm_pretrained"]
+
+    def reach(a):
+        seen, todo = set(), [a]
+        while todo:
+            for b in edges[todo.pop()]:
+                if b not in seen:
+                    seen.add(b)
+                    todo.append(b)
+        return seen
+
+    cycles = sorted({tuple(sorted((a, b))) for a in edges for b in edges[a] if a in reach(b)})
+    assert not cycles, f"import cycles among benchmarks/ (inside functions included): {cycles}"
+
+
+# the suites' data table (tasks, methods, suites); 525 lines when this test was written, and
+# edited by the generic suites' work at the same time: splitting it is left to that work
+LARGE_DATA_TABLES = {"benchmarks/suites.py": 560}
+
+
+def test_benchmark_modules_are_small():
+    big = {str(f.relative_to(ROOT)): n for f in (ROOT / "benchmarks").rglob("*.py")
+           if (n := len(f.read_text().splitlines())) > LARGE_DATA_TABLES.get(str(f.relative_to(ROOT)), 500)}
+    assert not big, f"split these along their jobs: {big}"
