@@ -8,6 +8,7 @@
     ppobr compare      --env E [E ...] --schedules ppo ppobr ...  schedules over seeds: report.md
     ppobr check-env    ENV [--obs-keys K,...]                     what the trainer builds, or what to change
     ppobr tune         --env E --schedule S --trials N --storage URL --out DIR   Optuna search: best.json
+    ppobr export       RUN_DIR DIR                                a self-contained policy folder (safetensors)
 
 Bad input (unknown env, bad config, corrupt checkpoint, ...) prints one ``error:`` line and
 exits with status 2; ``PPOBR_DEBUG=1`` shows the traceback instead.
@@ -33,6 +34,7 @@ COMMANDS: dict[str, str] = {
     "bench": "ppobr.cli:bench_main",
     "compare": "ppobr.experiments.compare:compare_main",
     "tune": "ppobr.experiments.tune:tune_main",
+    "export": "ppobr.export:export_main",
     "check-env": "ppobr.checkenv:check_env_main",
 }
 

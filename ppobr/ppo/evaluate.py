@@ -14,6 +14,7 @@ from gymnasium import spaces
 from ppobr.checkpoint import CheckpointError, load_checkpoint, upgrade_checkpoint
 from ppobr.devices import resolve_device
 from ppobr.normalize import ObsNormalizer
+from ppobr.policy_folder import is_policy_folder, read_policy_folder
 from ppobr.ppo.config import PPOConfig
 from ppobr.ppo.envs import EnvSource, check_spaces, env_source, is_atari
 from ppobr.ppo.networks import build_network, load_policy_factory
@@ -115,15 +116,21 @@ def _checkpoint_path(path: str | os.PathLike[str]) -> Path:
 def load_policy(path: str | os.PathLike[str], device: str = "auto",
                 env_fn: Callable[[], Any] | None = None,
                 policy: Callable[..., torch.nn.Module] | None = None) -> Policy:
-    """Load the policy from a run directory or a checkpoint file, onto ``device`` (a checkpoint
+    """Load the policy from a run directory, a checkpoint file or a folder ``ppobr export`` wrote
+    (weights as safetensors, no run directory needed), onto ``device`` (a checkpoint
     holds CPU tensors, so any device works; ``auto``: the CPU, fastest one step at a time).
     The env is rebuilt from what config.json recorded (a name with its module, or the
     factory's path); ``env_fn``: the factory a run without an importable one was trained with;
     ``policy``: the same for a ``policy=`` network factory (docs/spaces.md)."""
-    ckpt_path = _checkpoint_path(path)
-    ckpt = upgrade_checkpoint(load_checkpoint(ckpt_path))
-    if ckpt.get("kind") != "ppo":
-        raise CheckpointError(f"{ckpt_path} is not a single-agent ppobr checkpoint")
+    if is_policy_folder(path):  # every file checked against the folder's manifest
+        ckpt_path = Path(path)
+        config, model, obs_norm = read_policy_folder(path)
+        ckpt = {"config": config, "model": model, "extra": {"obs_norm": obs_norm}}
+    else:
+        ckpt_path = _checkpoint_path(path)
+        ckpt = upgrade_checkpoint(load_checkpoint(ckpt_path))
+        if ckpt.get("kind") != "ppo":
+            raise CheckpointError(f"{ckpt_path} is not a single-agent ppobr checkpoint")
     cfg = PPOConfig.from_dict(ckpt["config"])
     source, env = env_source(cfg.env, env_fn or cfg.env_fn, cfg.env_kwargs_dict(), cfg.sticky_actions)
     obs_space, act_space = env.observation_space, env.action_space
