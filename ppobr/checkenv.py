@@ -95,21 +95,30 @@ def _marl_lines(args: argparse.Namespace) -> tuple[list[str], Any]:
     from ppobr.marl.config import MARLConfig
     from ppobr.marl.trainer import MARLTrainer
 
+    extra = {k: getattr(args, k) for k in ("obs_keys", "policy") if getattr(args, k, None) is not None}
     cfg = MARLConfig(env=args.env, env_kwargs=args.env_kwargs, total_timesteps=64, num_envs=1, num_steps=16,
-                     num_minibatches=1, progress=False, tensorboard=False)
+                     num_minibatches=1, progress=False, tensorboard=False, **extra)
     trainer = MARLTrainer(cfg)
     try:
         spec, c = trainer.spec, trainer.cfg
         kind = "Discrete" if spec.discrete else "Box"
         lines = [f"env: {c.env} (a PettingZoo Parallel env) - config.json records it",
                  f"preset: {c.preset}; algo {c.algo}; "
-                 f"{'one network shared by all agents' if c.share_parameters else 'one network per agent'}",
-                 f"agents ({spec.num_agents}): " + ", ".join(
-                     f"{a} obs {d} / {kind}({n})" for a, d, n in zip(spec.agents, spec.obs_dims, spec.action_dims)),
-                 "global state: " + (str(spec.state_dim) if spec.state_dim is not None
-                                     else "none (MAPPO's critic sees all observations)"),
-                 f"network: {type(trainer.agent).__name__}"]
-        make_env = trainer.make_env
+                 f"{'one network shared by all agents' if c.share_parameters else 'one network per agent'}"
+                 if trainer.groups is None else f"preset: {c.preset}; algo {c.algo}; policy {c.policy}"]
+        if trainer.groups is None:
+            lines.append(f"agents ({spec.num_agents}): " + ", ".join(
+                f"{a} obs {d} / {kind}({n})" for a, d, n in zip(spec.agents, spec.obs_dims, spec.action_dims)))
+        else:  # the space path: one network per group of agents whose spaces agree
+            lines += [s for g in trainer.groups for s in g.describe()]
+        lines += ["global state: " + (str(spec.state_dim) if spec.state_dim is not None
+                                      else "none (MAPPO's critic sees all observations)" if trainer.groups is None
+                                      else "none (--algo mappo needs one on these spaces)"),
+                  f"network: {type(trainer.agent).__name__}; update path: " + (
+                      "autograd, numpy rollout (the fast MLP)" if trainer.groups is None else
+                      "autograd, torch rollout (space groups" + (", LSTM actor and critic" if trainer.recurrent
+                                                                  else "") + ")")]
+        make_env = trainer.raw_make_env if trainer.groups is not None else trainer.make_env
     finally:
         trainer.close()
     return lines, make_env

@@ -82,7 +82,7 @@ def test_agent_names_that_change_across_resets_are_refused():
 @pytest.mark.parametrize("argv,message", [
     (["--env", "no_such_pkg.env_v1"], "cannot import env module"),
     (["--env", "mpe2.simple_spread:env"], "AEC env"),
-    (["--env", "ppobr.marl.toy", "--env-kwargs", '{"dict_obs": true}'], "only Box observations"),
+    (["--env", "ppobr.marl.toy", "--env-kwargs", '{"text_key": true}'], "'mission' is a Text space"),
     (["--env", "ppobr.marl.toy", "--env-kwargs", '{"rename_on_reset": true, "max_cycles": 2}'],
      "agent names must not change"),
     (["--env-kwargs", "[1, 2]"], "JSON object"),

@@ -85,6 +85,16 @@ class MARLConfig(TrainConfig):
     restore the same checkpoints); config.json records the resolved backend."""
     hidden_size: int = 64
     """Width of the two hidden layers of every actor and critic."""
+    policy: Literal["auto", "mlp", "cnn", "lstm"] = "auto"
+    """The networks: auto (from the spaces: the fast MLP on flat Box observations, else one
+    network per space group with the single-agent encoders: a CNN for images, one-hot for
+    discrete entries), mlp or cnn (the same, asserting which), lstm (MAPPO's recurrent variant:
+    an LSTM actor and an LSTM critic per agent; --lstm-hidden). See docs/marl.md."""
+    lstm_hidden: int = 64
+    """--policy lstm: the width of each agent's actor and critic LSTM."""
+    obs_keys: str | None = None
+    """Dict observations: the entries each agent's policy sees, comma-separated ('image,direction');
+    None: all (obs['action_mask'] is the action mask, never an input)."""
     check_env: bool = False
     """Run pettingzoo.test.parallel_api_test on the env before training."""
 
@@ -114,6 +124,8 @@ class MARLConfig(TrainConfig):
             raise self._bad("vector_env", f"choose one of {', '.join(VECTOR_ENVS)}")
         if not isinstance(self.hidden_size, int) or isinstance(self.hidden_size, bool) or self.hidden_size < 1:
             raise self._bad("hidden_size", "use an integer >= 1")
+        if not isinstance(self.lstm_hidden, int) or isinstance(self.lstm_hidden, bool) or self.lstm_hidden < 1:
+            raise self._bad("lstm_hidden", "use an integer >= 1")
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> MARLConfig:

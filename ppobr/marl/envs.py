@@ -52,6 +52,9 @@ class EnvSpec:
     action_high: tuple[tuple[float, ...], ...] = ()
     state_dim: int | None = None
     """Size of the flattened ``env.state()``; None when the env has no global state."""
+    obs_dtype: str = "float32"
+    """How observations are stored: float32, or uint8 for packed observations that are all
+    bytes (images; :mod:`ppobr.marl.spaces`)."""
 
     @property
     def num_agents(self) -> int:

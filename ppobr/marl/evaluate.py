@@ -18,11 +18,14 @@ import torch
 from ppobr.checkpoint import CheckpointError, load_checkpoint, upgrade_checkpoint
 from ppobr.devices import resolve_device
 from ppobr.marl.config import MARLConfig
-from ppobr.marl.envs import describe_env, factory_env, load_env_factory
+from ppobr.marl.envs import factory_env, load_env_factory
+from ppobr.marl.groups import GroupedActorCritic
 from ppobr.marl.networks import ActorCritic
+from ppobr.marl.rollout import describe_for
+from ppobr.marl.spaces import state_space
 from ppobr.runlog import RunDir
 
-__all__ = ["MARLPolicy", "load_policy", "evaluate_policy", "evaluate_run"]
+__all__ = ["MARLPolicy", "SpacesMARLPolicy", "load_policy", "evaluate_policy", "evaluate_run"]
 
 
 class MARLPolicy:
@@ -53,6 +56,36 @@ class MARLPolicy:
         return out
 
 
+class SpacesMARLPolicy:
+    """The actors of a run on the space path (:mod:`ppobr.marl.spaces`): each agent's raw
+    observation packed by its group, its action turned back into the env's; a recurrent
+    policy carries every agent's state, which :meth:`reset` clears (call it at each episode)."""
+
+    def __init__(self, net: GroupedActorCritic, spec: Any) -> None:
+        self.net, self.spec = net.eval(), spec
+        self.of = {a: (g, k) for g in net.groups for k, a in enumerate(g.agents)}
+        self.index = {a: i for i, a in enumerate(spec.agents)}
+        self.reset()
+
+    def reset(self) -> None:
+        self.rstate = self.net.initial_state(1) if self.net.recurrent else None
+        self.starts = torch.ones(1, self.spec.num_agents, dtype=torch.bool)
+
+    def act(self, observations: dict[str, Any], deterministic: bool = True) -> dict[str, Any]:
+        spec = self.spec
+        obs = np.zeros((1, spec.num_agents, spec.max_obs_dim), np.dtype(spec.obs_dtype))
+        alive = torch.zeros(1, spec.num_agents, dtype=torch.bool)
+        for a, o in observations.items():
+            g, k = self.of[a]
+            obs[0, self.index[a], : g.size] = g.pack(o, k)
+            alive[0, self.index[a]] = True
+        state = torch.zeros(1, spec.critic_state_dim) if self.net.centralized else None
+        action, _, _, _, new = self.net.step(torch.from_numpy(obs), state, self.rstate, self.starts, deterministic)
+        if self.rstate is not None:
+            self.rstate, self.starts = new, ~alive
+        return {a: self.of[a][0].env_action(action[0, self.index[a]].numpy()) for a in observations}
+
+
 def _env_builder(cfg: MARLConfig, kwargs: dict[str, Any], env_fn: Callable[..., Any] | None):
     """What builds the run's env: the recorded module path (a factory's ``module:function``
     included), or ``env_fn``, the factory of a run whose own has no importable path."""
@@ -60,7 +93,7 @@ def _env_builder(cfg: MARLConfig, kwargs: dict[str, Any], env_fn: Callable[..., 
 
 
 def load_policy(run_dir: str | Path, device: str = "auto",
-                env_fn: Callable[..., Any] | None = None) -> tuple[MARLPolicy, MARLConfig]:
+                env_fn: Callable[..., Any] | None = None) -> tuple[MARLPolicy | SpacesMARLPolicy, MARLConfig]:
     """The actor of the run's latest checkpoint (on ``device``; ``auto``: the CPU), and the run's
     config; ``env_fn``: the factory the run was trained with, where its path does not import."""
     rd = RunDir(run_dir)
@@ -73,21 +106,28 @@ def load_policy(run_dir: str | Path, device: str = "auto",
         raise CheckpointError(f"{rd.latest_checkpoint} is not a multi-agent checkpoint")
     env = _env_builder(cfg, cfg.env_kwargs_dict(), env_fn)()
     try:
-        spec = describe_env(env)
+        spec, groups = describe_for(env, cfg)
+        states = state_space(env, spec.state_dim)
     finally:
         env.close()
     if list(spec.agents) != list(data.get("agents", spec.agents)):
         raise ValueError(f"the env's agents {list(spec.agents)} differ from the run's {data.get('agents')}")
-    agent = ActorCritic(spec, centralized=cfg.algo == "mappo", share=cfg.share_parameters,
-                        hidden=cfg.hidden_size)
+    if groups is not None:
+        agent = GroupedActorCritic(groups, spec.num_agents, centralized=cfg.algo == "mappo", state_space=states,
+                                   hidden=cfg.hidden_size, recurrent=cfg.policy == "lstm", lstm_hidden=cfg.lstm_hidden)
+    else:
+        agent = ActorCritic(spec, centralized=cfg.algo == "mappo", share=cfg.share_parameters,
+                            hidden=cfg.hidden_size)
     try:
         agent.load_state_dict(ck["model"])
     except RuntimeError as exc:
         raise CheckpointError(f"{rd.latest_checkpoint} does not match the run's config ({exc})") from None
+    if groups is not None:
+        return SpacesMARLPolicy(agent, spec), cfg
     return MARLPolicy(agent.to(resolve_device(device, wants_accelerator=False))), cfg
 
 
-def evaluate_policy(policy: MARLPolicy, make_env, episodes: int, seed: int,
+def evaluate_policy(policy: MARLPolicy | SpacesMARLPolicy, make_env, episodes: int, seed: int,
                     deterministic: bool = True, video: str | None = None) -> dict[str, Any]:
     """Play ``episodes`` episodes; return team and per-agent mean returns."""
     agents = policy.spec.agents
@@ -98,6 +138,8 @@ def evaluate_policy(policy: MARLPolicy, make_env, episodes: int, seed: int,
     try:
         for ep in range(episodes):
             obs, _ = env.reset(seed=seed + ep)
+            if hasattr(policy, "reset"):  # a recurrent policy's memory starts with the episode
+                policy.reset()
             ret = {a: 0.0 for a in env.agents}
             steps = 0
             while env.agents:

@@ -263,9 +263,11 @@ class ValueNorm:
     agents' returns can live on different scales.
     """
 
-    def __init__(self, num_agents: int, shared: bool, enabled: bool = True) -> None:
+    def __init__(self, num_agents: int, shared: bool, enabled: bool = True,
+                 groups: list[int] | None = None) -> None:
         self.enabled = enabled
-        self.groups = [0] * num_agents if shared else list(range(num_agents))
+        # groups: the statistic of each agent (the space path's shared networks: one per space group)
+        self.groups = list(groups) if groups is not None else [0] * num_agents if shared else list(range(num_agents))
         self.stats = [RunningMeanStd(()) for _ in range(max(self.groups) + 1)]
 
     def _mean_std(self) -> tuple[torch.Tensor, torch.Tensor]:

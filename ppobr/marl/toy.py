@@ -4,8 +4,9 @@ Each agent sees a one-hot cue of ``n_actions[i]`` classes (zero-padded to ``obs_
 and earns 1 for choosing the cued class, 0 otherwise; cues are redrawn every step from the env's
 ``np_random``. Agents with more classes are harder, so agents are in different learning phases
 at the same time — which is what per-agent thresholds are for. Optional knobs make the
-awkward cases the trainer must handle: an agent that dies at a given step (``die_at``), and
-the bad inputs it must reject (agent names that change across resets, Dict observations).
+awkward cases the trainer must handle: an agent that dies at a given step (``die_at``), Dict
+observations (``dict_obs``), and the bad inputs it must reject (agent names that change across
+resets, a Text entry with no encoder: ``text_key``).
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ class CueEnv(ParallelEnv):
                  obs_dims: tuple[int, ...] | list[int] | None = None,
                  max_cycles: int = 10, die_at: dict[str, int] | None = None,
                  rename_on_reset: bool = False, dict_obs: bool = False, has_state: bool = True,
-                 render_mode: str | None = None) -> None:
+                 render_mode: str | None = None, text_key: bool = False) -> None:
         self.n_actions = [int(n) for n in n_actions]
         self.obs_dims = [int(d) for d in (obs_dims or self.n_actions)]
         if any(d < n for d, n in zip(self.obs_dims, self.n_actions)):
@@ -34,7 +35,8 @@ class CueEnv(ParallelEnv):
         self.max_cycles = int(max_cycles)
         self.die_at = dict(die_at or {})
         self.rename_on_reset = rename_on_reset
-        self.dict_obs = dict_obs
+        self.dict_obs = dict_obs or text_key
+        self.text_key = text_key
         self.has_state = has_state
         self.render_mode = render_mode
         self.possible_agents = [f"agent_{i}" for i in range(len(self.n_actions))]
@@ -49,7 +51,8 @@ class CueEnv(ParallelEnv):
         if agent not in self._obs_spaces:
             i = int(agent.split("_")[-1]) % len(self.n_actions)
             box = spaces.Box(0.0, 1.0, (self.obs_dims[i],), np.float32)
-            self._obs_spaces[agent] = spaces.Dict({"cue": box}) if self.dict_obs else box
+            extra = {"mission": spaces.Text(8)} if self.text_key else {}
+            self._obs_spaces[agent] = spaces.Dict({"cue": box, **extra}) if self.dict_obs else box
         return self._obs_spaces[agent]
 
     def action_space(self, agent: str) -> spaces.Space:
@@ -64,7 +67,7 @@ class CueEnv(ParallelEnv):
             i = int(a.split("_")[-1]) % len(self.n_actions)
             o = np.zeros(self.obs_dims[i], np.float32)
             o[self._cue[i]] = 1.0
-            out[a] = {"cue": o} if self.dict_obs else o
+            out[a] = ({"cue": o, "mission": "cue"} if self.text_key else {"cue": o}) if self.dict_obs else o
         return out
 
     def reset(self, seed: int | None = None, options: dict | None = None):

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from typing import Any
 
@@ -37,18 +37,16 @@ from ppobr.marl.config import RESUME_IGNORED, MARLConfig
 from ppobr.marl.envs import (
     EnvSpec,
     check_parallel_api,
-    describe_env,
     load_env_factory,
     run_env,
 )
 from ppobr.marl.networks import ActorCritic, NumpyActorCritic, ValueNorm
+from ppobr.marl.rollout import Rollout, SpacesMixin, describe_for, lstm_refusals
+from ppobr.marl.thresholds import SchedulesArg, build_schedules
 from ppobr.marl.vecenv import VecStep
 from ppobr.marl.vecenv_async import make_vectoriser
 from ppobr.runlog import RunDir
-from ppobr.schedules import EpsilonSchedule, TrainingSignals, as_schedule, thresholds
-
-SchedulesArg = (float | EpsilonSchedule | Sequence[EpsilonSchedule] | Mapping[str, EpsilonSchedule]
-                | Callable[[], EpsilonSchedule] | None)
+from ppobr.schedules import EpsilonSchedule, TrainingSignals, thresholds
 
 __all__ = ["MARLTrainer", "train"]
 
@@ -58,31 +56,6 @@ KEPT_ON_RESUME = ("fresh_env_per_episode",)
 
 # metrics that depend on the wall clock, so they differ between otherwise identical runs
 TIMING_KEYS = ("time_s", "steps_per_second", "schedule_time_s")
-
-
-@dataclass
-class Rollout:
-    """One iteration's rollout: ``[T, E, A, ...]`` tensors in ``possible_agents`` order."""
-
-    obs: torch.Tensor
-    state: torch.Tensor | None
-    act: torch.Tensor
-    logp: torch.Tensor
-    ent: torch.Tensor
-    value_norm: torch.Tensor
-    """V(obs) in the critic's normalised units."""
-    rew: torch.Tensor
-    alive: torch.Tensor
-    term: torch.Tensor
-    trunc: torch.Tensor
-    reset: torch.Tensor
-    """[T, E]: the copy's episode ended at this step."""
-    boot_all: torch.Tensor
-    """V(final obs) of every agent where a copy truncated (return units)."""
-    boot: torch.Tensor
-    """The same, of the truncated agents alone."""
-    last_value: torch.Tensor
-    episodes: list[Any]
 
 
 @dataclass
@@ -105,7 +78,7 @@ class Work:
     value_rows: torch.Tensor
 
 
-class MARLTrainer(BaseTrainer):
+class MARLTrainer(SpacesMixin, BaseTrainer):
     """Owns the env copies, the networks, the optimiser and the schedules of one run.
 
     ``schedule`` (optional) overrides ``config.schedule``: a float or one schedule (shared by
@@ -127,15 +100,19 @@ class MARLTrainer(BaseTrainer):
         self.make_env = factory or load_env_factory(cfg.env, cfg.env_kwargs_dict())
         probe = self.make_env()
         try:
-            self.spec: EnvSpec = describe_env(probe)
+            self.spec: EnvSpec
+            self.spec, self.groups = describe_for(probe, cfg)  # groups: None on the fast path
+            if cfg.check_env:
+                check_parallel_api(self.make_env)
+            self.centralized = cfg.algo == "mappo"
+            if self.groups is not None:  # any other spaces, or --policy lstm (ppobr.marl.spaces)
+                lstm_refusals(cfg)
+                self._spaces_setup(probe)
         finally:
             probe.close()
-        if cfg.check_env:
-            check_parallel_api(self.make_env)
         torch.manual_seed(cfg.seed)
         self.np_rng = np.random.default_rng(cfg.seed)  # minibatch order
         A = self.spec.num_agents
-        self.centralized = cfg.algo == "mappo"
         self.vec = make_vectoriser(cfg.vector_env, self.make_env, cfg.num_envs, self.spec, seed=cfg.seed + 1,
                                    with_state=self.centralized, lean_aec_step=cfg.lean_aec_step,
                                    fresh_env_per_episode=cfg.fresh_env_per_episode)
@@ -143,10 +120,12 @@ class MARLTrainer(BaseTrainer):
             # small MLPs: auto is the CPU (ppobr.devices); the rollout's numpy policy reads host weights
             self.device = torch.device(resolve_device(cfg.device, wants_accelerator=False))
             self.cfg = cfg = replace(cfg, device=str(self.device), vector_env=self.vec.backend)  # recorded as resolved
-            self.model = self.agent = ActorCritic(self.spec, centralized=self.centralized,
-                                                  share=cfg.share_parameters, hidden=cfg.hidden_size).to(self.device)
+            self.model = self.agent = (self._spaces_network() if self.groups is not None else ActorCritic(
+                self.spec, centralized=self.centralized, share=cfg.share_parameters,
+                hidden=cfg.hidden_size)).to(self.device)
             self.optimizer = _adam(self.agent.parameters(), lr=cfg.learning_rate)
-            self.value_norm = ValueNorm(A, shared=cfg.share_parameters, enabled=cfg.value_norm)
+            self.value_norm = ValueNorm(A, shared=cfg.share_parameters, enabled=cfg.value_norm,
+                                        groups=self.value_groups())
             self.objective = cfg.build_objective()
             self.schedules: list[EpsilonSchedule] = self._build_schedules(schedule)
             self.schedules_from_config = schedule is None
@@ -156,37 +135,7 @@ class MARLTrainer(BaseTrainer):
             self.start_run()
 
     def _build_schedules(self, schedule: SchedulesArg) -> list[EpsilonSchedule]:
-        cfg, agents = self.cfg, self.spec.agents
-        n = len(agents) if cfg.per_agent else 1
-        if schedule is None:
-            return [cfg.build_schedule() for _ in range(n)]
-        if isinstance(schedule, (int, float)) and not isinstance(schedule, bool):
-            return [as_schedule(float(schedule)) for _ in range(n)]
-        if isinstance(schedule, type) or (callable(schedule) and not isinstance(schedule, EpsilonSchedule)):
-            # a factory: a schedule class (which the runtime protocol check would take for an
-            # instance) or any zero-argument callable, called once per threshold
-            made = [schedule() for _ in range(n)]
-            if len({id(s) for s in made}) != n:
-                raise ValueError("the schedule factory returned the same object twice; it must build a "
-                                 "new one per call")
-            return [as_schedule(s) for s in made]
-        if isinstance(schedule, EpsilonSchedule):
-            if n != 1:
-                raise ValueError("one schedule object cannot follow every agent's own signals: with "
-                                 "per_agent=True pass one per agent (a list, a {agent: schedule} dict) "
-                                 "or a factory, or set per_agent=False")
-            return [schedule]
-        if isinstance(schedule, Mapping):
-            missing = [a for a in agents if a not in schedule]
-            if n == 1 or missing:
-                raise ValueError(f"a schedule mapping needs per_agent=True and one entry per agent "
-                                 f"of {list(agents)} (missing {missing})")
-            return [as_schedule(schedule[a]) for a in agents]
-        items = list(schedule)
-        if len(items) != n:
-            raise ValueError(f"got {len(items)} schedules for {n} threshold(s) "
-                             f"({'one per agent' if cfg.per_agent else 'one shared'})")
-        return [as_schedule(s) for s in items]
+        return build_schedules(self.cfg, self.spec.agents, schedule)
 
     # ------------------------------------------------------------------ helpers
     @staticmethod
@@ -237,7 +186,10 @@ class MARLTrainer(BaseTrainer):
     # ------------------------------------------------------------------ one iteration
     def collect(self) -> Rollout:
         """``num_steps`` lock-step steps of every env copy with the numpy rollout policy
-        (numpy throughout: the per-step work is small, torch's dispatch is not)."""
+        (numpy throughout: the per-step work is small, torch's dispatch is not); the space
+        path's networks step in torch (:meth:`~ppobr.marl.rollout.SpacesMixin.collect_spaces`)."""
+        if self.groups is not None:
+            return self.collect_spaces()
         cfg, spec, agent = self.cfg, self.spec, self.agent
         T, E, A = cfg.num_steps, cfg.num_envs, spec.num_agents
         policy = NumpyActorCritic(agent)
@@ -287,7 +239,7 @@ class MARLTrainer(BaseTrainer):
         return Rollout(obs_buf, state_buf, act_buf, logp_buf, ent_buf, vnorm_buf, rew_buf, alive_buf,
                        term_buf, trunc_buf, reset_buf, boot_all, boot_buf, last_v, episodes)
 
-    def _signals(self, ent_buf: torch.Tensor, alive_f: torch.Tensor, episodes: list[Any]):
+    def _signals(self, ent_buf: torch.Tensor, alive_f: torch.Tensor, episodes: list[Any], ro: Rollout):
         """Each schedule's signals: one per agent (its own entropy, returns, KL and clip
         fraction), or one for the team; and the per-agent statistics the row reports."""
         cfg, spec = self.cfg, self.spec
@@ -301,14 +253,16 @@ class MARLTrainer(BaseTrainer):
             # schedule reads its own samples' KL and clip fraction of the last update
             signals = [None if agent_steps[i] == 0 else TrainingSignals(
                 iteration=self.iteration, progress=progress, entropy=float(ent_agent[i]),
-                max_entropy=spec.max_entropy(i), action_dims=spec.action_dims[i],
+                max_entropy=spec.max_entropy(i) if self.groups is None else self.agent_max_entropy(ro, i),
+                action_dims=spec.action_dims[i],
                 episode_returns=tuple(returns_by_agent[a]), **self._agent_diag(i, diag))
                 for i, a in enumerate(spec.agents)]
         else:
             team_ent = float((ent_buf * alive_f).sum() / alive_f.sum().clamp(min=1))
             signals = [TrainingSignals(
                 iteration=self.iteration, progress=progress, entropy=team_ent,
-                max_entropy=math.log(spec.max_action_dim) if spec.discrete else None,
+                max_entropy=(math.log(spec.max_action_dim) if spec.discrete else None) if self.groups is None
+                else self.team_max_entropy(ro),
                 action_dims=spec.max_action_dim,
                 episode_returns=tuple(ep.team_mean for ep in episodes), **diag)]
         return signals, agent_steps, ent_agent, returns_by_agent
@@ -322,11 +276,11 @@ class MARLTrainer(BaseTrainer):
         self.anneal_learning_rate()
         ro = self.collect()
         (obs_buf, state_buf, act_buf, logp_buf, ent_buf, vnorm_buf, rew_buf, alive_buf, term_buf,
-         trunc_buf, reset_buf, boot_all, boot_buf, last_v, episodes) = vars(ro).values()
+         trunc_buf, reset_buf, boot_all, boot_buf, last_v, episodes) = list(vars(ro).values())[:15]
 
         # ---- 2. schedules: each agent's own entropy and returns
         alive_f = alive_buf.float()
-        signals, agent_steps, ent_agent, returns_by_agent = self._signals(ent_buf, alive_f, episodes)
+        signals, agent_steps, ent_agent, returns_by_agent = self._signals(ent_buf, alive_f, episodes, ro)
         sched_s = self.step_schedules(signals)
         eps = self.epsilons()
 
@@ -371,6 +325,8 @@ class MARLTrainer(BaseTrainer):
                 batch["value_mask"] = value_rows.reshape(B, A)
         if state_buf is not None:
             batch["state"] = state_buf.reshape(B, -1)
+        if self.recurrent:  # whole env sequences, [E, T, A, ...]
+            batch = self.sequence_batch(batch, ro)
         if self.device.type != "cpu":  # GAE and the value normaliser ran on the host
             batch = {k: v.to(self.device, non_blocking=True) for k, v in batch.items()}
 
@@ -386,31 +342,34 @@ class MARLTrainer(BaseTrainer):
             self._forward = compiled(self._minibatch_forward) if cfg.compile else self._minibatch_forward
         return update_epochs(
             batch, self._forward, objective=self.objective, epsilon=eps, optimizer=self.optimizer,
-            settings=LossSettings.from_config(cfg, B // cfg.num_minibatches),
+            settings=LossSettings.from_config(cfg, (cfg.num_envs if self.recurrent else B) // cfg.num_minibatches),
             permutation=lambda n: torch.from_numpy(self.np_rng.permutation(n)),
             on_nonfinite=self.loss_diverged, epsilon_high=work.eps_high)
 
     _forward: Callable[[dict[str, torch.Tensor]], tuple[torch.Tensor, ...]] | None = None
 
     def _minibatch_forward(self, mb: dict[str, torch.Tensor]):
+        if self.groups is not None:
+            return self.agent.evaluate(mb)
         new_logp, new_ent = self.agent.evaluate_actions(mb["obs"], mb["act"])
         return new_logp, new_ent, self.agent.value(self._critic_in(mb["obs"], mb.get("state")))
 
     def finish(self, work: Work, stats: dict[str, Any], update_s: float) -> dict[str, Any]:
         """KL-PPO's step, the counters and the metrics row."""
-        cfg, spec, agent, batch, eps = self.cfg, self.spec, self.agent, work.batch, work.eps
+        cfg, spec, batch, eps = self.cfg, self.spec, work.batch, work.eps
         T, E = cfg.num_steps, cfg.num_envs
         episodes, ent_buf, alive_f = work.episodes, work.ent_buf, work.alive_f
         agent_steps, ent_agent, returns_by_agent = work.agent_steps, work.ent_agent, work.returns_by_agent
         ret, values, value_rows, t_start = work.ret, work.values, work.value_rows, work.t_start
-        kl_diag, kl_s = self.kl_step(lambda: agent.evaluate_actions(batch["obs"], batch["act"])[0],
+        kl_diag, kl_s = self.kl_step(lambda: self._minibatch_forward(batch)[0],
                                      batch["logp"], batch.get("mask"))
         stats.update(kl_diag)
         sched_s = work.sched_s + kl_s  # KL-PPO's extra forward pass and beta update count as the method's
         self.iteration += 1
         self.total_episodes += len(episodes)
-        clip_per_agent = stats.pop("clip_fraction_per", None)  # how often each agent's clip binds
-        kl_per_agent = stats.pop("approx_kl_per", None)
+        # how often each agent's clip binds, and its KL
+        clip_per_agent = self.per_agent(stats.pop("clip_fraction_per", None), batch)
+        kl_per_agent = self.per_agent(stats.pop("approx_kl_per", None), batch)
         self.last_diag = {"approx_kl": stats["approx_kl"], "clip_fraction": stats["clip_fraction"]}
         if clip_per_agent is not None:
             self.last_diag.update(approx_kl_per_agent=kl_per_agent, clip_fraction_per_agent=clip_per_agent)
@@ -456,11 +415,12 @@ class MARLTrainer(BaseTrainer):
 
     # ------------------------------------------------------------------ checkpoints
     def _extra_state(self) -> dict[str, Any]:
-        return {"value_norm": self.value_norm.state_dict(), "envs": self.vec.snapshot()}
+        return {"value_norm": self.value_norm.state_dict(), "envs": self.vec.snapshot(), **self.recurrent_state()}
 
     def _load_extra_state(self, extra: dict[str, Any]) -> None:
         self.value_norm.load_state_dict(extra["value_norm"])
         self.current = self.vec.restore(extra["envs"])
+        self.load_recurrent_state(extra)
 
 
 def _adam(params, lr: float) -> torch.optim.Adam:

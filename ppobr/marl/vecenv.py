@@ -146,7 +146,7 @@ class VecEnvLayout:
         self.index = {a: i for i, a in enumerate(spec.agents)}
         A, D = spec.num_agents, spec.max_obs_dim
         E = self.num_envs
-        self._obs = np.zeros((E, A, D), np.float32)
+        self._obs = np.zeros((E, A, D), np.dtype(spec.obs_dtype))
         self._alive = np.zeros((E, A), bool)
         self._state = np.zeros((E, spec.critic_state_dim), np.float32) if with_state else None
         if spec.discrete:

@@ -84,9 +84,9 @@ class _StepBuffers:
         E, A, D = num_envs, spec.num_agents, spec.max_obs_dim
         act = ((E, A), np.int64) if spec.discrete else ((E, A, spec.max_action_dim), np.float32)
         self.layout: dict[str, tuple[tuple[int, ...], Any]] = {
-            "actions": act, "obs": ((E, A, D), np.float32), "alive": ((E, A), np.bool_),
+            "actions": act, "obs": ((E, A, D), np.dtype(spec.obs_dtype)), "alive": ((E, A), np.bool_),
             "reward": ((E, A), np.float32), "terminated": ((E, A), np.bool_),
-            "truncated": ((E, A), np.bool_), "final_obs": ((E, A, D), np.float32),
+            "truncated": ((E, A), np.bool_), "final_obs": ((E, A, D), np.dtype(spec.obs_dtype)),
             "reset_mask": ((E,), np.bool_)}
         if with_state:
             self.layout.update(state=((E, spec.critic_state_dim), np.float32),

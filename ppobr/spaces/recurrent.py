@@ -93,6 +93,17 @@ class RecurrentActorCritic(SpacePolicy):
         f, _, _ = self._unroll(obs.unsqueeze(0), starts.unsqueeze(0), state)
         return self.critic(f[0]).squeeze(-1)
 
+    def value_step(self, obs: torch.Tensor, state: torch.Tensor, starts: torch.Tensor):
+        """The critic's value of one step of ``B`` copies and the state after it (a critic-only
+        network: the multi-agent trainer's recurrent critic)."""
+        f, _, state = self._unroll(obs.unsqueeze(0), starts.unsqueeze(0), state)
+        return self.critic(f[0]).squeeze(-1), state
+
+    def value_sequences(self, obs: torch.Tensor, starts: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
+        """The critic's values ``[B, T]`` of whole sequences (the arguments of :meth:`evaluate_sequences`)."""
+        f, _, _ = self._unroll(obs.transpose(0, 1), starts.transpose(0, 1), state.transpose(0, 1))
+        return self.critic(f).squeeze(-1).transpose(0, 1)
+
     def evaluate_sequences(self, obs: torch.Tensor, actions: torch.Tensor, starts: torch.Tensor,
                            state: torch.Tensor):
         """The update's forward: ``obs [B, T, ...]``, ``actions [B, T, ...]``, ``starts [B, T]``
