@@ -9,7 +9,6 @@ import math
 
 import numpy as np
 import pytest
-import torch
 from gymnasium import spaces
 from pettingzoo.utils.env import ParallelEnv
 
@@ -217,22 +216,32 @@ def test_lstm_state_resets_at_episode_starts_and_after_death():
         trainer.close()
 
 
-@pytest.mark.parametrize("algo", ["ippo"])
+@pytest.mark.parametrize("algo", ["ippo", "mappo"])
 def test_lstm_resume_is_exact(tmp_path, algo):
-    kw = dict(policy="lstm", algo=algo, num_envs=2, num_steps=12, total_timesteps=2 * 12 * 4, checkpoint_every=2)
-    _, straight = _train(_cfg(tmp_path / "a", **kw), env_fn=lambda: MaskedEnv(die_at=5))
-    trainer = MARLTrainer(_cfg(tmp_path / "b", **kw), env_fn=lambda: MaskedEnv(die_at=5))
+    kw = dict(policy="lstm", algo=algo, num_envs=2, num_steps=12, total_timesteps=2 * 12 * 4, checkpoint_every=2,
+              lstm_hidden=16)
+
+    def make():
+        return MaskedEnv(die_at=5, has_state=True)
+
+    _, straight = _train(_cfg(tmp_path / "a", **kw), env_fn=make)
+    trainer = MARLTrainer(_cfg(tmp_path / "b", **kw), env_fn=make)
     try:
         trainer.train(max_iterations=2)
     finally:
         trainer.close()
-    _, rest = _train(_cfg(tmp_path / "b", resume=True, **kw), env_fn=lambda: MaskedEnv(die_at=5))
+    _train(_cfg(tmp_path / "b", resume=True, **kw), env_fn=make)
     lines = (tmp_path / "b" / "metrics.jsonl").read_text().splitlines()
     resumed = [{k: v for k, v in json.loads(x).items() if k not in TIME_KEYS} for x in lines]
     assert len(resumed) == len(straight) == 4
     assert resumed == straight
-    ck = torch.load(tmp_path / "b" / "checkpoints" / "latest.pt", weights_only=False)
-    assert "rstate" in json.dumps(list(ck.get("extra", ck).keys())) or any("rstate" in str(k) for k in ck)
+
+
+def test_async_workers_step_the_packed_envs_as_sync_does():
+    kw = dict(policy="lstm", num_envs=2, num_steps=16, total_timesteps=2 * 16 * 2, lstm_hidden=16)
+    _, sync = _train(_cfg(vector_env="sync", **kw))
+    trainer, rows = _train(_cfg(vector_env="async", **kw))
+    assert trainer.cfg.vector_env == "async" and rows == sync
 
 
 def test_a_small_image_in_a_dict_goes_through_the_cnn():

@@ -123,7 +123,7 @@ def load_policy(run_dir: str | Path, device: str = "auto",
     except RuntimeError as exc:
         raise CheckpointError(f"{rd.latest_checkpoint} does not match the run's config ({exc})") from None
     if groups is not None:
-        return SpacesMARLPolicy(agent, spec), cfg
+        return SpacesMARLPolicy(agent.to(resolve_device(device, wants_accelerator=False)), spec), cfg
     return MARLPolicy(agent.to(resolve_device(device, wants_accelerator=False))), cfg
 
 

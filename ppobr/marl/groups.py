@@ -123,11 +123,12 @@ class GroupedActorCritic(nn.Module):
     def step(self, obs: torch.Tensor, state: torch.Tensor | None, rstate: torch.Tensor | None = None,
              starts: torch.Tensor | None = None, deterministic: bool = False):
         """One step of ``E`` copies: ``obs [E, A, D]`` -> (actions ``[E, A, W]``, log-probs, entropies,
-        values ``[E, A]``, the new recurrent state or None)."""
+        values ``[E, A]``, the new recurrent state or None), on the host whatever the network's device."""
+        obs, state, rstate, starts = self._to_device(obs, state, rstate, starts)
         E = obs.shape[0]
         logps, ents, values = [], [], []
         new = None if rstate is None else rstate.clone()
-        out_actions = torch.zeros(E, self.num_agents, self.max_width)
+        out_actions = torch.zeros(E, self.num_agents, self.max_width, device=obs.device)
         for i, g in enumerate(self.groups):
             n, cols = len(g.agents), list(g.columns)
             x = self._rows(obs, g, 1).reshape(E * n, *g.plan.layout.store_shape)
@@ -152,12 +153,18 @@ class GroupedActorCritic(nn.Module):
             logps.append(lp.reshape(E, n))
             ents.append(ent.reshape(E, n))
             values.append(v.reshape(E, n))
-        return out_actions, self._gather(logps), self._gather(ents), self._gather(values), new
+        return (out_actions.cpu(), self._gather(logps).cpu(), self._gather(ents).cpu(), self._gather(values).cpu(),
+                None if new is None else new.cpu())
+
+    def _to_device(self, *xs: torch.Tensor | None) -> list[torch.Tensor | None]:
+        dev = self.inverse.device
+        return [None if x is None else x.to(dev) for x in xs]
 
     @torch.no_grad()
     def value(self, obs: torch.Tensor, state: torch.Tensor | None, rstate: torch.Tensor | None = None,
               starts: torch.Tensor | None = None) -> torch.Tensor:
-        """``[E, A]`` values of one more observation (the recurrent state is read, not kept)."""
+        """``[E, A]`` values of one more observation (the recurrent state is read, not kept), on the host."""
+        obs, state, rstate, starts = self._to_device(obs, state, rstate, starts)
         E = obs.shape[0]
         values = []
         for i, g in enumerate(self.groups):
@@ -171,7 +178,7 @@ class GroupedActorCritic(nn.Module):
             else:
                 v = self._critic(i).value(cx)
             values.append(v.reshape(E, n))
-        return self._gather(values)
+        return self._gather(values).cpu()
 
     # ---------------------------------------------------------------- the update
     def evaluate(self, mb: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
