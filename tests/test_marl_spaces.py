@@ -188,6 +188,17 @@ def test_heterogeneous_agents_share_parameters_only_within_a_space_group():
     assert [g.agents for g in alone.groups] == [("walker_0",), ("walker_1",), ("scout",)]
 
 
+def test_obs_keys_pick_each_agents_dict_entries():
+    trainer = MARLTrainer(_cfg(obs_keys="phase,target"), env_fn=MaskedEnv)
+    try:
+        layout = trainer.groups[0].plan.layout
+        assert layout.keys == ("agent_id", "phase", "target") and layout.mask_from == "obs"
+    finally:
+        trainer.close()
+    with pytest.raises(ValueError, match="agent 'walker_0': --obs-keys: no observation key 'nope'"):
+        MARLTrainer(_cfg(obs_keys="nope"), env_fn=MaskedEnv)
+
+
 def test_mappo_needs_a_state_on_these_spaces():
     with pytest.raises(ValueError, match="needs the env's global state"):
         MARLTrainer(_cfg(algo="mappo"), env_fn=MaskedEnv)

@@ -361,7 +361,8 @@ class MARLTrainer(SpacesMixin, BaseTrainer):
         episodes, ent_buf, alive_f = work.episodes, work.ent_buf, work.alive_f
         agent_steps, ent_agent, returns_by_agent = work.agent_steps, work.ent_agent, work.returns_by_agent
         ret, values, value_rows, t_start = work.ret, work.values, work.value_rows, work.t_start
-        kl_diag, kl_s = self.kl_step(lambda: self._minibatch_forward(batch)[0],
+        kl_diag, kl_s = self.kl_step((lambda: self._minibatch_forward(batch)[0]) if self.groups is not None else
+                                     (lambda: self.agent.evaluate_actions(batch["obs"], batch["act"])[0]),
                                      batch["logp"], batch.get("mask"))
         stats.update(kl_diag)
         sched_s = work.sched_s + kl_s  # KL-PPO's extra forward pass and beta update count as the method's
