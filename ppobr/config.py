@@ -1,8 +1,12 @@
 """The configuration both trainers share: one base dataclass, one validation style.
 
 :class:`TrainConfig` holds every field that ``ppobr train`` and ``ppobr train-marl`` have in
-common, and checks them in one place; :class:`ppobr.ppo.PPOConfig` and
-:class:`ppobr.marl.MARLConfig` add what only they have. A config validates at construction
+common, declared once with their help and checked in one place; :class:`ppobr.ppo.PPOConfig`
+and :class:`ppobr.marl.MARLConfig` add what only they have. A trainer that needs another default
+or a narrower help text for a shared field says so as data (``field_defaults``,
+``field_help``), never by declaring the field again, and the values its preset fills a field
+left at None with are quoted in that flag's help from the preset table itself
+(``field_presets``). A config validates at construction
 (fields a preset fills later may be None until then) and again, completely, when a trainer
 resolves it. tyro turns each into a command line (:func:`cli_config`), and a bad value becomes
 ppobr's one ``error:`` line rather than tyro's own error box.
@@ -15,7 +19,8 @@ import json
 import math
 import re
 import time
-from collections.abc import Sequence
+import typing
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Annotated, Any, ClassVar, TypeVar
 
@@ -42,9 +47,10 @@ class TrainConfig:
     """Fields and checks shared by the single-agent and the multi-agent trainer."""
 
     env: str = ""
-    """The environment (a Gymnasium id, or a PettingZoo module path)."""
+    """The environment (ppobr train: a Gymnasium id; ppobr train-marl: a PettingZoo module path)."""
     env_kwargs: str = "{}"
-    """Keyword arguments for the env constructor, as a JSON object string."""
+    """Keyword arguments for the env constructor (gymnasium.make's, or the PettingZoo env's), as
+    a JSON object string, e.g. '{"continuous": true}' or '{"N": 3}'."""
     schedule: str = "ppobr"
     """Clip-threshold schedule: ppobr|constant|entropy|reward|anneal, optionally with parameters
     (ppobr:lambda1=0.7,contraction=progress), or a number for a constant threshold; 'kl' is a
@@ -57,13 +63,14 @@ class TrainConfig:
     clip_coef: float | None = 0.2
     """eps0: the base clip threshold handed to the schedule (also the value-clipping range)."""
     total_timesteps: int | None = None
-    """Budget in env steps."""
+    """Budget in env steps, summed over env copies (multi-agent: parallel env transitions)."""
     num_envs: int | None = None
     """Env copies stepped in lock-step."""
     num_steps: int | None = None
-    """Steps per env copy per PPO iteration (rollout length)."""
+    """Steps per env copy per PPO iteration (rollout length: a rollout is num_envs * num_steps
+    env steps)."""
     learning_rate: float | None = None
-    """Adam learning rate."""
+    """Adam learning rate (of the actor and the critic)."""
     anneal_lr: bool = True
     """Anneal the learning rate linearly to 0 over the budget."""
     gamma: float | None = None
@@ -71,9 +78,10 @@ class TrainConfig:
     gae_lambda: float | None = None
     """GAE lambda."""
     update_epochs: int | None = None
-    """Epochs over each rollout."""
+    """Epochs (passes) over each rollout."""
     num_minibatches: int | None = None
-    """Minibatches per epoch; must divide the rollout."""
+    """Minibatches per epoch; must divide num_envs * num_steps (multi-agent: split over env
+    steps, all agents of a step stay together)."""
     norm_adv: bool = True
     """Normalise advantages per minibatch."""
     clip_vloss: bool | None = True
@@ -89,7 +97,9 @@ class TrainConfig:
     seed: int = 1
     """Seed of torch, numpy and the environments."""
     run_dir: str | None = None
-    """Where config.json, metrics.jsonl, TensorBoard events and checkpoints go."""
+    """Where config.json, metrics.jsonl, TensorBoard events and checkpoints go. The command
+    line's default: runs/<env>__<schedule>__<seed>__<time>; from Python, None is a run without
+    files."""
     resume: bool = False
     """Continue the run in --run-dir from its last checkpoint (same config; a larger
     --total-timesteps extends a finished run)."""
@@ -115,6 +125,16 @@ class TrainConfig:
 
     kind: ClassVar[str] = ""
     _check_on_init: ClassVar[bool] = True
+    field_defaults: ClassVar[Mapping[str, Any]] = {}
+    """A trainer's own defaults for fields declared here (set in a subclass's body)."""
+    field_help: ClassVar[Mapping[str, str]] = {}
+    """A trainer's own help for fields declared here, where the shared text says too little."""
+    field_presets: ClassVar[Mapping[str, Mapping[str, Any]]] = {}
+    """family -> field -> value: what the trainer's presets fill fields left at None with."""
+
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        _share_fields(cls)
 
     def __post_init__(self) -> None:
         if self.schedule.strip().lower() in KL_SHORTCUTS:
@@ -264,6 +284,57 @@ class TrainConfig:
             if f.name in data and isinstance(data[f.name], list) and "tuple" in str(f.type):
                 data[f.name] = tuple(data[f.name])
         return cls(**data)
+
+
+def _share_fields(cls: type[TrainConfig]) -> None:
+    """Give a trainer's config (a subclass, before ``@dataclass`` runs on it) its own defaults
+    and help for the shared fields, as data: each field keeps its one declaration above, with
+    its type and validation. A subclass that declares a shared field again is refused."""
+    own = cls.__dict__
+    shared = {f.name for f in dataclasses.fields(TrainConfig)}
+    annotations = dict(own.get("__annotations__", {}))
+    again = sorted(set(annotations) & shared)
+    if again:
+        raise TypeError(f"{cls.__name__} declares {again} again: TrainConfig declares each shared "
+                        "field once; put a trainer's own default in field_defaults and its own help "
+                        "in field_help")
+    defaults, helps = own.get("field_defaults", {}), own.get("field_help", {})
+    unknown = sorted((set(defaults) | set(helps)) - shared)
+    if unknown:
+        raise TypeError(f"{cls.__name__}: {unknown} in field_defaults/field_help are not TrainConfig fields")
+    if not ({"field_defaults", "field_help", "field_presets"} & set(own)):
+        return  # nothing of its own (cli_config's unchecked copy): it inherits its parent's
+    parent = next(b for b in cls.__mro__[1:] if dataclasses.is_dataclass(b))
+    inherited = {f.name: f for f in dataclasses.fields(parent)}
+    hints = typing.get_type_hints(TrainConfig, include_extras=True)
+    presets = cls.field_presets
+    for name in sorted(shared):
+        default = defaults.get(name, inherited[name].default)
+        note = _preset_note(name, presets) if default is None else ""
+        if name not in defaults and name not in helps and not note:
+            continue
+        if default is dataclasses.MISSING or isinstance(default, (list, dict, set)):
+            raise TypeError(f"{cls.__name__}.field_defaults[{name!r}]: give an immutable default")
+        conf = tyro.conf.arg(help=helps.get(name), help_behavior_hint=note or None)
+        annotations[name] = Annotated[hints[name], conf]
+        setattr(cls, name, default)
+    cls.__annotations__ = annotations
+
+
+def _preset_note(name: str, presets: Mapping[str, Mapping[str, Any]]) -> str:
+    """``(default: None: the preset's, 3e-4 box2d, mujoco; 2.5e-4 classic, atari)``, from the
+    preset table itself, so that a flag's help never drifts from what fills it."""
+    by_value: dict[str, list[str]] = {}
+    for family, row in presets.items():
+        if name in row:
+            v = row[name]
+            shown = ("on" if v else "off") if isinstance(v, bool) else repr(v)
+            by_value.setdefault(shown, []).append(family)
+    if not by_value:
+        return ""
+    if len(by_value) == 1:
+        return f"(default: None: the preset's, {next(iter(by_value))})"
+    return "(default: None: the preset's, " + "; ".join(f"{v} {', '.join(f)}" for v, f in by_value.items()) + ")"
 
 
 FLAG_ALIASES = {"--checkpoint-interval": "--checkpoint-every"}

@@ -25,34 +25,15 @@ VECTOR_ENVS = ("sync", "async", "auto")
 class MARLConfig(TrainConfig):
     """Multi-agent PPO (IPPO / MAPPO) with PPO-BR clipping thresholds over a PettingZoo Parallel env."""
 
-    env: str = "mpe2.simple_spread"
-    """Import path of a module with ``parallel_env`` (e.g. ``mpe2.simple_spread`` or
-    ``mpe2:simple_spread``, ``pettingzoo.sisl.multiwalker``; without ``_vN`` the newest installed
-    version), or ``module:function`` returning a ParallelEnv. A factory handed to
-    ``MARLTrainer(config, env_fn=...)`` is recorded here by its ``module:function`` path."""
-    env_kwargs: str = "{}"
-    """Keyword arguments for the env constructor, as a JSON object string (e.g. '{"N": 3}')."""
-    total_timesteps: int | None = 200_000
-    """Budget in env steps (parallel env transitions, summed over env copies)."""
-    run_dir: str | None = None
-    """Where config.json, metrics.jsonl, TensorBoard events and checkpoints go (none: no files)."""
-    num_envs: int | None = None
-    """Env copies stepped in lock-step by the vectoriser (preset: 8)."""
-    num_steps: int | None = None
-    """Env steps per copy per rollout (rollout = num_envs * num_steps env steps; preset: 128)."""
-    learning_rate: float | None = None
-    """Adam learning rate, actor and critic (preset: 7e-4)."""
-    gamma: float | None = None
-    """Discount factor (preset: 0.95 for MPE's 25-step episodes, else 0.99)."""
-    gae_lambda: float | None = None
-    """GAE lambda (preset: 0.95)."""
-    update_epochs: int | None = None
-    """Passes over each rollout (preset: 4)."""
-    num_minibatches: int | None = None
-    """Minibatches per epoch, split over env-time steps (all agents of a step stay together);
-    must divide num_envs * num_steps (preset: 4)."""
-    ent_coef: float | None = None
-    """Entropy bonus weight (preset: 0.01)."""
+    # the shared fields (TrainConfig declares them once): this trainer's defaults, help and presets
+    field_defaults: ClassVar[dict[str, Any]] = {"env": "mpe2.simple_spread", "total_timesteps": 200_000}
+    field_help: ClassVar[dict[str, str]] = {"env": (
+        "Import path of a module with parallel_env (e.g. mpe2.simple_spread or mpe2:simple_spread, "
+        "pettingzoo.sisl.multiwalker; without _vN the newest installed version), or module:function "
+        "returning a ParallelEnv. A factory handed to MARLTrainer(config, env_fn=...) is recorded "
+        "here by its module:function path.")}
+    field_presets: ClassVar[dict[str, dict[str, Any]]] = MARL_PRESETS
+
     preset: Literal["auto", "mpe", "sisl", "butterfly", "default"] = "auto"
     """Which family defaults fill the fields left unset; auto picks from the env's package."""
     algo: Literal["ippo", "mappo"] = "ippo"

@@ -31,23 +31,18 @@ POLICIES = ("auto", "mlp", "cnn", "lstm")
 class PPOConfig(TrainConfig):
     """PPO / PPO-BR on a Gymnasium environment."""
 
-    env: str = "CartPole-v1"
-    """Gymnasium env id, or module:EnvId to import the module that registers it first
-    (minigrid:MiniGrid-Empty-5x5-v0); ALE ids like ALE/Pong-v5 need the atari extra. config.json
-    records a third-party env with its package (popgym:popgym-PositionOnlyCartPoleEasy-v0)."""
+    # the shared fields (TrainConfig declares them once): this trainer's defaults, help and presets
+    field_defaults: ClassVar[dict[str, Any]] = {"env": "CartPole-v1", "clip_coef": None, "clip_vloss": None}
+    field_help: ClassVar[dict[str, str]] = {"env": (
+        "Gymnasium env id, or module:EnvId to import the module that registers it first "
+        "(minigrid:MiniGrid-Empty-5x5-v0); ALE ids like ALE/Pong-v5 need the atari extra. config.json "
+        "records a third-party env with its package (popgym:popgym-PositionOnlyCartPoleEasy-v0).")}
+    field_presets: ClassVar[dict[str, dict[str, Any]]] = PRESETS
+
     env_fn: str | None = None
     """module:function returning a gymnasium.Env, used instead of --env (from Python, pass the
     function itself: PPOTrainer(config, env_fn=make_env)); config.json records its path, and
     env then holds the built env's id or class name."""
-    env_kwargs: str = "{}"
-    """JSON object of keyword arguments for gymnasium.make, e.g. '{"continuous": true}'."""
-    total_timesteps: int | None = None
-    """Environment steps to train for (preset: 500k classic, 1M box2d/mujoco, 10M atari)."""
-    run_dir: str | None = None
-    """Where config.json, metrics.jsonl, TensorBoard events and checkpoints go. ppobr train's
-    default: runs/<env>__<schedule>__<seed>__<time>; from Python, None is a run without files."""
-    num_envs: int | None = None
-    """Parallel env copies."""
     vector_env: Literal["sync", "async", "envpool", "auto"] = "auto"
     """How the env copies are stepped: sync (in this process), async (subprocess workers, one
     per core; same results as sync, seed for seed), envpool (the envpool library's C++ thread
@@ -55,26 +50,8 @@ class PPOConfig(TrainConfig):
     population on a machine with more than one core (their envs then step at once, on every
     core), sync otherwise. A resume may switch it: sync and async resume exactly, envpool starts
     fresh episodes (docs/vector-env.md). config.json records the resolved backend."""
-    num_steps: int | None = None
-    """Steps per env copy per PPO iteration (rollout length)."""
-    learning_rate: float | None = None
-    """Adam learning rate."""
-    gamma: float | None = None
-    """Discount factor."""
-    gae_lambda: float | None = None
-    """GAE lambda."""
-    num_minibatches: int | None = None
-    """Minibatches per epoch."""
-    update_epochs: int | None = None
-    """Epochs over each rollout."""
-    clip_coef: float | None = None
-    """Base clip threshold eps0 (also the value-clipping range)."""
-    clip_vloss: bool | None = None
-    """Clip the value loss around the rollout's values (preset: on, except box2d)."""
-    ent_coef: float | None = None
-    """Entropy bonus coefficient."""
-    preset: Literal["auto", "classic", "box2d", "mujoco", "atari"] = "auto"
-    """Which family defaults to use; auto picks from the env."""
+    preset: Literal[("auto", *FAMILIES)] = "auto"  # type: ignore[valid-type]  # the rows of ppobr.presets
+    """Which preset row to use; auto picks the env family's (ppobr.families)."""
     normalize_obs: bool | None = None
     """Running mean/std observation normalisation (preset: on for mujoco)."""
     normalize_reward: bool | None = None
