@@ -18,15 +18,15 @@ Measured, each in the process that runs this script (steps/s are aggregate over 
   run on both, which must agree to float rounding (the update's arithmetic is the same; the
   order of reductions differs between devices).
 
-It prints a table; with ``--out FILE`` (``--out auto``: ``benchmarks/results/device/<device-name>.json``)
-it writes the JSON too. Without ``--out`` it writes nothing, so running it leaves a checkout
-clean. A figure it cannot measure (no envpool, no ALE ROMs) says why in its row.
+It prints a table; with ``--out PATH`` (``--out auto``: ``benchmarks/results/device/<device-name>``)
+it writes the record too (``benchmarks.records``: PATH.json, one row per figure of the table, every
+measurement under ``results``; the table in PATH.md). Without ``--out`` it writes nothing, so
+running it leaves a checkout clean. A figure it cannot measure (no envpool, no ALE ROMs) says why in its row.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import platform
 import re
@@ -38,6 +38,7 @@ from typing import Any
 
 import numpy as np
 
+from benchmarks.records import add_out_argument, make_record, write_record
 from benchmarks.runner import cpu_model
 from ppobr.devices import resolve_device
 from ppobr.versions import package_versions
@@ -211,8 +212,7 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m benchmarks.device_check", description=__doc__.split("\n\n")[0])
     p.add_argument("--device", default="auto", help="auto, cpu, cuda, cuda:N or mps")
     p.add_argument("--quick", action="store_true", help="a few minutes on a CPU: smaller runs")
-    p.add_argument("--out", default=None,
-                   help="write the JSON here (auto: benchmarks/results/device/<name>.json); default: print only")
+    add_out_argument(p)  # auto: benchmarks/results/device/<name>
     args = p.parse_args(argv)
     device = resolve_device(args.device, wants_accelerator=True)
     q = args.quick
@@ -262,11 +262,10 @@ def main(argv: list[str] | None = None) -> int:
     table = "\n".join(lines)
     print(table)
     if args.out:
-        out = ROOT / (re.sub(r"[^A-Za-z0-9._-]+", "-", name).strip("-") + ".json") if args.out == "auto" \
-            else Path(args.out)
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(json.dumps({**res, "table": table}, indent=2, default=float) + "\n")
-        print(f"wrote {out}", file=sys.stderr)
+        out = ROOT / re.sub(r"[^A-Za-z0-9._-]+", "-", name).strip("-") if args.out == "auto" else Path(args.out)
+        rows = [dict(zip(("figure", "value"), (c.strip() for c in ln.strip("|").split(" | ", 1)))) for ln in lines[4:]]
+        for path in write_record(out, make_record("device_check", rows, results=res), table):
+            print(f"wrote {path}", file=sys.stderr)
     bad = [k for k, v in res["agreement_with_cpu"].items() if isinstance(v, dict) and not v["agree"]]
     return 1 if bad else 0
 

@@ -8,9 +8,11 @@ Two runs with one policy and one PPO-BR schedule per agent (``--no-share-paramet
 * ``ppobr.marl.toy`` with cues of 2, 6 and 16 classes: three agents whose tasks differ only in
   difficulty, so they become confident at different times.
 
-    python -m benchmarks.marl_roles --kaz-steps 100000 --toy-steps 30000
+    python -m benchmarks.marl_roles --kaz-steps 100000 --toy-steps 30000 [--out PATH]
 
-Writes benchmarks/results/marl/per_agent_epsilon.png and per_agent_epsilon.json.
+It prints each env's summary; ``--out PATH`` writes the record (``benchmarks.records``: one row per
+env) to PATH.json, a table to PATH.md and the figure to PATH.png. The committed
+benchmarks/results/marl/per_agent_epsilon.{json,png} were written before the record format.
 """
 
 from __future__ import annotations
@@ -18,9 +20,8 @@ from __future__ import annotations
 import argparse
 import json
 import math
-from pathlib import Path
 
-RESULTS = Path(__file__).resolve().parent / "results" / "marl"
+from benchmarks.records import add_out_argument, make_record, write_record
 
 
 def run(env: str, env_kwargs: dict, steps: int, seed: int, **kw) -> tuple[list[dict], tuple[str, ...], list]:
@@ -41,6 +42,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--kaz-steps", type=int, default=100_000)
     p.add_argument("--toy-steps", type=int, default=30_000)
     p.add_argument("--seed", type=int, default=1)
+    add_out_argument(p)
     args = p.parse_args(argv)
 
     import matplotlib
@@ -82,9 +84,13 @@ def main(argv: list[str] | None = None) -> None:
         }
         print(env, json.dumps(summary[env], indent=1), flush=True)
     fig.tight_layout()
-    RESULTS.mkdir(parents=True, exist_ok=True)
-    fig.savefig(RESULTS / "per_agent_epsilon.png", dpi=110)
-    (RESULTS / "per_agent_epsilon.json").write_text(json.dumps(summary, indent=1) + "\n")
+    if not args.out:
+        return
+    rows = [{"env": env, **values} for env, values in summary.items()]
+    table = ["| env | steps | epsilon range over agents (last 10 iterations) |", "|---|---|---|"]
+    table += [f"| {r['env']} | {r['steps']} | {r['epsilon_range_over_agents_last10']:.3f} |" for r in rows]
+    js, _ = write_record(args.out, make_record("marl_roles", rows), "\n".join(table))
+    fig.savefig(js.with_suffix(".png"), dpi=110)
 
 
 def _mean(xs):

@@ -1,6 +1,6 @@
 """Multi-agent throughput on simple_spread: ppobr train-marl vs SB3 PPO + SuperSuit vs the env alone.
 
-    python -m benchmarks.marl_speed [--repeats 3] [--iterations 20] [--kinds ...] [--json FILE]
+    python -m benchmarks.marl_speed [--repeats 3] [--iterations 20] [--kinds ...] [--out PATH]
 
 Equal settings for both trainers (``benchmarks.marl_spread.COMMON``): 8 env copies x 128 steps,
 4 epochs x 4 minibatches (ppobr: 256 env steps = 768 agent samples; SB3: batch 768 of its
@@ -42,6 +42,7 @@ from pathlib import Path
 from typing import Any
 
 from benchmarks.marl_spread import COMMON, ENV
+from benchmarks.records import add_out_argument, make_record, read_record, write_record
 
 ROOT = Path(__file__).resolve().parent.parent
 NUM_MINIBATCHES = 4
@@ -223,14 +224,16 @@ def summarise(raw: dict[str, list[dict[str, float]]]) -> list[dict[str, Any]]:
 
 
 def merge(paths: list[str]) -> list[dict[str, Any]]:
-    """The rows of several ``--json`` files of this script, their measurements pooled per kind."""
+    """The rows of several records of this script (``--out``; or the lists of rows its ``--json``
+    wrote before the record format), their measurements pooled per kind."""
     raw: dict[str, list[dict[str, float]]] = {}
     for path in paths:
         with open(path) as fh:
-            for row in json.load(fh):
-                if "raw" not in row:
-                    raise ValueError(f"{path} has no raw measurements (written before --merge existed)")
-                raw.setdefault(row["what"], []).extend(row["raw"])
+            data = json.load(fh)
+        for row in (read_record(path)["rows"] if isinstance(data, dict) else data):
+            if "raw" not in row:
+                raise ValueError(f"{path} has no raw measurements (written before --merge existed)")
+            raw.setdefault(row["what"], []).extend(row["raw"])
     return summarise(raw)
 
 
@@ -257,9 +260,9 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--iterations", type=int, default=20, help="rollouts per measurement (1024 env steps each)")
     p.add_argument("--kinds", nargs="+", default=list(KINDS), choices=KINDS)
     p.add_argument("--one", choices=KINDS, help=argparse.SUPPRESS)
-    p.add_argument("--json", default=None, help="also write the rows here")
+    add_out_argument(p)
     p.add_argument("--merge", nargs="+", default=None, metavar="JSON",
-                   help="measure nothing: pool the runs of these --json files into one table")
+                   help="measure nothing: pool the runs of these records (or older --json files) into one table")
     args = p.parse_args(argv)
     if args.one:
         print(json.dumps(_one(args.one, _steps(args.iterations))))
@@ -269,11 +272,13 @@ def main(argv: list[str] | None = None) -> None:
     else:
         table_rows = rows(args.repeats, args.iterations, tuple(args.kinds))
     n = len(table_rows[0]["runs"])
-    print(f"{ENV}: {table_rows[0]['env_steps']} env steps per run, median of {n} runs per row\n")
-    print(markdown(table_rows))
-    if args.json:
-        with open(args.json, "w") as fh:
-            json.dump(table_rows, fh, indent=1)
+    text = (f"{ENV}: {table_rows[0]['env_steps']} env steps per run, median of {n} runs per row\n\n"
+            + markdown(table_rows))
+    print(text)
+    if args.out:
+        record = make_record("marl_speed", table_rows, merged=args.merge or [])
+        for path in write_record(args.out, record, text):
+            print(f"wrote {path}", file=sys.stderr)
 
 
 if __name__ == "__main__":

@@ -8,20 +8,23 @@ Both arms are SB3 2.x ``PPO("MlpPolicy", env)`` with SB3's default hyperparamete
 return of the last 100 training episodes (SB3's ``rollout/ep_rew_mean``, the statistic
 CleanRL reports), the mean return over *all* training episodes (an area-under-the-curve
 proxy for speed of learning), wall time and the thresholds used. Per env and arm: mean and
-std across seeds. Results go to ``benchmarks/results/integrations/sb3_compare.{md,json}``.
+std across seeds. It prints the table; ``--out PATH`` writes the record (``benchmarks.records``:
+one row per run) and the page, and resumes from ``PATH.runs.jsonl`` (the committed comparison:
+``--out benchmarks/results/integrations/sb3_compare``, written before the record format).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import time
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
 
-RESULTS = Path(__file__).resolve().parent / "results" / "integrations"
+from benchmarks.records import add_out_argument, make_record, paths, write_record
 
 
 def run_one(env_id: str, steps: int, seed: int, arm: str) -> dict[str, Any]:
@@ -108,7 +111,7 @@ def main(argv: list[str] | None = None) -> None:
                    help="ENV_ID:STEPS pairs")
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     p.add_argument("--workers", type=int, default=1, help="parallel processes (the box has 2 cores)")
-    p.add_argument("--out", type=Path, default=RESULTS / "sb3_compare")
+    add_out_argument(p)  # the committed comparison: benchmarks/results/integrations/sb3_compare
     args = p.parse_args(argv)
     jobs = []
     for spec in args.envs:
@@ -118,11 +121,13 @@ def main(argv: list[str] | None = None) -> None:
         for seed in args.seeds:
             for arm in ("ppo", "ppobr"):
                 jobs.append((env_id, int(steps), seed, arm))
-    # Each finished run is appended to a JSONL file at once, so an interrupted comparison
-    # resumes where it stopped instead of re-running finished seeds.
-    log = args.out.with_suffix(".runs.jsonl")
-    log.parent.mkdir(parents=True, exist_ok=True)
-    done = [json.loads(line) for line in log.read_text().splitlines()] if log.exists() else []
+    # With --out, each finished run is appended to PATH.runs.jsonl at once, so an interrupted
+    # comparison resumes where it stopped instead of re-running finished seeds.
+    stem = paths(args.out)[0].with_suffix("") if args.out else None
+    log = stem.with_name(stem.name + ".runs.jsonl") if stem else Path(os.devnull)
+    if stem:
+        log.parent.mkdir(parents=True, exist_ok=True)
+    done = [json.loads(line) for line in log.read_text().splitlines()] if stem and log.exists() else []
     key = lambda r: (r["env"], r["steps"], r["seed"], r["arm"])  # noqa: E731
     have = {key(r): r for r in done}
     rows: list[dict[str, Any]] = [have[j] for j in jobs if j in have]
@@ -139,9 +144,9 @@ def main(argv: list[str] | None = None) -> None:
     text = table(rows)
     print(text)
     print(f"total wall: {time.perf_counter() - t0:.0f} s")
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.with_suffix(".json").write_text(json.dumps(rows, indent=1))
-    args.out.with_suffix(".md").write_text(
+    if not args.out:
+        return
+    write_record(args.out, make_record("sb3_compare", rows),
         "# SB3 PPO vs SB3 PPO + PPO-BR callback\n\n"
         f"Command: `python -m benchmarks.sb3_compare --envs {' '.join(args.envs)} --seeds "
         f"{' '.join(map(str, args.seeds))} --workers {args.workers}`\n\n" + text + "\n")

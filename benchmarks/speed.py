@@ -1,6 +1,6 @@
 """Training throughput: ppobr (one run, and populations) vs Stable-Baselines3 PPO vs the env alone.
 
-    python -m benchmarks.speed [--repeats 3] [--envs Hopper-v5 CartPole-v1] [--marl]
+    python -m benchmarks.speed [--repeats 3] [--envs Hopper-v5 CartPole-v1] [--marl] [--out PATH]
 
 Same hyperparameters for both trainers: Hopper-v5 with CleanRL's MuJoCo settings (1 env x 2048
 steps, 10 epochs x 32 minibatches of 64, obs + reward normalisation), CartPole-v1 with the
@@ -20,18 +20,20 @@ What is measured, per env:
   processes one after another, 32,768 steps per run;
 * ``mem10``: peak resident memory (MiB) of a population of 10 in one process.
 
-``--marl`` adds simple_spread against SB3 + SuperSuit (``benchmarks.marl_speed``).
+``--marl`` adds simple_spread against SB3 + SuperSuit (``benchmarks.marl_speed``). ``--out PATH``
+writes the record (``benchmarks.records``: one row per env, kind and repeat) and the table.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import statistics
 import subprocess
 import sys
 import tempfile
 import time
+
+from benchmarks.records import add_out_argument, make_record, write_record
 
 SETTINGS = {
     "Hopper-v5": dict(num_envs=1, num_steps=2048, update_epochs=10, num_minibatches=32,
@@ -193,6 +195,8 @@ def measure(kind: str, env_id: str) -> float:
     return float(out.stdout.strip().splitlines()[-1])
 
 
+UNITS = {"mem10": "MiB peak resident", "-process": "s wall, whole process"}
+"""Each kind's unit in the record (every other kind: steps/s of training or stepping)."""
 KINDS = ("env", "ppobr", "constant", "sb3", "sb3-1thread", "pop5", "ppobr-process", "sb3-process",
          "pop5-process", "seq5-process", "mem10")
 
@@ -235,8 +239,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--marl", action="store_true", help="also simple_spread vs SB3 + SuperSuit")
     p.add_argument("--one", nargs=2, metavar=("KIND", "ENV"), help=argparse.SUPPRESS)
     p.add_argument("--sb3-process", metavar="ENV", help=argparse.SUPPRESS)
-    p.add_argument("--json", default=None, help="also write the raw measurements here")
-    p.add_argument("--out", default=None, help="also write the table here")
+    add_out_argument(p)
     args = p.parse_args(argv)
     if args.one:
         print(_one(*args.one))
@@ -261,11 +264,11 @@ def main(argv: list[str] | None = None) -> None:
         out += "\n" + marl_speed.markdown(marl_speed.rows(args.repeats))
     print(out, end="")
     if args.out:
-        with open(args.out, "w") as fh:
-            fh.write(out)
-    if args.json:
-        with open(args.json, "w") as fh:
-            json.dump(raw, fh, indent=2)
+        rows = [{"env": env_id, "kind": kind, "repeat": i, "value": v,
+                 "unit": UNITS.get(kind[-8:] if kind.endswith("-process") else kind, "steps/s")}
+                for env_id, kinds in raw.items() for kind, vs in kinds.items() for i, v in enumerate(vs)]
+        for path in write_record(args.out, make_record("speed", rows), out):
+            print(f"wrote {path}", file=sys.stderr)
 
 
 if __name__ == "__main__":

@@ -1,6 +1,6 @@
 """Wall-clock cost of PPO-BR inside TRL: per PPO iteration and per GRPO step, vs the plain trainer.
 
-    python -m benchmarks.trl_overhead --repeats 7
+    python -m benchmarks.trl_overhead --repeats 7 [--out benchmarks/results/integrations/trl_overhead]
 
 Same tiny model (2-layer, 64-wide GPT-2 from a config, char tokenizer, short warm-up), same
 seed, same data for every arm; arms are interleaved inside each repetition (in a rotating
@@ -15,7 +15,9 @@ median within a run, then the median across repetitions. Arms:
 * GRPO (batch 8 = 2 prompts x 4 generations, 8 tokens, ``num_iterations=2`` so clipping
   acts): TRL ``GRPOTrainer``; ``GRPOBRTrainer`` with ``PPOBRSchedule``; per token.
 
-Writes ``benchmarks/results/integrations/trl_overhead.md``.
+Prints the tables; ``--out PATH`` writes the record (``benchmarks.records``: one row per trainer,
+arm and repetition) to PATH.json and the page to PATH.md (the committed one:
+``benchmarks/results/integrations/trl_overhead.md``, written before the record format).
 """
 
 from __future__ import annotations
@@ -28,13 +30,13 @@ import statistics
 import tempfile
 import time
 from collections import defaultdict
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
-RESULTS = Path(__file__).resolve().parent / "results" / "integrations"
+from benchmarks.records import add_out_argument, make_record, write_record
+
 OWN: dict[str, list[float]] = defaultdict(list)
 """Per run: seconds spent in PPO-BR's own code (trainer.ppobr_seconds) / run wall time."""
 
@@ -149,7 +151,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--ppo-iterations", type=int, default=8)
     p.add_argument("--grpo-steps", type=int, default=40)
     p.add_argument("--threads", type=int, default=1)
-    p.add_argument("--out", type=Path, default=RESULTS / "trl_overhead.md")
+    add_out_argument(p)
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
     transformers.logging.set_verbosity_error()
@@ -206,8 +208,13 @@ def main(argv: list[str] | None = None) -> None:
             lines.append(f"| {k} | {statistics.median(OWN[k]) * 100:.2f}% |")
     text = "\n".join(lines)
     print(text)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(
+    if not args.out:
+        return
+    rows_out = [{"trainer": trainer, "arm": k, "repeat": i, "seconds": v}
+                for trainer, times in (("ppo", ppo_t), ("grpo", grpo_t)) for k, ts in times.items()
+                for i, v in enumerate(ts)]
+    record = make_record("trl_overhead", rows_out, ppobr_share={k: v for k, v in OWN.items() if v})
+    write_record(args.out, record,
         "# PPO-BR overhead inside TRL\n\n"
         f"Command: `python -m benchmarks.trl_overhead --repeats {args.repeats} --ppo-iterations "
         f"{args.ppo_iterations} --grpo-steps {args.grpo_steps} --threads {args.threads}`. "

@@ -1,7 +1,7 @@
 """Env-step and training throughput of the --vector-env backends, side by side.
 
     python -m benchmarks.vector_env_speed [--env ALE/Pong-v5] [--num-envs 8] [--seconds 20]
-                                          [--repeats 3] [--no-train] [--out FILE]
+                                          [--repeats 3] [--no-train] [--out PATH]
 
 Env stepping: random actions (drawn before the clock starts), ``--seconds`` of ``step`` after a
 warm-up, in env steps per second summed over the envs. Training: ``ppobr train``'s trainer with
@@ -24,6 +24,8 @@ import subprocess
 import sys
 import tempfile
 import time
+
+from benchmarks.records import add_out_argument, make_record, write_record
 
 BACKENDS = {
     "sync": ("sync", None),
@@ -113,7 +115,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--seconds", type=float, default=20.0)
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--no-train", action="store_true", help="env stepping only")
-    p.add_argument("--out", default=None, help="also write the table to this file")
+    add_out_argument(p)
     p.add_argument("--one", nargs=2, metavar=("WHAT", "BACKEND"), help=argparse.SUPPRESS)
     args = p.parse_args(argv)
 
@@ -164,8 +166,13 @@ def main(argv: list[str] | None = None) -> None:
     table = "\n".join(lines)
     print(table)
     if args.out:
-        with open(args.out, "w") as f:
-            f.write(table + "\n")
+        rows = [{"backend": label, "what": what, "repeat": i, "steps_per_s": v, "workers": workers.get(label)}
+                for label in labels for what, got in (("env stepping", steps), ("training", train))
+                for i, v in enumerate(got[label])]
+        record = make_record("vector_env_speed", rows, env=args.env, num_envs=args.num_envs, seconds=args.seconds,
+                             load_before=load_before)
+        for path in write_record(args.out, record, table):
+            print(f"wrote {path}", file=sys.stderr)
 
 
 if __name__ == "__main__":

@@ -864,3 +864,38 @@ def test_benchmark_modules_are_small():
     big = {str(f.relative_to(ROOT)): n for f in (ROOT / "benchmarks").rglob("*.py")
            if (n := len(f.read_text().splitlines())) > LARGE_DATA_TABLES.get(str(f.relative_to(ROOT)), 500)}
     assert not big, f"split these along their jobs: {big}"
+
+
+def test_a_record_is_written_where_told_and_read_back(tmp_path, monkeypatch):
+    from benchmarks import records
+
+    monkeypatch.chdir(tmp_path)
+    rec = records.make_record("demo", [{"kind": "a", "value": 1.5}], machine={"cpu_model": "x"}, note="n")
+    assert rec["benchmark"] == "demo" and rec["rows"] == [{"kind": "a", "value": 1.5}] and rec["note"] == "n"
+    assert rec["command"] and "commit" in rec and "load" in rec
+    js, md = records.write_record(tmp_path / "out" / "demo.json", rec, "| kind | value |\n|---|---|\n| a | 1.5 |")
+    assert (js.name, md.name) == ("demo.json", "demo.md") and md.read_text().endswith("| a | 1.5 |\n")
+    assert records.read_record(js) == json.loads(js.read_text()) == rec
+    assert records.paths("x/speed.2.20GHz") == (Path("x/speed.2.20GHz.json"), Path("x/speed.2.20GHz.md"))
+    with pytest.raises(ValueError, match="rows must be dicts"):
+        records.make_record("demo", [1.5], machine={})
+    with pytest.raises(ValueError, match="may not replace"):
+        records.make_record("demo", [], machine={}, commit="abc")
+    (tmp_path / "old.json").write_text("[1, 2]")
+    with pytest.raises(ValueError, match="not a benchmark record"):
+        records.read_record(tmp_path / "old.json")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["old.json", "out"]  # nothing else written
+
+
+def test_marl_speed_merges_records_and_the_older_lists_alike(tmp_path):
+    from benchmarks import marl_speed, records
+
+    old = RESULTS / "marl" / "marl_speed_vector_env.json"  # a list of rows, from before records.py
+    merged = marl_speed.merge([str(old)])
+    rec = records.make_record("marl_speed", merged, machine={})
+    js, _ = records.write_record(tmp_path / "r", rec, marl_speed.markdown(merged))
+    again = marl_speed.merge([str(js)])
+    assert [r["what"] for r in again] == [r["what"] for r in merged]
+    assert [r["runs"] for r in again] == [r["runs"] for r in merged] and len(merged[0]["runs"]) >= 1
+    both = marl_speed.merge([str(old), str(js)])  # pooled: each kind's runs twice
+    assert [len(r["runs"]) for r in both] == [2 * len(r["runs"]) for r in merged]
