@@ -47,6 +47,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     sm = sub.add_parser("summary",
                         help="one Markdown table: each method vs what it is compared against, over results dirs")
     sm.add_argument("results", nargs="+")
+    sm.add_argument("--links-from", default=None, metavar="DIR",
+                    help="the directory of the page the table goes into: each row links to its runs, relative to it")
     pk = sub.add_parser("park", help="pack RESULTS' unfinished, checkpointed runs into RESULTS/parked/ "
                                      "(ignored by git) and onto the side branch 'parked' (replaced, never "
                                      "appended to); push it and a run in a fresh clone resumes them")
@@ -89,7 +91,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.cmd == "summary":
             from benchmarks.report import summary_table
 
-            print(summary_table(args.results), end="")
+            print(summary_table(args.results, args.links_from), end="")
             return 0
         if args.cmd == "park":
             from benchmarks.runner import park

@@ -1,12 +1,13 @@
 """The committed benchmark results regenerate from their run summaries alone.
 
 Every ``benchmarks/results/*`` directory with a ``suite.json`` holds the summaries of its runs and
-the report built from them; the results table of docs/results.md is the output of ``benchmarks
-summary`` over the small-scale directories, the README's Results section is a short doorway
-whose paper-scale rows are the paper-mujoco report's; the per-method final-return tables of
-docs/results.md are the summaries' numbers as the report formats them. If a report or either
-document drifts from the summaries (edited by hand, or left behind by a change to the analysis),
-these fail.
+the report built from them, each row linking to the summaries it came from; the results table of
+benchmarks/results/small-scale.md is the output of ``benchmarks summary`` over the small-scale
+directories, the README's Results section and docs/results.md are short doorways whose
+paper-scale rows are the paper-mujoco report's; the per-method final-return tables of the pages
+beside the results (benchmarks/results/*.md) are the summaries' numbers as the report formats
+them. If a report or a page drifts from the summaries (edited by hand, or left behind by a change
+to the analysis), these fail.
 """
 
 from __future__ import annotations
@@ -61,16 +62,45 @@ def test_committed_report_regenerates_from_its_summaries(tmp_path, name):
     assert made == sorted(p.name for p in (src / "figures").glob("*.png"))
 
 
+@pytest.mark.parametrize("name", SUITE_DIRS)
+def test_every_report_row_links_to_the_summaries_it_came_from(name):
+    import re
+
+    report = RESULTS / name / "report.md"
+    text = report.read_text()
+    ids = set(re.findall(r'<a id="([^"]+)"></a>', text))
+    ids |= {re.sub(r"[^\w\- ]", "", ln.lstrip("#").strip().lower()).replace(" ", "-")  # GitHub's heading ids
+            for ln in text.splitlines() if ln.startswith("#")}
+    links = re.findall(r"\]\(([^)\s]+)\)", text)
+    assert links
+    for link in links:
+        if link.startswith("#"):
+            assert link[1:] in ids, f"{report}: no anchor for {link}"
+        else:
+            assert (report.parent / link).is_file(), f"{report}: {link} does not exist"
+    above = text.split("## Runs behind the rows")[0].splitlines()
+    # a table's data rows: a row that is not a header (the line after a header is its |---| rule)
+    bare = [ln for ln, after in zip(above, above[1:] + [""])
+            if ln.startswith("| ") and not after.startswith("|---") and "](" not in ln]
+    assert not bare, f"{report}: rows without a link to their runs: {bare[:3]}"
+    # each (task, method) row of the runs section lists its runs' summaries, one link per run
+    listed = re.findall(r"\]\(((?:\.\./[^/]+/)?summaries/[^)]+)\)", text.split("## Runs behind the rows")[1])
+    assert len(listed) == len(set(listed)) >= len(list((RESULTS / name / "summaries").glob("*.json")))
+
+
 def _summary() -> str:
-    return summary_table([RESULTS / d for d in SMALL_DIRS])
+    return summary_table([RESULTS / d for d in SMALL_DIRS], links_from=RESULTS)
 
 
-SUMMARY_COMMAND = "`python -m benchmarks summary " + " ".join(f"benchmarks/results/{d}" for d in SMALL_DIRS) + "`"
+SUMMARY_COMMAND = ("`python -m benchmarks summary " + " ".join(f"benchmarks/results/{d}" for d in SMALL_DIRS)
+                   + " --links-from benchmarks/results`")
+PAGES = sorted(RESULTS.glob("*.md"))
+"""The pages beside the results directories: the tables and lab notes that docs/ links to."""
 
 
 def test_results_table_is_the_summary_of_the_committed_runs():
-    results = (ROOT / "docs" / "results.md").read_text()
-    assert _summary().strip() in results, f"docs/results.md's results table differs from {SUMMARY_COMMAND}"
+    results = (RESULTS / "small-scale.md").read_text()
+    assert _summary().strip() in results, f"benchmarks/results/small-scale.md's table differs from {SUMMARY_COMMAND}"
 
 
 def _readme_results() -> list[str]:
@@ -81,12 +111,13 @@ def _readme_results() -> list[str]:
 
 
 def test_readme_results_is_a_short_doorway_to_the_docs():
-    # the README summarises (at most 40 lines) and links; the tables live in docs/results.md
+    # the README summarises (at most 40 lines) and links; the tables live beside the results
     section = _readme_results()
     while section and not section[-1].strip():
         section.pop()
     assert len(section) <= 40, f"README's Results section is {len(section)} lines; keep it to 40"
     assert "(docs/results.md)" in "\n".join(section)
+    assert "(benchmarks/results/README.md)" in "\n".join(section)
     # the small-scale pooled table the README used to carry is in the docs, as summary prints it
     table = _summary()
     start = table.index("Pooled over the 6 gym tasks")
@@ -94,12 +125,24 @@ def test_readme_results_is_a_short_doorway_to_the_docs():
     end = table.find("\n\n", first)
     pooled = table[first:end if end >= 0 else len(table)].strip()
     assert pooled.count("\n") >= 3 and "| kl-ppo |" in pooled, pooled  # not an empty slice
-    assert pooled in (ROOT / "docs" / "results.md").read_text()
+    assert pooled in (RESULTS / "small-scale.md").read_text()
+
+
+def test_docs_keep_the_how_tos_and_the_record_sits_beside_the_reports():
+    # docs/results.md is a doorway: one headline table and links; no page of docs/ is the record
+    doc = (ROOT / "docs" / "results.md").read_text()
+    assert len(doc.splitlines()) <= 40 and "(../benchmarks/results/README.md)" in doc
+    index = (RESULTS / "README.md").read_text()
+    for page in PAGES:
+        if page.name not in ("README.md", "VERDICT_CHANGES.md"):
+            assert f"({page.name}" in index, f"benchmarks/results/README.md does not index {page.name}"
 
 
 def _doc_table(header_start: str) -> list[list[str]]:
-    """The cells of the docs/results.md table whose header line starts with ``header_start``."""
-    lines = (ROOT / "docs" / "results.md").read_text().splitlines()
+    """The cells of the table (in the pages beside the results) whose header starts with ``header_start``."""
+    found = [page for page in PAGES if any(ln.startswith(header_start) for ln in page.read_text().splitlines())]
+    assert len(found) == 1, f"{header_start!r} heads a table in {found or 'no page'}; expected one"
+    lines = found[0].read_text().splitlines()
     first = next(i for i, ln in enumerate(lines) if ln.startswith(header_start))
     rows = []
     for ln in lines[first:]:
@@ -175,13 +218,17 @@ def test_results_learning_table_is_the_committed_runs():
         assert ppobr.split(" (")[0] == finals[task, "ppobr-plateau"][1], task
 
 
-def test_readme_paper_scale_rows_are_the_paper_mujoco_report_rows():
-    report = (RESULTS / "paper-mujoco" / "report.md").read_text().splitlines()
+@pytest.mark.parametrize("doc", ["README.md", "docs/results.md"])
+def test_doorway_paper_scale_rows_are_the_paper_mujoco_report_rows(doc):
+    # the report's rows without their last cell, the link to the runs (which is the report's own)
+    report = [ln.rsplit(" | ", 1)[0] + " |" for ln in (RESULTS / "paper-mujoco" / "report.md").read_text().splitlines()
+              if ln.startswith("| ") and "](#runs-" in ln.rsplit(" | ", 1)[-1]]
     claims = ("| higher final return", "| 29.1% faster", "| 2.3x lower", "| < 2% runtime")
-    quoted = [ln for ln in _readme_results() if ln.startswith(claims) and " vs " in ln.split(" | ")[1]]
-    assert len(quoted) == 4, "the README's paper-scale table should quote one row per claim"
+    lines = _readme_results() if doc == "README.md" else (ROOT / doc).read_text().splitlines()
+    quoted = [ln for ln in lines if ln.startswith(claims) and " vs " in ln.split(" | ")[1]]
+    assert len(quoted) == 4, f"{doc}'s paper-scale table should quote one row per claim"
     for ln in quoted:
-        assert ln in report, f"README row not in benchmarks/results/paper-mujoco/report.md: {ln}"
+        assert ln in report, f"{doc} row not in benchmarks/results/paper-mujoco/report.md: {ln}"
 
 
 def test_results_paper_scale_table_is_the_committed_runs():
@@ -191,3 +238,14 @@ def test_results_paper_scale_table_is_the_committed_runs():
     shown = {(task, label.split(" ")[0]): (int(seeds), cell) for task, label, seeds, cell, *_ in rows}
     assert len(shown) == len(rows), "a (task, method) appears twice in the paper-scale table"
     assert shown == finals
+
+
+def test_trust_region_headline_rows_are_the_paper_mujoco_rules_report_rows():
+    report = [ln.rsplit(" | ", 1)[0] + " |" for ln in
+              (RESULTS / "paper-mujoco-rules" / "report.md").read_text().splitlines()
+              if ln.startswith("| ") and "](#runs-" in ln.rsplit(" | ", 1)[-1]]
+    rules = ("| ppobr-plateau | 4 |", "| kl-target | 4 |", "| clip-higher | 4 |", "| dual-clip | 4 |")
+    quoted = [ln for ln in (ROOT / "docs" / "trust-region.md").read_text().splitlines() if ln.startswith(rules)]
+    assert len(quoted) == 4
+    for ln in quoted:
+        assert ln in report, f"docs/trust-region.md row not in benchmarks/results/paper-mujoco-rules/report.md: {ln}"

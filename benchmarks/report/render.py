@@ -10,6 +10,7 @@ from typing import Any
 
 from benchmarks.report.figures import _plot_task, _profile_figure
 from benchmarks.report.formats import _binding_label, _digits, _fmt, _pv, _sample_share, _share, _steps
+from benchmarks.report.links import runs_cell, runs_lines
 from benchmarks.report.load import _baseline
 from benchmarks.report.measures import _POOLED_HOW, TaskStats, _sd, best_constant, detrended_of
 from benchmarks.report.summary import _aggregate_table
@@ -38,14 +39,15 @@ def _pooled_lines(tests: list[Test]) -> list[str]:
              "p is raw and Holm-adjusted over this report's family; a verdict other than tie needs "
              "the adjusted p < 0.05; *win* also needs the paper's size (2.3x, 29.1%).", "",
              "| claim | method vs baseline | tasks | runs | method: IQM [95% CI] | baseline: IQM [95% CI] "
-             "| effect | P(better) | test | p | p (Holm) | verdict |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| effect | P(better) | test | p | p (Holm) | verdict | runs |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for t in pooled:
         test = f"{t.test} (n={t.n_pairs})" if t.test == "Wilcoxon" else t.test
         if t.p is None:
             test = f"n={t.n_pairs} too small"
         lines.append(f"| {t.claim} | {t.method} vs {t.baseline} | {t.tasks} | {t.runs} | {t.method_iqm} | "
-                     f"{t.base_iqm} | {t.cell} | {t.poi:.2f} | {test} | {_pv(t.p)} | {_pv(t.p_adj)} | {t.verdict} |")
+                     f"{t.base_iqm} | {t.cell} | {t.poi:.2f} | {test} | {_pv(t.p)} | {_pv(t.p_adj)} | {t.verdict} | "
+                     f"{runs_cell((None, t.method), (None, t.baseline))} |")
     return lines + [""]
 
 
@@ -65,21 +67,23 @@ def _best_constant_lines(a: Analysis) -> list[str]:
              "seed), IQM with a 95% stratified bootstrap CI, P(better) as above. These tests are a family "
              "of their own: p raw and Holm-adjusted over this section's tests.", "",
              "| task | constants: mean final return (runs) | best constant | rule | rule vs best: mean ± std "
-             "(runs) | difference | test | p | p (Holm) | verdict |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "(runs) | difference | test | p | p (Holm) | verdict | runs |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for t in tests:
         if t.scope != "pooled":
             lines.append(f"| {t.scope} | {t.grid} | {t.best} | {t.method} | {t.text} | {t.cell} | "
                          f"{t.test} | {_pv(t.p)} | {_pv(t.p_adj)} | {t.verdict}"
-                         + (f" ({t.why})" if t.why else "") + " |")
+                         + (f" ({t.why})" if t.why else "")
+                         + f" | {runs_cell((t.scope, t.method), (t.scope, t.best))} |")
     pooled = [t for t in tests if t.scope == "pooled"]
     if pooled:
         lines += ["", "| rule | tasks | runs | rule: IQM [95% CI] | best constant per task: IQM [95% CI] | "
-                  "effect | P(better) | test | p | p (Holm) | verdict |", "|---" * 11 + "|"]
+                  "effect | P(better) | test | p | p (Holm) | verdict | runs |", "|---" * 12 + "|"]
         for t in pooled:
             test = f"Wilcoxon (n={t.n_pairs})" if t.p is not None else f"n={t.n_pairs} too small"
             lines.append(f"| {t.method} | {t.tasks} | {t.runs} | {t.method_iqm} | {t.base_iqm} | {t.cell} | "
-                         f"{t.poi:.2f} | {test} | {_pv(t.p)} | {_pv(t.p_adj)} | {t.verdict} |")
+                         f"{t.poi:.2f} | {test} | {_pv(t.p)} | {_pv(t.p_adj)} | {t.verdict} | "
+                         f"{runs_cell((None, t.method), *(tuple(b.split(': ', 1)) for b in t.best.split(', ')))} |")
         lines += ["", "Each task's best constant: " + "; ".join(
             f"{task} {best}" for task, best in ((s, best_constant(ts)) for s, ts in a.task_stats.items())
             if best) + "."]
@@ -115,19 +119,20 @@ def _scale_lines(a: Analysis) -> list[str]:
     what = {"episode_return_last100": "mean of the last 100 training episodes",
             "episode_return_mean": "moving average of the per-iteration mean return over the last 10% of iterations"}
     lines = ["## Definitions, scale and tests", "",
-             "Definitions: the docstring of `benchmarks/report.py`. In short: *std* over seeds is the "
+             "Definitions: the docstring of `benchmarks/report/measures.py`. In short: *std* over seeds is the "
              "sample std (ddof 1); *raw* final-phase std = std of the per-iteration mean return over "
              "the last 20% of iterations; *detrended* = the RMS residual of the same iterations around "
              "a least-squares line (the 2.3x claim is judged on it); convergence = first step reaching "
              "90% of the way from R_low to R_ref and staying within 10% of it, unconverged runs at the "
              "budget; every verdict from a test, Holm-adjusted over this report's family.", "",
              "| task | final return is | scale method | runs | R_low (mean initial) | R_ref (median final) "
-             "| convergence threshold |", "|---|---|---|---|---|---|---|"]
+             "| convergence threshold | runs |", "|---|---|---|---|---|---|---|---|"]
     for task, ts in a.task_stats.items():
         dg = _digits(ts.r_low, ts.r_ref)
         how = "; ".join(what.get(k, k) for k in sorted(keys.get(task, ()))) or "–"
         lines.append(f"| {task} | {how} | {ts.scale_from} | {len(ts.by_method.get(ts.scale_from or '', []))} | "
-                     f"{_fmt(ts.r_low, dg)} | {_fmt(ts.r_ref, dg)} | {_fmt(ts.threshold, dg)} |")
+                     f"{_fmt(ts.r_low, dg)} | {_fmt(ts.r_ref, dg)} | {_fmt(ts.threshold, dg)} | "
+                     f"{runs_cell((task, ts.scale_from)) if ts.scale_from else '–'} |")
     est = sum(not detrended_of(r)[1] for ts in a.task_stats.values() for r in ts.ok)
     n_ok = sum(len(ts.ok) for ts in a.task_stats.values())
     fam = a.family
@@ -174,8 +179,9 @@ def _retest_lines(a: Analysis) -> list[str]:
              "Each re-test was registered (`retests.json`) before its runs existed: fresh seeds, the "
              "claims named there, tested on the new seeds alone, and a family of its own (Holm over the "
              "registered tests). Its runs are held out of every table above.", "",
-             "| task | method vs baseline | seeds | registered | claim | measured | test | p | p (Holm) | verdict |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "| task | method vs baseline | seeds | registered | claim | measured | test | p | p (Holm) | verdict "
+             "| runs |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for rt, got in a.retests:
         done = [r for r in a.held_out if r["task"] == rt["task"] and r["status"] == "ok"
                 and r.get("final_return") is not None]
@@ -185,10 +191,12 @@ def _retest_lines(a: Analysis) -> list[str]:
         for t in got:
             lines.append(f"| {rt['task']} | {t.method} vs {t.baseline} | {seeds} | {rt['registered']} | {t.claim} | "
                          f"{t.text} | {t.test} | {_pv(t.p)} | {_pv(t.p_adj)} | {t.verdict}"
-                         + (f" ({t.why})" if t.why else "") + " |")
+                         + (f" ({t.why})" if t.why else "")
+                         + f" | {runs_cell((rt['task'], t.method), (rt['task'], t.baseline))} |")
         if not got:
             lines.append(f"| {rt['task']} | {rt['method']} vs {rt['versus']} | {seeds} | {rt['registered']} | "
-                         f"{', '.join(rt['claims'])} | not all of its runs are in yet | – | – | – | inconclusive |")
+                         f"{', '.join(rt['claims'])} | not all of its runs are in yet | – | – | – | inconclusive | "
+                         f"{runs_cell((rt['task'], rt['method']), (rt['task'], rt['versus']))} |")
     return lines + [""]
 
 
@@ -236,11 +244,12 @@ def _invocation_lines(manifest: dict) -> list[str]:
     lines = ["## Invocations", "",
              "Every `python -m benchmarks run` into this directory, in order; a later one resumes "
              "unfinished runs and adds those its command names (suite.json keeps the same record).", "",
-             "| # | time | commit | command | machine (where the CPU changed) |", "|---|---|---|---|---|"]
+             "| # | time | commit | command | machine (where the CPU changed) | record |", "|---|---|---|---|---|---|"]
     for i, r in enumerate(rows, 1):
         machine = r["machine"].get("cpu_model", r["machine"]) if r.get("machine") else ""
         command = f"`{r['command']}`" if r.get("command") else ""
-        lines.append(f"| {i} | {r.get('time', '')} | `{r['commit'][:12]}` | {command} | {machine} |")
+        lines.append(f"| {i} | {r.get('time', '')} | `{r['commit'][:12]}` | {command} | {machine} | "
+                     "[suite.json](suite.json) |")
     return lines + [""]
 
 
@@ -277,7 +286,8 @@ def _threshold_dynamics(by_task: dict[str, list[dict]], order: list[str]) -> lis
             continue
         extra_head, extra_rule = (" rho graded | rho flips | mean rho |", "---|---|---|") if rho_cols else ("", "")
         lines += [f"### {task}", "", "| method | n | final return (mean ± std) | final-phase std | "
-                  "epsilon range | jump rate |" + extra_head, "|---|---|---|---|---|---|" + extra_rule]
+                  "epsilon range | jump rate |" + extra_head + " runs |",
+                  "|---|---|---|---|---|---|" + extra_rule + "---|"]
         for m in [m for m in order if any(r["method"] == m for r in rs)]:
             mr = [r for r in rs if r["method"] == m]
             finals = [r["final_return"] for r in mr if r.get("final_return") is not None]
@@ -288,7 +298,7 @@ def _threshold_dynamics(by_task: dict[str, list[dict]], order: list[str]) -> lis
             lines.append(f"| {m} | {len(mr)} | {_fmt(statistics.fmean(finals), dg) if finals else '–'} ± "
                          f"{_fmt(std, dg)} | {_fmt(statistics.fmean(r['final_phase_std'] for r in mr), dg)} | "
                          f"{lo:.3f}–{hi:.3f} | {statistics.fmean(r['epsilon_jump_rate'] for r in mr):.3f} |"
-                         + (_rho_cells(mr) if rho_cols else ""))
+                         + (_rho_cells(mr) if rho_cols else "") + f" {runs_cell((task, m))} |")
         lines.append("")
     return lines
 
@@ -317,8 +327,8 @@ def _clip_binding(by_task: dict[str, list[dict]], order: list[str]) -> list[str]
             continue
         keys = sorted({k for r in rs for k in r["clip_fraction"]}, key=lambda k: (k != "clip_fraction", k))
         names = [_binding_label(k, "all") for k in keys]
-        lines += [f"### {task}", "", "| method | n | " + " | ".join(names) + " |",
-                  "|---|---|" + "---|" * len(keys)]
+        lines += [f"### {task}", "", "| method | n | " + " | ".join(names) + " | runs |",
+                  "|---|---|" + "---|" * (len(keys) + 1)]
         for m in [m for m in order if any(r["method"] == m for r in rs)]:
             mr = [r for r in rs if r["method"] == m]
             cells = []
@@ -326,7 +336,7 @@ def _clip_binding(by_task: dict[str, list[dict]], order: list[str]) -> list[str]
                 vals = [r["clip_fraction"][k] for r in mr if k in r["clip_fraction"]]
                 cells.append(f"{_sample_share(statistics.fmean(v['mean'] for v in vals))} / "
                              f"{_sample_share(statistics.fmean(v['final'] for v in vals))}" if vals else "–")
-            lines.append(f"| {m} | {len(mr)} | " + " | ".join(cells) + " |")
+            lines.append(f"| {m} | {len(mr)} | " + " | ".join(cells) + f" | {runs_cell((task, m))} |")
         lines.append("")
     return lines
 
@@ -381,8 +391,8 @@ def build_report(results: str | Path, out: str | Path | None = None) -> Path:
         lines += ([gain] if gain else []) + [""]
         lines += ["| method | n | final return (mean ± std over seeds) | raw final-phase std | "
                   "detrended final-phase std | convergence step (median, unconverged = budget; converged/n) "
-                  "| steps/s | time vs baseline | threshold rule's share of time (in-run) |",
-                  "|---|---|---|---|---|---|---|---|---|"]
+                  "| steps/s | time vs baseline | threshold rule's share of time (in-run) | runs |",
+                  "|---|---|---|---|---|---|---|---|---|---|"]
         for m in methods:
             row = base_rows[m]
             base = base_rows.get(_baseline(m) or "", None)
@@ -395,11 +405,11 @@ def build_report(results: str | Path, out: str | Path | None = None) -> Path:
                 f"| {m} | {row['n']} | {_fmt(row['final_mean'], dg)} ± {_fmt(row['final_std'], dg)} | "
                 f"{_fmt(row['phase_std'], dg)} | {_fmt(row['detr_std'], dg)}{est} | "
                 f"{_steps(row['conv_median'])} ({row['conv_reached']}/{row['n']}) | "
-                f"{_fmt(row['sps'], 0)} | {overhead} | {_share(row['share'])} |")
+                f"{_fmt(row['sps'], 0)} | {overhead} | {_share(row['share'])} | {runs_cell((task, m))} |")
             norm_scores[m][task] = [ts.norm(f) for f in row["finals"]]
         for cr in ts.crashed:
             lines.append(f"| {cr['method']} seed {cr['seed']} | **crashed** | {cr.get('error', '')[:150]} "
-                         "| | | | | | |")
+                         f"| | | | | | | {runs_cell((task, cr['method']))} |")
         if any(base_rows[m]["detr_estimated"] for m in methods):
             lines += ["", "\\* estimated from the summaries (raw std and the smoothed curve's slope), "
                       "not recorded by the run."]
@@ -408,13 +418,14 @@ def build_report(results: str | Path, out: str | Path | None = None) -> Path:
             lines += [f"![{fname}](figures/{fname})", ""]
 
     lines += ["## The paper's claims, one row per task and comparison", "",
-              "| claim | task | method | measured | test | p | p (Holm) | verdict |",
-              "|---|---|---|---|---|---|---|---|"]
+              "| claim | task | method | measured | test | p | p (Holm) | verdict | runs |",
+              "|---|---|---|---|---|---|---|---|---|"]
     for t in a.tests:
         if isinstance(t, PooledTest):
             continue
         lines.append(f"| {t.claim} | {t.scope} | {t.method} | {t.text} | {t.test} | {_pv(t.p)} | "
-                     f"{_pv(t.p_adj)} | {t.verdict}" + (f" ({t.why})" if t.why else "") + " |")
+                     f"{_pv(t.p_adj)} | {t.verdict}" + (f" ({t.why})" if t.why else "")
+                     + f" | {runs_cell((t.scope, t.method), (t.scope, t.baseline))} |")
     lines += ["", "Verdicts, from the Holm-adjusted p: *win* = significant and at the paper's size "
               "(2.3x, 29.1%; for return, any significant gain; for overhead, significantly below 2%); "
               "*partial* = significant, same direction, smaller effect; *tie* = a test ran and found no "
@@ -425,12 +436,13 @@ def build_report(results: str | Path, out: str | Path | None = None) -> Path:
     lines += _threshold_dynamics(by_task, method_order)
     lines += _clip_binding(by_task, method_order)
     lines += ["## Aggregates over tasks (normalised scores)", ""]
-    lines += _aggregate_table(task_stats, norm_scores, method_order)
+    lines += _aggregate_table(task_stats, norm_scores, method_order, links=True)
     prof = _profile_figure(norm_scores, fig_dir)
     lines += ["", f"![performance profiles](figures/{prof})", ""]
     lines += _pooled_lines(a.tests)
     lines += _best_constant_lines(a)
     lines += _invocation_lines(manifest)
+    lines += runs_lines(rows)
     out_path = Path(out) if out else results / "report.md"
     out_path.write_text("\n".join(lines) + "\n")
     return out_path
