@@ -172,7 +172,7 @@ def _second_definitions(files) -> list[str]:
 
 
 def _code_files() -> list[Path]:
-    files = [*LIB.rglob("*.py"), *(ROOT / "integrations").rglob("*.py"), *(ROOT / "benchmarks").glob("*.py")]
+    files = [*LIB.rglob("*.py"), *(ROOT / "integrations").rglob("*.py"), *(ROOT / "benchmarks").rglob("*.py")]
     return [f for f in files if str(f.relative_to(ROOT)) not in FORMULA_HOMES]
 
 
