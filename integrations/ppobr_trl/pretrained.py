@@ -37,7 +37,7 @@ from typing import Any
 import torch
 
 __all__ = ["PACKAGED", "PackagedModel", "load_pretrained", "cache_root", "packaged_gguf", "value_model_for",
-           "display_name"]
+           "VALUE_HEADS", "display_name"]
 
 
 @dataclass(frozen=True)
@@ -175,15 +175,29 @@ def display_name(name_or_path: str | os.PathLike[str]) -> str:
     return PACKAGED[key].display if key in PACKAGED else Path(name_or_path).name
 
 
-def value_model_for(policy: Any, lora_config: Any = None) -> Any:
+VALUE_HEADS = ("zero", "random")
+"""How :func:`value_model_for` starts the critic's value head."""
+
+
+def value_model_for(policy: Any, lora_config: Any = None, head: str = "random") -> Any:
     """A critic for TRL's PPO: a sequence-classification model (one label) of the policy's
-    architecture whose backbone starts as a copy of the policy's, with a fresh value head.
+    architecture whose backbone starts as a copy of the policy's, with a new value head.
+
+    ``head``: ``"zero"`` starts the head's weights at 0, so the critic's first values are all 0
+    and the first advantages are the rewards' own (GAE over the scores and the KL penalty).
+    ``"random"`` (the default) keeps transformers' random init (normal, std
+    ``initializer_range``), which on SmolLM2-135M gives values of std about 1 per token, four
+    times the reward's own advantage spread: whitened, that noise steered the first update and
+    PPO collapsed at seed 3 of lm-pretrained (benchmarks/results/lm-pretrained/collapse.md).
+    The random init is drawn either way, so the order of random draws is the same.
 
     ``lora_config`` (a ``peft.LoraConfig`` without a task type): LoRA adapters on the copied
     backbone only. TRL reads a critic through ``base_model_prefix`` (the backbone) and ``.score``
     (the head), so the adapters wrap the backbone and the head stays a plain, fully trained
     ``Linear``.
     """
+    if head not in VALUE_HEADS:
+        raise ValueError(f"head={head!r}; use one of {VALUE_HEADS}")
     import copy
 
     from transformers import AutoModelForSequenceClassification
@@ -193,6 +207,11 @@ def value_model_for(policy: Any, lora_config: Any = None) -> Any:
     value = AutoModelForSequenceClassification.from_config(config, dtype=policy.dtype)
     prefix = value.base_model_prefix
     getattr(value, prefix).load_state_dict(getattr(policy, policy.base_model_prefix).state_dict())
+    if head == "zero":
+        with torch.no_grad():
+            value.score.weight.zero_()
+            if getattr(value.score, "bias", None) is not None:
+                value.score.bias.zero_()
     if lora_config is not None:
         from peft import get_peft_model
 
