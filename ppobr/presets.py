@@ -3,7 +3,8 @@
 A trainer fills every config field left at ``None`` from its family's row (CleanRL's defaults for
 the single-agent families), then applies the rules of :data:`ENV_RULES` whose prefix matches the
 env; the resolved config, with ``schedule_defaults``, is what ``config.json`` records. Adding a
-family is one entry here (and, for single-agent envs, how ``env_family`` recognises it).
+family is one row here and, for single-agent envs, one ``EnvFamily`` in ``ppobr.families`` (which
+envs, which row, its preprocessing and network).
 """
 
 from __future__ import annotations

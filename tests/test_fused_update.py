@@ -167,8 +167,8 @@ def test_a_network_the_stacked_path_does_not_cover_trains_through_its_own_module
     from ppobr.ppo import trainer as trainer_module
     from ppobr.ppo.networks import MLPActorCritic, build_actor_critic, stackable
 
-    def relu_net(obs_space, action_space, *, atari, hidden):
-        net = build_actor_critic(obs_space, action_space, atari=atari, hidden=hidden)
+    def relu_net(obs_space, action_space, *, hidden):
+        net = build_actor_critic(obs_space, action_space, hidden=hidden)
         for seq in (net.actor, net.critic):
             for i, m in enumerate(seq):
                 if isinstance(m, nn.Tanh):

@@ -76,11 +76,16 @@ def population_key(spec: RunLike) -> tuple | None:
     """Runs with the same key can train in one population (None: this run trains alone)."""
     if spec.task.kind != "gym":
         return None
-    from ppobr.ppo.envs import is_atari
+    from ppobr.families import find_family
+    from ppobr.ppo.envs import env_family, split_env
     from ppobr.schedules import KL_SHORTCUTS
 
-    if is_atari(spec.task.env):
-        return None  # the CNN trains eagerly, one run per process
+    try:
+        family = env_family(spec.task.env)
+    except (ValueError, ImportError):  # not resolvable here: the run's own process will say why
+        family = find_family(split_env(spec.task.env)[1])
+    if not family.populations:
+        return None  # a family whose network trains eagerly (Atari's CNN): one run per process
     cmd = spec.command("RUN")
     if cmd[:2] != ["ppobr", "train"]:
         return None  # another library's run (benchmarks.peers): its own process

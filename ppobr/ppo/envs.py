@@ -1,4 +1,4 @@
-"""Building Gymnasium environments: where an env comes from, family detection, the Atari wrappers.
+"""Building Gymnasium environments: where an env comes from, and its family (``ppobr.families``).
 
 An env is named the way ``gym.make`` names it: a registered id (``CartPole-v1``), or
 ``module:EnvId`` (``minigrid:MiniGrid-Empty-5x5-v0``), whose module is imported first, for the
@@ -21,16 +21,16 @@ from dataclasses import dataclass
 from typing import Any
 
 import gymnasium as gym
-import numpy as np
 from gymnasium import spaces
 
 from ppobr.env_sources import EnvSourceError, callable_path, import_env_module, load_callable, pip_hint
 from ppobr.errors import UnsupportedSpaceError
+from ppobr.families import EnvFamily, FireOnReset, LifeLossTerminal, find_family
 from ppobr.spaces import SpacePlan, space_plan
 
 __all__ = ["UnknownEnvError", "UnsupportedSpaceError", "EnvSource", "check_env_id", "env_family",
-           "env_family_of", "env_source", "make_env", "check_spaces", "is_atari", "split_env",
-           "qualified_env", "env_from_fn", "recorded_env"]
+           "env_family_of", "env_source", "make_env", "check_spaces", "split_env",
+           "qualified_env", "env_from_fn", "recorded_env", "FireOnReset", "LifeLossTerminal"]
 
 _MODULE = re.compile(r"^[A-Za-z_][\w]*(\.[A-Za-z_][\w]*)*$")
 
@@ -61,21 +61,6 @@ def split_env(env: str) -> tuple[str | None, str]:
     return None, env
 
 
-def is_atari(env_id: str) -> bool:
-    env_id = split_env(env_id)[1]
-    return env_id.startswith("ALE/") or "NoFrameskip" in env_id
-
-
-def _register_ale() -> None:
-    try:
-        import ale_py
-    except ImportError:
-        raise ImportError(
-            "Atari envs need ale-py: pip install -e '.[atari]' (it ships the ROMs)"
-        ) from None
-    gym.register_envs(ale_py)
-
-
 def _unknown_hint(env_id: str) -> str:
     """Where an unregistered id probably comes from: a package to import or to install."""
     pkg = next((p for prefix, p in _ID_PACKAGES if env_id.startswith(prefix)), None)
@@ -95,8 +80,9 @@ def check_env_id(env_id: str) -> gym.envs.registration.EnvSpec:
     module, name = split_env(env_id)
     if module is not None:
         import_env_module(module, f"--env {env_id}")
-    if is_atari(name):
-        _register_ale()
+    register = find_family(name).register  # a family known by its id may register its envs first (ALE)
+    if register is not None:
+        register()
     try:
         return gym.spec(name)
     except gym.error.Error:
@@ -142,29 +128,20 @@ def recorded_env(env: str, saved: str | None) -> str:
     return env
 
 
-def _family_from_entry(entry: str, continuous: bool) -> str:
-    if "mujoco" in entry:
-        return "mujoco"
-    if "box2d" in entry:
-        return "mujoco" if continuous else "box2d"
-    return "mujoco" if continuous else "classic"
+def env_family(env_id: str) -> EnvFamily:
+    """The family of a named env (``module:EnvId`` or a registered id), from its id and the
+    module of its entry point (:func:`ppobr.families.find_family`)."""
+    name = split_env(env_id)[1]
+    return find_family(name, _entry_module(check_env_id(env_id)))
 
 
-def env_family(env_id: str, action_space: spaces.Space | None = None) -> str:
-    """classic / box2d / mujoco / atari, from the env's entry point and action space."""
-    if is_atari(env_id):
-        return "atari"
-    return _family_from_entry(_entry_module(check_env_id(env_id)), isinstance(action_space, spaces.Box))
-
-
-def env_family_of(env: gym.Env) -> str:
-    """The family of a built env (a factory's): from its spec's entry point when it has one,
-    else from its class's module; and its action space."""
+def env_family_of(env: gym.Env) -> EnvFamily:
+    """The family of a built env (a factory's): from its spec's id and entry point when it has
+    one, else from its class's module."""
     spec = getattr(env, "spec", None)
-    if spec is not None and is_atari(spec.id):
-        return "atari"
-    entry = _entry_module(spec) if spec is not None else type(env.unwrapped).__module__
-    return _family_from_entry(entry, isinstance(env.action_space, spaces.Box))
+    if spec is not None:
+        return find_family(spec.id, _entry_module(spec))
+    return find_family(type(env.unwrapped).__name__, type(env.unwrapped).__module__)
 
 
 def check_spaces(obs_space: spaces.Space, act_space: spaces.Space, env_id: str, obs_keys: str | None = None,
@@ -177,80 +154,18 @@ def check_spaces(obs_space: spaces.Space, act_space: spaces.Space, env_id: str, 
         raise UnsupportedSpaceError(f"{env_id}: {exc}") from None
 
 
-class FireOnReset(gym.Wrapper):
-    """Press FIRE, then action 2, after reset, for games that wait for it (Breakout, Pong...):
-    the sequence of the classic fire-reset wrapper that CleanRL's Atari figures were made with."""
-
-    def reset(self, **kwargs: Any):
-        obs, info = self.env.reset(**kwargs)
-        for action in (1, 2):
-            obs, _, terminated, truncated, info = self.env.step(action)
-            if terminated or truncated:
-                obs, info = self.env.reset(**kwargs)
-        return obs, info
-
-
-class LifeLossTerminal(gym.Wrapper):
-    """End the episode on a lost life for learning, but only reset the game when it is over."""
-
-    def __init__(self, env: gym.Env) -> None:
-        super().__init__(env)
-        self.lives = 0
-        self.game_over = True
-
-    def step(self, action):
-        obs, reward, terminated, truncated, info = self.env.step(action)
-        self.game_over = terminated or truncated
-        lives = self.env.unwrapped.ale.lives()
-        if 0 < lives < self.lives:
-            terminated = True
-        self.lives = lives
-        return obs, reward, terminated, truncated, info
-
-    def reset(self, **kwargs: Any):
-        if self.game_over:
-            obs, info = self.env.reset(**kwargs)
-        else:
-            obs, _, terminated, truncated, info = self.env.step(0)
-            if terminated or truncated:
-                obs, info = self.env.reset(**kwargs)
-        self.lives = self.env.unwrapped.ale.lives()
-        return obs, info
-
-
-def _atari_env(env_id: str, env_kwargs: dict[str, Any], render_mode: str | None,
-               sticky_actions: bool = False) -> gym.Env:
-    from gymnasium.wrappers import AtariPreprocessing, FrameStackObservation, TransformReward
-
-    # AtariPreprocessing does the frame skipping; sticky actions (ALE v5's default 0.25) only
-    # when asked, as in the CleanRL setting the Pong reference numbers come from
-    kwargs = {"frameskip": 1, "repeat_action_probability": 0.25 if sticky_actions else 0.0, **env_kwargs}
-    env = gym.make(env_id, render_mode=render_mode, **kwargs)
-    env = gym.wrappers.RecordEpisodeStatistics(env)  # innermost: real game returns
-    env = AtariPreprocessing(env, noop_max=30, frame_skip=4, screen_size=84,
-                             terminal_on_life_loss=False, grayscale_obs=True, scale_obs=False)
-    env = LifeLossTerminal(env)
-    if "FIRE" in env.unwrapped.get_action_meanings():
-        env = FireOnReset(env)
-    env = TransformReward(env, lambda r: float(np.sign(r)))
-    env = FrameStackObservation(env, 4)
-    return env
-
-
 def make_env(env_id: str, env_kwargs: dict[str, Any] | None = None,
              render_mode: str | None = None, sticky_actions: bool = False) -> gym.Env:
-    """One env with episode statistics recorded on the raw (unclipped, unscaled) reward."""
+    """One env, preprocessed by its family (``EnvFamily.make``), with episode statistics
+    recorded on the raw (unclipped, unscaled) reward."""
     env_kwargs = dict(env_kwargs or {})
-    check_env_id(env_id)
+    spec = check_env_id(env_id)
     name = split_env(env_id)[1]  # check_env_id imported the module
-    if is_atari(name):
-        return _atari_env(name, env_kwargs, render_mode, sticky_actions)
+    family = find_family(name, _entry_module(spec))
     try:
-        extra = {} if render_mode is None else {"render_mode": render_mode}
-        env = gym.make(name, **extra, **env_kwargs)
+        return family.make(name, env_kwargs, render_mode, sticky_actions)
     except TypeError as exc:
         raise ValueError(f"{env_id}: bad env_kwargs {env_kwargs} ({exc})") from None
-    return gym.wrappers.RecordEpisodeStatistics(env)
 
 
 def _records_episodes(env: gym.Env) -> bool:

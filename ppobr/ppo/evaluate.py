@@ -13,10 +13,11 @@ from gymnasium import spaces
 
 from ppobr.checkpoint import CheckpointError, load_checkpoint, upgrade_checkpoint
 from ppobr.devices import resolve_device
+from ppobr.families import EnvFamily
 from ppobr.normalize import ObsNormalizer
 from ppobr.policy_folder import is_policy_folder, read_policy_folder
 from ppobr.ppo.config import PPOConfig
-from ppobr.ppo.envs import EnvSource, check_spaces, env_source, is_atari
+from ppobr.ppo.envs import EnvSource, check_spaces, env_family, env_family_of, env_source
 from ppobr.ppo.networks import build_network, load_policy_factory
 from ppobr.spaces import SpacePlan
 
@@ -28,13 +29,16 @@ class Policy:
 
     def __init__(self, net: torch.nn.Module, config: PPOConfig, obs_space: spaces.Box,
                  action_space: spaces.Space, obs_norm: ObsNormalizer | None,
-                 env_source: EnvSource | None = None, plan: SpacePlan | None = None) -> None:
+                 env_source: EnvSource | None = None, plan: SpacePlan | None = None,
+                 family: EnvFamily | None = None) -> None:
         self.net = net.eval()
         self.plan = plan
         """What the spaces built (:class:`ppobr.spaces.SpacePlan`); None: a flat Box observation."""
         self.config = config
         self.env_source = env_source
         """What builds the run's env (its name, or the factory it was trained with)."""
+        self.family = family
+        """The env's family (:class:`ppobr.families.EnvFamily`); None: stored as the spaces say."""
         self.observation_space = obs_space
         self.action_space = action_space
         self.obs_norm = obs_norm
@@ -64,14 +68,15 @@ class Policy:
         :meth:`reset`) starts it afresh for an observation that begins an episode."""
         if episode_start:
             self.reset()
-        if self.plan is not None and not self.plan.builtin_mlp and not is_atari(self.config.env):
+        raw = self.family is not None and self.family.obs_dtype is not None  # stored as they come (Atari frames)
+        if self.plan is not None and not self.plan.builtin_mlp and not raw:
             return self._predict_stored(obs, deterministic, action_masks)
         obs = np.asarray(obs)
         single = obs.shape == self.observation_space.shape
         batch = obs[None] if single else obs
         if self.obs_norm is not None:
             batch = self.obs_norm(batch)
-        elif not is_atari(self.config.env):
+        elif not raw:
             batch = batch.astype(np.float32)
         dev = next(self.net.parameters()).device
         with torch.no_grad():
@@ -136,11 +141,12 @@ def load_policy(path: str | os.PathLike[str], device: str = "auto",
     obs_space, act_space = env.observation_space, env.action_space
     try:
         plan = check_spaces(obs_space, act_space, cfg.env, cfg.obs_keys, env)
+        family = env_family(source.env) if source.fn is None else env_family_of(env)
     finally:
         env.close()
     pi, vf = cfg.arch()
     factory = policy or (load_policy_factory(cfg.policy) if ":" in cfg.policy else None)
-    net = build_network(plan, atari=is_atari(cfg.env), pi=pi, vf=vf, activation=cfg.activation, policy=factory,
+    net = build_network(plan, network=family.network, pi=pi, vf=vf, activation=cfg.activation, policy=factory,
                         policy_name=cfg.policy, lstm_hidden=cfg.lstm_hidden)
     try:
         net.load_state_dict(ckpt["model"])
@@ -152,7 +158,7 @@ def load_policy(path: str | os.PathLike[str], device: str = "auto",
                                  cfg.obs_clip)
         obs_norm.load_state_dict(ckpt["extra"]["obs_norm"])
     return Policy(net.to(resolve_device(device, wants_accelerator=False)), cfg, obs_space, act_space, obs_norm,
-                  source, plan)
+                  source, plan, family)
 
 
 def evaluate_policy(policy: Policy, episodes: int, seed: int, deterministic: bool = True,

@@ -3,7 +3,8 @@
 * :class:`MLPActorCritic` — separate actor and critic MLPs (tanh; relu trains off the fast path), orthogonal init, gains
   sqrt(2) / 0.01 (policy head) / 1 (value head), Adam-friendly; a categorical head for
   Discrete actions, a Gaussian with a state-independent log-std for Box actions.
-* :class:`NatureCNNActorCritic` — the Nature DQN trunk shared by actor and critic, for Atari.
+* :class:`NatureCNNActorCritic` — the Nature DQN trunk shared by actor and critic (the Atari
+  family's network, ``ppobr.families``).
 
 Log-probabilities and entropies are the reference functions of :mod:`ppobr.functional`.
 
@@ -40,7 +41,7 @@ from ppobr.spaces.policy import init_linear as _layer
 from ppobr.spaces.policy import mlp
 
 __all__ = ["MLPActorCritic", "NatureCNNActorCritic", "build_actor_critic", "NumpyStackedPolicy", "stackable",
-           "load_policy_factory", "build_network", "policy_path",
+           "load_policy_factory", "build_network", "NETWORKS", "policy_path",
            "recorded_policy"]
 
 
@@ -168,7 +169,7 @@ class NatureCNNActorCritic(nn.Module, _Heads):
     def __init__(self, action_space: spaces.Space, in_channels: int = 4) -> None:
         super().__init__()
         if not isinstance(action_space, spaces.Discrete):
-            raise ValueError("the Atari network needs a Discrete action space")
+            raise ValueError("the Nature CNN needs a Discrete action space")
         self.discrete = True
         self.logstd = None
         g = math.sqrt(2)
@@ -228,49 +229,64 @@ def stackable(net: nn.Module) -> bool:
         isinstance(m, (nn.Linear, nn.Tanh)) for seq in (net.actor, net.critic) for m in seq)
 
 
-def build_actor_critic(obs_space: spaces.Box, action_space: spaces.Space, *, atari: bool,
-                       hidden: tuple[int, ...], critic_hidden: tuple[int, ...] | None = None,
-                       activation: str = "tanh") -> nn.Module:
+def build_actor_critic(obs_space: spaces.Box, action_space: spaces.Space, *, hidden: tuple[int, ...],
+                       critic_hidden: tuple[int, ...] | None = None, activation: str = "tanh") -> nn.Module:
     """The built-in network of a flat Box observation (:class:`MLPActorCritic`; its tanh form
-    takes the fast path) or of Atari frames (:class:`NatureCNNActorCritic`). Every other space
-    builds :class:`ppobr.spaces.SpacesActorCritic` (:func:`ppobr.ppo.trainer`'s choice)."""
-    if atari:
-        return NatureCNNActorCritic(action_space, in_channels=obs_space.shape[0])
+    takes the fast path). Every other space builds :class:`ppobr.spaces.SpacesActorCritic`, and
+    an env family may name its own network (:data:`NETWORKS`)."""
     if len(obs_space.shape) != 1:
         raise ValueError(
             f"MLP policies need flat observations, got shape {obs_space.shape}; "
-            "use an Atari env id for pixels or flatten the observation"
+            "use --policy auto (a CNN for images) or flatten the observation"
         )
     return MLPActorCritic(int(obs_space.shape[0]), action_space, hidden, critic_hidden, activation)
 
 
-def build_network(plan: SpacePlan, *, atari: bool, pi: tuple[int, ...], vf: tuple[int, ...],
+def _from_spaces(plan: SpacePlan, *, pi: tuple[int, ...], vf: tuple[int, ...], activation: str,
+                 builtin: Callable[..., nn.Module] | None) -> nn.Module:
+    """The network the spaces call for: the built-in MLP (``builtin``, :func:`build_actor_critic`
+    by default; its tanh form is what the fast update covers) for a flat Box observation with
+    Discrete or 1-D Box actions, else :class:`ppobr.spaces.SpacesActorCritic`."""
+    if plan.builtin_mlp:
+        extra = {} if pi == vf and activation == "tanh" else {"critic_hidden": vf, "activation": activation}
+        return (builtin or build_actor_critic)(plan.observation_space, plan.action_space, hidden=pi, **extra)
+    return SpacesActorCritic(plan.layout, plan.actions, pi, vf, activation)
+
+
+def _nature_cnn(plan: SpacePlan, **_: Any) -> nn.Module:
+    """The Nature DQN CNN on stacked frames (channels first), whatever the MLP settings."""
+    return NatureCNNActorCritic(plan.action_space, in_channels=plan.observation_space.shape[0])
+
+
+NETWORKS: dict[str, Callable[..., nn.Module]] = {"spaces": _from_spaces, "nature_cnn": _nature_cnn}
+"""The network builders an env family names (``EnvFamily.network``): ``builder(plan, *, pi, vf,
+activation, builtin) -> nn.Module``."""
+
+
+def build_network(plan: SpacePlan, *, network: str = "spaces", pi: tuple[int, ...], vf: tuple[int, ...],
                   activation: str = "tanh", policy: Callable[..., nn.Module] | None = None, policy_name: str = "policy",
                   builtin: Callable[..., nn.Module] | None = None, lstm_hidden: int = 128) -> nn.Module:
     """A run's network: the user's ``policy`` factory's module (:class:`ppobr.spaces.ModulePolicy`);
-    else the built-in one of Atari frames or a flat Box observation with Discrete or 1-D Box
-    actions (``builtin``, :func:`build_actor_critic` by default; its tanh MLP is what the fast
-    update covers); else :class:`ppobr.spaces.SpacesActorCritic`, built from the spaces."""
+    else the LSTM of ``--policy lstm``; else the env family's ``network`` (:data:`NETWORKS`:
+    ``spaces`` builds from the spaces, the tanh MLP of a flat Box being the fast path's)."""
     if policy is not None:
         return ModulePolicy(policy(plan.observation_space, plan.action_space), plan.layout, plan.actions, policy_name)
     if policy_name == "lstm":
         from ppobr.spaces.recurrent import RecurrentActorCritic
 
         return RecurrentActorCritic(plan.layout, plan.actions, lstm_hidden)
-    has_image = atari or plan.layout.has_image
+    has_image = plan.layout.has_image
     if policy_name == "cnn" and not has_image:
         raise ValueError("policy='cnn' needs an image observation (a uint8 HxWxC or CxHxW Box); this env has "
                          "none: use --policy auto or mlp")
     if policy_name == "mlp" and has_image:
         raise ValueError("policy='mlp' was asked for, but the observation holds an image, which auto encodes "
                          "with a CNN: use --policy auto (or cnn)")
-    if policy is not None:
-        return ModulePolicy(policy(plan.observation_space, plan.action_space), plan.layout, plan.actions, policy_name)
-    if atari or plan.builtin_mlp:
-        extra = {} if pi == vf and activation == "tanh" else {"critic_hidden": vf, "activation": activation}
-        return (builtin or build_actor_critic)(plan.observation_space, plan.action_space, atari=atari, hidden=pi,
-                                               **extra)
-    return SpacesActorCritic(plan.layout, plan.actions, pi, vf, activation)
+    try:
+        build = NETWORKS[network]
+    except KeyError:
+        raise ValueError(f"network={network!r} is unknown; choose one of {', '.join(NETWORKS)}") from None
+    return build(plan, pi=pi, vf=vf, activation=activation, builtin=builtin)
 
 
 def policy_path(factory: Callable[..., nn.Module]) -> str:

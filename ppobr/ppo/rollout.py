@@ -34,7 +34,8 @@ class Rollout:
 
 class RolloutMixin:
     """The rollout of :class:`~ppobr.ppo.trainer.PPOTrainer` (it reads the trainer's envs,
-    network, normalisers and, for ``--policy lstm``, its state)."""
+    network, normalisers, env family (its observations' storage) and, for ``--policy lstm``,
+    its state)."""
 
     def collect(self) -> tuple[Rollout, list[tuple[float, int]]]:
         # a diverging policy overflows numpy (exp of a huge log-std) before its loss turns NaN:
@@ -70,7 +71,7 @@ class RolloutMixin:
         T, N = cfg.num_steps, cfg.num_envs
         layout, dist = self.plan.layout, self.plan.actions
         buf = Rollout(
-            obs=np.zeros((T, N, *layout.store_shape), layout.store_dtype),
+            obs=np.zeros((T, N, *layout.store_shape), self.family.obs_dtype or layout.store_dtype),
             actions=np.zeros((T, N, *dist.store_shape), dist.store_dtype),
             logprobs=np.zeros((T, N), np.float32),
             values=np.zeros((T, N), np.float32),

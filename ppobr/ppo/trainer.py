@@ -27,13 +27,14 @@ from ppobr.config import RESUME_IGNORED as _SHARED_IGNORED
 from ppobr.devices import resolve_device
 from ppobr.engine import LossSettings, MemberUpdate, explained_variance, update_members
 from ppobr.errors import TrainingDivergedError
+from ppobr.families import EnvFamily
 from ppobr.fast import covers as fast_covers
 from ppobr.functional import upper_threshold
 from ppobr.gae import compute_gae
 from ppobr.learners import EagerLearner, StackedLearner, compiled
 from ppobr.normalize import ObsNormalizer, RewardScaler
 from ppobr.ppo.config import PPOConfig
-from ppobr.ppo.envs import EnvSource, check_spaces, env_family, env_family_of, env_source, is_atari, recorded_env
+from ppobr.ppo.envs import EnvSource, check_spaces, env_family, env_family_of, env_source, recorded_env
 from ppobr.ppo.networks import (
     build_actor_critic,
     build_network,
@@ -74,10 +75,11 @@ def resolve_config(config: PPOConfig, env_fn: Callable[[], Any] | None = None) -
 
 
 def resolve_source(config: PPOConfig, env_fn: Callable[[], Any] | None = None
-                   ) -> tuple[PPOConfig, EnvSource, SpacePlan]:
+                   ) -> tuple[PPOConfig, EnvSource, SpacePlan, EnvFamily]:
     """Where the envs come from (the config records it: the env's name with its module, or the
-    factory's path; a resumption keeps the run's), then :func:`resolve_config`'s presets, and
-    what the spaces build (:class:`ppobr.spaces.SpacePlan`, read from the probe env)."""
+    factory's path; a resumption keeps the run's), then :func:`resolve_config`'s presets, what
+    the spaces build (:class:`ppobr.spaces.SpacePlan`, read from the probe env) and the env's
+    family (:class:`ppobr.families.EnvFamily`: preprocessing, network, device)."""
     run = RunDir(config.run_dir) if config.resume and config.run_dir else None
     saved = run.read_config() if run is not None and run.config_path.is_file() else {}
     env = recorded_env(config.env, saved.get("env"))
@@ -85,13 +87,12 @@ def resolve_source(config: PPOConfig, env_fn: Callable[[], Any] | None = None
     source, probe = env_source(env, fn, config.env_kwargs_dict(), config.sticky_actions)
     try:
         plan = check_spaces(probe.observation_space, probe.action_space, source.env, config.obs_keys, probe)
-        if config.preset != "auto":
-            family = config.preset
-        else:  # a factory's env may have no registered id: its family comes from the env itself
-            family = env_family(source.env, probe.action_space) if source.fn is None else env_family_of(probe)
+        # a factory's env may have no registered id: its family comes from the env itself
+        family = env_family(source.env) if source.fn is None else env_family_of(probe)
+        preset = family.preset_for(probe.action_space) if config.preset == "auto" else config.preset
     finally:
         probe.close()
-    return replace(config, env=source.env, env_fn=source.env_fn).resolved(family), source, plan
+    return replace(config, env=source.env, env_fn=source.env_fn).resolved(preset), source, plan, family
 
 
 class PPOTrainer(RolloutMixin, BaseTrainer):
@@ -114,7 +115,7 @@ class PPOTrainer(RolloutMixin, BaseTrainer):
         config = replace(config, policy=policy_path(policy)) if policy is not None else recorded_policy(config)
         self.policy_factory = policy if policy is not None else \
             load_policy_factory(config.policy) if ":" in config.policy else None
-        self.cfg, self.env_source, self.plan = resolve_source(config, env_fn)
+        self.cfg, self.env_source, self.plan, self.family = resolve_source(config, env_fn)
         self.open_run()
         cfg = self.cfg
         torch.set_num_threads(cfg.torch_threads)
@@ -128,7 +129,6 @@ class PPOTrainer(RolloutMixin, BaseTrainer):
         self.np_rng = np.random.default_rng(cfg.seed)  # the rollout policy's action sampling
         self.torch_rng = torch.Generator().manual_seed(cfg.seed)  # the minibatch permutations
 
-        self.atari = is_atari(cfg.env)
         if cfg.vector_env == "auto":  # a population's envs step at once in workers where cores allow
             kind = "async" if _learner == "deferred" and (os.cpu_count() or 1) > 1 else "sync"
             self.cfg = cfg = replace(cfg, vector_env=kind)
@@ -145,15 +145,17 @@ class PPOTrainer(RolloutMixin, BaseTrainer):
         self.obs_space: spaces.Box = self.pool.single_observation_space
         self.act_space = self.pool.single_action_space
         layout, pi, vf = self.plan.layout, *cfg.arch()
-        self.model = self.net = build_network(self.plan, atari=self.atari, pi=pi, vf=vf, activation=cfg.activation,
-                                              policy=self.policy_factory, policy_name=cfg.policy,
-                                              builtin=build_actor_critic, lstm_hidden=cfg.lstm_hidden)
+        self.model = self.net = build_network(self.plan, network=self.family.network, pi=pi, vf=vf,
+                                              activation=cfg.activation, policy=self.policy_factory,
+                                              policy_name=cfg.policy, builtin=build_actor_critic,
+                                              lstm_hidden=cfg.lstm_hidden)
         self.recurrent = bool(getattr(self.net, "recurrent", False))
         if self.recurrent:  # each env copy's LSTM state, and whether its next observation starts an episode
             self.lstm_state = self.net.initial_state(cfg.num_envs)
             self.episode_starts = np.ones(cfg.num_envs, bool)
         # a population resolves the device for all its members when it attaches them
-        self.device = torch.device(resolve_device(cfg.device, wants_accelerator=self.atari or layout.has_image)) \
+        wants = self.family.wants_accelerator(layout.has_image)
+        self.device = torch.device(resolve_device(cfg.device, wants_accelerator=wants)) \
             if learner == "own" else torch.device("cpu")
         # normalisation applies to the continuous entries only (not images, one-hots, bits, masks)
         self.obs_columns = layout.continuous_columns
@@ -171,7 +173,8 @@ class PPOTrainer(RolloutMixin, BaseTrainer):
 
     def attach(self, learner: StackedLearner | None = None, member: int = 0) -> None:
         """Give this run its learner: an MLP run is member ``member`` of a stacked ``learner``
-        (a population of one when None); the Atari CNN trains eagerly with ``torch.optim.Adam``."""
+        (a population of one when None); any other network (the Atari family's CNN, the
+        networks built from other spaces, a user's module) trains eagerly with ``torch.optim.Adam``."""
         if learner is not None:
             self.device = learner.net.flat.device
         path = ("fast" if self.cfg.fast_update and fast_covers(self.objective) else "stacked") \
@@ -225,8 +228,8 @@ class PPOTrainer(RolloutMixin, BaseTrainer):
 
     # ---- observations ----------------------------------------------------------------
     def _prep_obs(self, obs: np.ndarray, update: bool = False) -> np.ndarray:
-        if self.atari:
-            return obs  # uint8 frames; the CNN scales them
+        if self.family.obs_dtype is not None:  # the family's own storage (Atari: uint8 frames the CNN scales)
+            return np.asarray(obs, self.family.obs_dtype)
         if not self.plan.layout.is_flat:
             return self._prep_stored(obs, update)
         if not np.isfinite(obs).all():

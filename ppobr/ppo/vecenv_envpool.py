@@ -15,11 +15,12 @@ Semantics kept from the sync pool:
   ``final_obs``;
 * env ``i`` is seeded ``seed + i`` (envpool's own RNG: the episodes are not those of the sync
   pool);
-* Atari: the preprocessing of ``ppobr.ppo.envs`` as far as envpool allows (noop reset 30, frame
-  skip 4 with max-pool, 84x84 gray, 4 stacked frames, a lost life ends the learning episode but
-  not the game, FIRE then 2 after each (re)start, rewards clipped to their sign, returns and
-  lengths of whole games on the raw reward). We keep envpool's episodic-life and fire-reset off
-  and do both here, since envpool's reset after a lost life restarts the whole game.
+* a family with games (``EnvFamily.envpool``, :class:`ppobr.families.EnvpoolGames`: Atari's)
+  gets its preprocessing as far as envpool allows (for Atari: noop reset 30, frame skip 4 with
+  max-pool, 84x84 gray, 4 stacked frames, a lost life ends the learning episode but not the
+  game, FIRE then 2 after each (re)start, rewards clipped to their sign, returns and lengths of
+  whole games on the raw reward). We keep envpool's episodic-life and fire-reset off and do both
+  here, since envpool's reset after a lost life restarts the whole game.
 
 What differs is in ``docs/vector-env.md``. envpool keeps no replayable env state: a resume
 starts fresh episodes, with one warning.
@@ -34,15 +35,14 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from ppobr.ppo.envs import UnknownEnvError, check_env_id, is_atari
+from ppobr.families import ENV_FAMILIES, EnvpoolGames, find_family
+from ppobr.ppo.envs import UnknownEnvError, check_env_id
 from ppobr.ppo.vecenv import StepResult, VectorEnv, fresh_seed, warn_fresh_episodes
 
 __all__ = ["EnvpoolVecEnv", "envpool_task", "supported_envs", "import_envpool"]
 
 # Gymnasium ids envpool also registers but whose envs are other things (jax-functional ports)
 _NOT_OURS = ("phys2d/", "tabular/")
-_ATARI_MAX_STEPS = 27_000  # ALE v5's 108,000 frames per game, at frame skip 4
-_FRAME_SKIP = 4
 
 
 def import_envpool() -> Any:
@@ -55,37 +55,49 @@ def import_envpool() -> Any:
     return envpool
 
 
-def _atari_tasks(envpool: Any) -> list[str]:
-    return sorted(t for t, spec in envpool.registration.registry.specs.items() if "atari" in spec[0])
+def _games(env_id: str) -> EnvpoolGames | None:
+    """The envpool rules of the env's family, known from its id (envpool builds by name)."""
+    return find_family(env_id).envpool
+
+
+def _game_tasks(envpool: Any, games: EnvpoolGames) -> list[str]:
+    return sorted(t for t, spec in envpool.registration.registry.specs.items() if games.task_registry in spec[0])
 
 
 def supported_envs() -> tuple[list[str], list[str]]:
-    """(Gymnasium ids envpool has under the same name, ALE ids it has as Atari tasks)."""
+    """(Gymnasium ids envpool has under the same name, our ids of the tasks it has for the families
+    with games: ALE/<Game>-v5 for its Atari tasks)."""
     envpool = import_envpool()
     theirs = set(envpool.list_all_envs())
-    atari = set(_atari_tasks(envpool))
-    same = sorted(i for i in gym.registry if i in theirs and i not in atari
+    game_ids: list[str] = []
+    game_tasks: set[str] = set()
+    for games in (f.envpool for f in ENV_FAMILIES if f.envpool is not None):
+        tasks = _game_tasks(envpool, games)
+        game_tasks.update(tasks)
+        game_ids += [f"{games.id_prefix}{t}" for t in tasks]
+    same = sorted(i for i in gym.registry if i in theirs and i not in game_tasks
                   and not i.startswith(_NOT_OURS))
-    return same, [f"ALE/{t}" for t in sorted(atari)]
+    return same, game_ids
 
 
 def envpool_task(env_id: str) -> str:
     """envpool's task id for our ``env_id``, or :class:`UnknownEnvError` saying what it has."""
     envpool = import_envpool()
     theirs = set(envpool.list_all_envs())
-    if is_atari(env_id):
-        atari = set(_atari_tasks(envpool))
-        if env_id.startswith("ALE/") and env_id[4:] in atari:
-            return env_id[4:]
+    games = _games(env_id)
+    if games is not None:
+        tasks = set(_game_tasks(envpool, games))
+        if env_id.startswith(games.id_prefix) and env_id[len(games.id_prefix):] in tasks:
+            return env_id[len(games.id_prefix):]
         game = env_id[4:] if env_id.startswith("ALE/") else env_id.split("NoFrameskip")[0]
         game = game.split("-v")[0]
-        hint = f"; use ALE/{game}-v5" if f"{game}-v5" in atari else ""
+        hint = f"; use ALE/{game}-v5" if f"{game}-v5" in tasks else ""
         raise UnknownEnvError(
             f"envpool has no Atari task for {env_id!r}{hint} (it has ALE/<Game>-v5 for "
-            f"{len(atari)} games, e.g. ALE/Pong-v5, ALE/Breakout-v5)")
+            f"{len(tasks)} games, e.g. ALE/Pong-v5, ALE/Breakout-v5)")
     if env_id in theirs and not env_id.startswith(_NOT_OURS):
         return env_id
-    same, atari = supported_envs()
+    same, game_ids = supported_envs()
     family = env_id.split("-v")[0]
     versions = [i for i in sorted(theirs) if i.split("-v")[0] == family]
     other = (f"; envpool has only {', '.join(versions)}, other versions of the env, and ppobr does "
@@ -94,7 +106,7 @@ def envpool_task(env_id: str) -> str:
     near = f"; did you mean {', '.join(close)}?" if close and not versions else ""
     raise UnknownEnvError(
         f"envpool does not support {env_id!r}{other}{near}. It supports these Gymnasium ids: "
-        f"{', '.join(same)}; and ALE/<Game>-v5 for {len(atari)} Atari games")
+        f"{', '.join(same)}; and ALE/<Game>-v5 for {len(game_ids)} Atari games")
 
 
 class EnvpoolVecEnv(VectorEnv):
@@ -112,7 +124,9 @@ class EnvpoolVecEnv(VectorEnv):
         self.envpool = import_envpool()
         self.env_id, self.task = env_id, envpool_task(env_id)
         self.num_envs, self.seed = num_envs, int(seed)
-        self.atari = is_atari(env_id)
+        self.games = _games(env_id)
+        """The family's game rules on top of envpool's steps (Atari's); None: envpool's task as is."""
+        self.frame_skip = 1 if self.games is None else self.games.frame_skip
         self.sticky_actions = sticky_actions
         self.num_threads = num_threads
         self._steps = 0  # env steps taken; seeds the fresh episodes of a resume
@@ -120,7 +134,7 @@ class EnvpoolVecEnv(VectorEnv):
         self.single_observation_space = self._env.observation_space
         self.single_action_space = self._env.action_space
         self._fire = False
-        if self.atari:
+        if self.games is not None:
             check_env_id(env_id)  # registers ale-py's envs: the action meanings come from ALE
             probe = gym.make(env_id)
             try:
@@ -135,12 +149,9 @@ class EnvpoolVecEnv(VectorEnv):
     def _make(self, env_seeds: list[int]) -> Any:
         kwargs: dict[str, Any] = {"num_envs": self.num_envs, "seed": env_seeds[0],
                                   "env_seed": env_seeds, "num_threads": self.num_threads}
-        if self.atari:
-            kwargs.update(
-                episodic_life=False, use_fire_reset=False, reward_clip=False, noop_max=30,
-                frame_skip=_FRAME_SKIP, stack_num=4, img_height=84, img_width=84, gray_scale=True,
-                max_episode_steps=_ATARI_MAX_STEPS,
-                repeat_action_probability=0.25 if self.sticky_actions else 0.0)
+        if self.games is not None:
+            kwargs.update(self.games.options, max_episode_steps=self.games.max_episode_steps,
+                          repeat_action_probability=0.25 if self.sticky_actions else 0.0)
         with warnings.catch_warnings():
             # envpool declares float64 bounds for float32 boxes; Gymnasium warns on every make
             warnings.filterwarnings("ignore", message=".*precision lowered by casting")
@@ -148,12 +159,12 @@ class EnvpoolVecEnv(VectorEnv):
 
     # ---- stepping ------------------------------------------------------------------------
     def _partial_step(self, ids: np.ndarray, action: int, obs: np.ndarray) -> np.ndarray:
-        """Step envs ``ids`` alone with ``action`` (Atari restarts); the ids whose game ended."""
+        """Step envs ``ids`` alone with ``action`` (a game's restart); the ids whose game ended."""
         o, r, te, tr, info = self._env.step(np.full(len(ids), action), env_id=ids)
         idx = np.asarray(info["env_id"])
         obs[idx] = o
         self._ret[idx] += r
-        self._len[idx] += _FRAME_SKIP
+        self._len[idx] += self.frame_skip
         self._lives[idx] = info["lives"]
         return idx[np.asarray(te) | np.asarray(tr)]
 
@@ -163,7 +174,7 @@ class EnvpoolVecEnv(VectorEnv):
         obs[idx] = o
         self._ret[idx] = 0.0
         self._len[idx] = 0
-        if self.atari:
+        if self.games is not None:
             self._lives[idx] = info["lives"]
 
     def _restart(self, game_over: np.ndarray, life_lost: np.ndarray, obs: np.ndarray) -> None:
@@ -171,7 +182,7 @@ class EnvpoolVecEnv(VectorEnv):
         the same game (as ``LifeLossTerminal`` does); then FIRE and 2 where the game needs it."""
         if len(game_over):
             self._reset_ids(game_over, obs)
-        if not self.atari:
+        if self.games is None:
             return
         restarted = np.sort(np.concatenate([game_over, life_lost])).astype(np.int32)
         if len(life_lost):
@@ -190,7 +201,7 @@ class EnvpoolVecEnv(VectorEnv):
         obs[np.asarray(info["env_id"])] = o
         self._ret[:] = 0.0
         self._len[:] = 0
-        if self.atari:
+        if self.games is not None:
             self._lives[np.asarray(info["env_id"])] = info["lives"]
             if self._fire:
                 ids = np.arange(self.num_envs, dtype=np.int32)
@@ -215,11 +226,11 @@ class EnvpoolVecEnv(VectorEnv):
         truncated[idx] = tr
         self._steps += n
         self._ret += raw
-        self._len += _FRAME_SKIP if self.atari else 1
+        self._len += self.frame_skip
         game_over = terminated | truncated
         life_lost = np.zeros(n, bool)
         rewards = raw
-        if self.atari:
+        if self.games is not None:
             lives = np.zeros(n, np.int64)
             lives[idx] = info["lives"]
             life_lost = (0 < lives) & (lives < self._lives) & ~game_over
