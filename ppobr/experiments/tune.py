@@ -75,7 +75,7 @@ def _optuna():
         import optuna
     except ImportError:
         raise ImportError("ppobr tune needs optuna: pip install 'ppobr[tune]'") from None
-    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    optuna.logging.set_verbosity(optuna.logging.ERROR)  # each trial's line is ours
     return optuna
 
 
@@ -422,7 +422,9 @@ def tune_main(argv: Sequence[str]) -> int:
             procs = [subprocess.Popen([*child, "--study-name", name, "--worker", str(k)]) for k in range(args.jobs)]
             codes = [p.wait() for p in procs]
             if any(codes):
-                raise RuntimeError(f"a tune worker exited with status {max(codes)}; run the command again to resume")
+                print(f"error: a tune worker exited with status {max(codes)} (its output is above); run the "
+                      "command again to resume the study", file=sys.stderr)
+                return 1
     except KeyboardInterrupt:
         print(f"interrupted; run the same command again to resume study {name!r}", file=sys.stderr)
         return 130
