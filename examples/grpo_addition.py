@@ -40,6 +40,8 @@ def main() -> None:
     p.add_argument("--steps", type=int, default=600, help="optimizer steps (2 per generation batch)")
     p.add_argument("--warmup-steps", type=int, default=600)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--report-to", default="none", metavar="TOOL",
+                   help="transformers' report_to: none, wandb (pip install 'ppobr[track]'), tensorboard, all")
     args = p.parse_args()
     torch.set_num_threads(1)  # a tiny model: more threads only contend
     transformers.logging.set_verbosity_error()
@@ -54,7 +56,7 @@ def main() -> None:
         config = GRPOConfig(
             output_dir=out, per_device_train_batch_size=16, num_generations=4,
             max_completion_length=3, num_iterations=2, max_steps=args.steps, learning_rate=3e-4,
-            temperature=1.0, beta=0.0, report_to="none", logging_steps=10, save_strategy="no",
+            temperature=1.0, beta=0.0, report_to=args.report_to, logging_steps=10, save_strategy="no",
             bf16=False, seed=args.seed, disable_tqdm=True,
             # TRL's GRPO keeps dropout by default: then even the unchanged policy's ratio is not 1
             # and the clip acts on noise (TRL's PPO always disables it)

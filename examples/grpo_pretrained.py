@@ -50,6 +50,8 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--high", type=int, default=30)
     p.add_argument("--held-out", type=int, default=64, help="held-out prompts (greedy; sampled x2)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--report-to", default="none", metavar="TOOL",
+                   help="transformers' report_to: none, wandb (pip install 'ppobr[track]'), tensorboard, all")
     p.add_argument("--torch-threads", type=int, default=1)
     return p.parse_args(argv)
 
@@ -86,7 +88,7 @@ def main(argv: list[str] | None = None) -> dict:
             output_dir=out, per_device_train_batch_size=args.prompts * args.generations,
             num_generations=args.generations, max_completion_length=args.max_tokens,
             num_iterations=2, max_steps=2 * args.batches, learning_rate=lr,
-            temperature=args.temperature, beta=0.0, report_to="none", logging_steps=1,
+            temperature=args.temperature, beta=0.0, report_to=args.report_to, logging_steps=1,
             save_strategy="no", bf16=False, seed=args.seed, disable_tqdm=True,
             reward_weights=[1.0, args.format_weight],
             # as TRL's PPO always does: with dropout even the unchanged policy's ratio is not 1

@@ -52,6 +52,8 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--high", type=int, default=30)
     p.add_argument("--held-out", type=int, default=64, help="held-out prompts (greedy; sampled x2)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--report-to", default="none", metavar="TOOL",
+                   help="transformers' report_to: none, wandb (pip install 'ppobr[track]'), tensorboard, all")
     p.add_argument("--torch-threads", type=int, default=1)
     return p.parse_args(argv)
 
@@ -98,7 +100,7 @@ def main(argv: list[str] | None = None) -> dict:
             output_dir=out, per_device_train_batch_size=args.prompts, num_mini_batches=2,
             num_ppo_epochs=2, total_episodes=args.prompts * args.iterations,
             response_length=args.max_tokens, stop_token="eos", temperature=args.temperature,
-            learning_rate=lr, kl_coef=args.kl_coef, report_to="none", num_sample_generations=0,
+            learning_rate=lr, kl_coef=args.kl_coef, report_to=args.report_to, num_sample_generations=0,
             save_strategy="no", logging_steps=1, bf16=False, seed=args.seed, disable_tqdm=True,
             local_rollout_forward_batch_size=args.prompts)
         trainer = PPOBRTrainer(

@@ -64,6 +64,8 @@ def main() -> None:
     p.add_argument("--grpo-iterations", type=int, default=30, help="GRPO generation batches of 16")
     p.add_argument("--learning-rate", type=float, default=5e-5)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--report-to", default="none", metavar="TOOL",
+                   help="transformers' report_to: none, wandb (pip install 'ppobr[track]'), tensorboard, all")
     args = p.parse_args()
     torch.set_num_threads(1)  # a tiny model: more threads only contend
     transformers.logging.set_verbosity_error()
@@ -86,7 +88,7 @@ def main() -> None:
             args=PPOConfig(output_dir=f"{out}/ppo", per_device_train_batch_size=16, num_mini_batches=2,
                            num_ppo_epochs=4, total_episodes=16 * args.ppo_iterations,
                            response_length=3, stop_token=None, temperature=1.0,
-                           learning_rate=args.learning_rate, kl_coef=0.1, report_to="none",
+                           learning_rate=args.learning_rate, kl_coef=0.1, report_to=args.report_to,
                            num_sample_generations=0, save_strategy="no", bf16=False,
                            seed=args.seed, disable_tqdm=True),
             processing_class=tok, model=policy, ref_model=copy.deepcopy(sft),
@@ -103,7 +105,7 @@ def main() -> None:
             args=GRPOConfig(output_dir=f"{out}/grpo", per_device_train_batch_size=16,
                             num_generations=4, max_completion_length=3, num_iterations=2,
                             max_steps=2 * args.grpo_iterations, temperature=1.0, beta=0.0,
-                            learning_rate=args.learning_rate, disable_dropout=True, report_to="none",
+                            learning_rate=args.learning_rate, disable_dropout=True, report_to=args.report_to,
                             save_strategy="no", bf16=False, seed=args.seed, disable_tqdm=True),
             train_dataset=train.remove_columns(["input_ids"]), processing_class=tok,
             epsilon=parse_schedule(args.schedule), token_level=args.token_level)

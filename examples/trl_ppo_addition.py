@@ -41,6 +41,8 @@ def main() -> None:
     p.add_argument("--iterations", type=int, default=200)
     p.add_argument("--warmup-steps", type=int, default=600)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--report-to", default="none", metavar="TOOL",
+                   help="transformers' report_to: none, wandb (pip install 'ppobr[track]'), tensorboard, all")
     args = p.parse_args()
     torch.set_num_threads(1)  # a tiny model: more threads only contend
     transformers.logging.set_verbosity_error()
@@ -56,7 +58,7 @@ def main() -> None:
         config = PPOBRConfig(
             output_dir=out, per_device_train_batch_size=batch, num_mini_batches=2,
             num_ppo_epochs=4, total_episodes=batch * args.iterations, response_length=3,
-            stop_token=None, temperature=1.0, learning_rate=3e-4, kl_coef=0.02, report_to="none",
+            stop_token=None, temperature=1.0, learning_rate=3e-4, kl_coef=0.02, report_to=args.report_to,
             num_sample_generations=0, save_strategy="no", logging_steps=10, bf16=False,
             seed=args.seed, disable_tqdm=True)
         trainer = PPOBRTrainer(

@@ -95,6 +95,8 @@ def evaluate_main(argv: Sequence[str]) -> int:
                    help="act with the distribution's mode (default) or sample")
     p.add_argument("--device", default="auto",
                    help="auto (the CPU: one step at a time), cpu, cuda, cuda:N or mps; any run loads on any device")
+    p.add_argument("--track", action="store_true",
+                   help="log the returns (and --video's episodes) to the run's W&B run (docs/tracking.md)")
     args = p.parse_args(list(argv))
     if args.episodes < 1:
         raise UsageError(f"--episodes={args.episodes} must be >= 1")
@@ -104,12 +106,24 @@ def evaluate_main(argv: Sequence[str]) -> int:
         members = sorted(p.name for p in Path(args.run_dir).glob("seed-*"))
         raise UsageError(f"{args.run_dir} is a population of {len(members)} runs; evaluate one member, "
                          f"e.g. ppobr evaluate {Path(args.run_dir) / (members[0] if members else 'seed-N')}")
-    kind = RunDir(args.run_dir).read_config().get("kind", "ppo")
+    run = RunDir(args.run_dir)
+    config = run.read_config()
+    kind = config.get("kind", "ppo")
     if kind not in EVALUATORS:
         raise UsageError(f"{args.run_dir}: unknown run kind {kind!r}")
+    if args.track:
+        from ppobr.tracking import import_wandb
+
+        import_wandb()  # before the episodes: a missing wandb is one line
     result = _resolve(EVALUATORS[kind])(args.run_dir, episodes=args.episodes, video=args.video,
                                         seed=args.seed, deterministic=args.deterministic, device=args.device)
     print(json.dumps(result))
+    if args.track:
+        from ppobr.runlog import read_metrics
+        from ppobr.tracking import log_evaluation
+
+        rows = read_metrics(run.metrics_path)
+        log_evaluation(run.path, config, int(rows[-1].get("global_step", 0)) if rows else 0, result, args.video)
     return 0
 
 

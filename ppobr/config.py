@@ -34,7 +34,7 @@ __all__ = ["TrainConfig", "cli_config", "auto_run_dir", "RESUME_IGNORED", "RESUM
            "FLAG_ALIASES"]
 
 RESUME_IGNORED = ("resume", "progress", "tensorboard", "torch_threads", "run_dir", "check_env",
-                  "extensions", "device", "compile")
+                  "extensions", "device", "compile", "track", "wandb_project", "wandb_entity", "run_name")
 """Fields that may differ between a run and its resumption without changing its results."""
 RESUME_EXTENDABLE = ("total_timesteps",)
 """Fields a resumption may raise: ``--resume`` with a larger budget extends the run."""
@@ -120,6 +120,16 @@ class TrainConfig:
     the Atari CNN's rollout step), in ppobr train-marl the networks' forward. The first
     iterations pay the compilation (15-30 s on a CPU); results equal the eager ones up to float
     rounding. Measured in docs/devices.md."""
+    track: bool = False
+    """Log the config and every metric to Weights & Biases, as CleanRL's --track (pip install
+    'ppobr[track]'; WANDB_MODE=offline needs no account). --resume continues the same W&B run
+    (docs/tracking.md)."""
+    wandb_project: str = "ppobr"
+    """With --track: the W&B project."""
+    wandb_entity: str | None = None
+    """With --track: the W&B entity (team or user; None: your default)."""
+    run_name: str | None = None
+    """With --track: the W&B run's name (None: the run directory's name)."""
     extensions: Annotated[list[dict[str, Any]], tyro.conf.Suppress] = field(default_factory=list)
     """(recorded) each time --resume raised total_timesteps: the budget before and after."""
 
@@ -188,6 +198,8 @@ class TrainConfig:
             raise self._bad("device", "choose auto, cpu, cuda, cuda:N or mps")
         if self.resume and not self.run_dir:
             raise self._bad("resume", "--resume needs --run-dir pointing at the run to continue")
+        if not (isinstance(self.wandb_project, str) and self.wandb_project.strip()):
+            raise self._bad("wandb_project", "name a W&B project")
         if all(getattr(self, n) is not None for n in ("num_envs", "num_steps", "num_minibatches")):
             self._check_batch()
         if self.objective_spec().uses_epsilon:
@@ -401,4 +413,9 @@ def cli_config(cls: type[C], argv: Sequence[str], prog: str, description: str | 
     unchecked = type(cls.__name__, (cls,), {"_check_on_init": False, "__doc__": cls.__doc__,
                                             "__module__": cls.__module__})
     parsed = tyro.cli(unchecked, args=list(argv), prog=prog, description=description)
-    return cls(**{f.name: getattr(parsed, f.name) for f in dataclasses.fields(cls)})
+    config = cls(**{f.name: getattr(parsed, f.name) for f in dataclasses.fields(cls)})
+    if config.track:
+        from ppobr.tracking import import_wandb
+
+        import_wandb()  # a missing wandb is one line, before anything starts
+    return config

@@ -24,8 +24,8 @@ from typing import Any
 from ppobr.objectives import ObjectiveSpec
 from ppobr.schedules import KL_SHORTCUTS
 
-__all__ = ["RunDir", "MetricsLogger", "read_metrics", "ConfigMismatchError", "RunExistsError", "upgrade_config",
-           "POPULATION_FILE", "population_members"]
+__all__ = ["RunDir", "MetricsLogger", "read_metrics", "tensorboard_scalars", "ConfigMismatchError",
+           "RunExistsError", "upgrade_config", "POPULATION_FILE", "population_members"]
 
 CHART_KEYS = ("episode_return", "episode_length", "episodes", "steps_per_second", "global_step")
 
@@ -146,8 +146,20 @@ def read_metrics(path: str | os.PathLike[str]) -> list[dict[str, Any]]:
     return rows
 
 
+def tensorboard_scalars(row: dict[str, Any]) -> dict[str, float]:
+    """A metrics row's numbers under the names TensorBoard (and W&B) show them by: ``charts/``
+    for the episode counters and the step, ``train/`` for the rest."""
+    out: dict[str, float] = {}
+    for key, val in row.items():
+        if isinstance(val, (int, float)) and not isinstance(val, bool) and key != "iteration":
+            group = "charts" if key.split("/")[0].startswith(CHART_KEYS) else "train"
+            out[f"{group}/{key}"] = val
+    return out
+
+
 class MetricsLogger:
-    """Appends one JSON line per iteration, mirrors scalars to TensorBoard, drives a progress bar."""
+    """Appends one JSON line per iteration, mirrors scalars to TensorBoard and, when the run's
+    config has ``track`` on, to Weights & Biases (:mod:`ppobr.tracking`); drives a progress bar."""
 
     def __init__(
         self,
@@ -161,6 +173,12 @@ class MetricsLogger:
     ) -> None:
         self.run_dir = run_dir
         run_dir.path.mkdir(parents=True, exist_ok=True)
+        self._track = None
+        config = run_dir.read_config() if run_dir.config_path.is_file() else {}
+        if config.get("track"):  # first: a missing wandb is refused before anything is written
+            from ppobr.tracking import Tracker
+
+            self._track = Tracker.open(run_dir.path, config)
         if resume_iteration is None:
             run_dir.metrics_path.write_text("")
         else:
@@ -191,11 +209,12 @@ class MetricsLogger:
         self._fh.write(json.dumps(row) + "\n")
         self._fh.flush()
         step = int(row.get("global_step", 0))
+        scalars = tensorboard_scalars(row)
         if self._tb is not None:
-            for key, val in row.items():
-                if isinstance(val, (int, float)) and not isinstance(val, bool) and key != "iteration":
-                    group = "charts" if key.split("/")[0].startswith(CHART_KEYS) else "train"
-                    self._tb.add_scalar(f"{group}/{key}", val, step)
+            for key, val in scalars.items():
+                self._tb.add_scalar(key, val, step)
+        if self._track is not None:
+            self._track.log({**scalars, "iteration": row.get("iteration", 0)}, step)
         if self._bar is not None:
             self._bar.update(step - self._last_step)
             ret = row.get("episode_return_mean")
@@ -219,6 +238,8 @@ class MetricsLogger:
         self._fh.close()
         if self._tb is not None:
             self._tb.close()
+        if self._track is not None:
+            self._track.finish()
         if self._bar is not None:
             self._bar.close()
 

@@ -76,6 +76,8 @@ class CompareRun:
     seed: int
     total_timesteps: int | None
     passthrough: tuple[str, ...]
+    tracking: tuple[str, ...] = ()
+    """``--track`` and its W&B flags: passed to every run, but no setting (they change no result)."""
     suite: ClassVar[str] = "compare"
     scale: ClassVar[str] = "compare"
 
@@ -87,7 +89,8 @@ class CompareRun:
         trainer = "train" if self.task.kind == "gym" else "train-marl"
         budget = ["--total-timesteps", str(self.total_timesteps)] if self.total_timesteps else []
         return ["ppobr", trainer, "--env", self.task.env, "--schedule", self.method.schedule, *budget,
-                "--seed", str(self.seed), "--run-dir", run_dir, "--no-progress", *self.passthrough]
+                "--seed", str(self.seed), "--run-dir", run_dir, "--no-progress", *self.passthrough,
+                *self.tracking]
 
     def to_dict(self) -> dict[str, Any]:
         return {"suite": self.suite, "scale": self.scale, "task": self.task.name, "task_kind": self.task.kind,
@@ -120,7 +123,25 @@ def _fill_parser(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
     p.add_argument("--timeout", type=float, default=None, help="seconds per process before its runs count as crashed")
     p.add_argument("--retry-crashed", action="store_true", help="run crashed runs again")
     p.add_argument("--marl", action="store_true", help="multi-agent: every run is ppobr train-marl")
+    p.add_argument("--track", action="store_true",
+                   help="log every run to Weights & Biases (pip install 'ppobr[track]'; docs/tracking.md)")
+    p.add_argument("--wandb-project", default=None, help="with --track: the W&B project (default: ppobr)")
+    p.add_argument("--wandb-entity", default=None, help="with --track: the W&B entity (team or user)")
+    p.add_argument("--run-name", default=None,
+                   help="with --track: W&B names each run <run-name>__<env>__<schedule>__seed<N>")
     return p
+
+
+def _tracking(args: argparse.Namespace) -> tuple[str, ...]:
+    """The W&B flags every run gets (``--track`` first refuses a missing wandb, in one line)."""
+    named = (("--wandb-project", args.wandb_project), ("--wandb-entity", args.wandb_entity),
+             ("--run-name", args.run_name))
+    if not args.track:
+        return ()
+    from ppobr.tracking import import_wandb
+
+    import_wandb()
+    return ("--track", *[a for flag, v in named if v is not None for a in (flag, v)])
 
 
 def add_compare_parser(subparsers: Any) -> argparse.ArgumentParser:
@@ -292,13 +313,14 @@ def run_compare(args: argparse.Namespace, passthrough: Sequence[str]) -> int:
     passthrough = list(passthrough)
     _check_numbers(args)
     _check_passthrough(passthrough)
+    tracking = _tracking(args)
     kind = "marl" if args.marl else "gym"
     tasks = [CompareTask(name, kind, env) for name, env in _named(args.env, "env", "--env")]
     methods = [CompareMethod(name, spec) for name, spec in _named(args.schedules, "schedule", "--schedules")]
     out = Path(args.out)
     settings = _check_settings(out, _settings(args, passthrough))
     check_inputs(tasks, methods, args.total_timesteps, passthrough)
-    runs = [CompareRun(t, m, seed, args.total_timesteps, tuple(passthrough))
+    runs = [CompareRun(t, m, seed, args.total_timesteps, tuple(passthrough), tracking)
             for t in tasks for m in methods for seed in range(1, args.seeds + 1)]
     out.mkdir(parents=True, exist_ok=True)
     settings["envs"] = list(dict.fromkeys([*settings["envs"], *args.env]))
