@@ -5,10 +5,12 @@ reproduces its trial, and bad input is one line (tiny CartPole-v1 budgets)."""
 from __future__ import annotations
 
 import json
+import multiprocessing
 import os
 import statistics
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -109,7 +111,42 @@ def test_median_pruner_prunes_a_synthetic_objective(tmp_path, pruner):
         assert len(before) >= 5 and t.intermediate_values[step] < statistics.median(before)
 
 
+# ------------------------------------------------------------------------------ shared studies
+def _paced(argv: list[str], report) -> float:
+    """The synthetic curve, slowly enough that two workers' trials overlap."""
+    slope = float(argv[argv.index("--learning-rate") + 1])
+    for i in range(1, 11):
+        time.sleep(0.03)
+        report(i * 100, slope * i)
+    return slope * 10
+
+
+def _worker(url: str, k: int, out: str) -> None:
+    study = tune.open_study(url, "w", sampler="random", pruner="none")
+    space = tune.SearchSpace.build("ppobr", [], num_envs=1, total_timesteps=1000, num_steps=128)
+    tune.run_worker(study, space, "CartPole-v1", [], 6, Path(out), train=_paced, worker=str(k))
+
+
+def test_two_worker_processes_on_one_sqlite_study_finish_n_trials_once_each(tmp_path):
+    url = f"sqlite:///{tmp_path / 'w.db'}"
+    tune.open_study(url, "w", sampler="random", pruner="none")  # created once, as ppobr tune does
+    ctx = multiprocessing.get_context("fork")
+    procs = [ctx.Process(target=_worker, args=(url, k, str(tmp_path))) for k in range(2)]
+    for p in procs:
+        p.start()
+    for p in procs:
+        p.join(120)
+    assert [p.exitcode for p in procs] == [0, 0]
+    trials = optuna.load_study(study_name="w", storage=url).get_trials()
+    finished = [t for t in trials if t.state == optuna.trial.TrialState.COMPLETE]
+    assert len(finished) == 6 and all(t.user_attrs.get("surplus") for t in trials if t not in finished)
+    records = [json.loads(p.read_text()) for p in sorted((tmp_path / "trials").glob("trial-*.json"))]
+    assert sorted(r["number"] for r in records) == sorted(t.number for t in finished)  # each number once
+    assert {r["worker"] for r in records} == {"0", "1"} and len({r["pid"] for r in records}) == 2
+
+
 # ------------------------------------------------------------------------------ real trials
+@pytest.mark.slow  # three interpreters and real trials: about 20 s idle, minutes on a loaded machine
 def test_two_workers_share_one_sqlite_study(tmp_path):
     n = 6
     env = {**os.environ, "PYTHONWARNINGS": "ignore"}
