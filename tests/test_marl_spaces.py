@@ -9,6 +9,7 @@ import math
 
 import numpy as np
 import pytest
+import torch
 from gymnasium import spaces
 from pettingzoo.utils.env import ParallelEnv
 
@@ -142,6 +143,36 @@ def test_entropy_and_phi_are_measured_over_the_legal_actions():
         assert trainer.agent_max_entropy(ro, 0) == pytest.approx(by_hand.reshape(-1, 2)[:, 0].mean(), rel=1e-5)
         assert trainer.agent_max_entropy(ro, 0) < math.log(3) + math.log(4)
         assert float(ro.ent.max()) <= max(by_hand) + 1e-5  # entropy over the legal actions only
+    finally:
+        trainer.close()
+
+
+@pytest.mark.parametrize("policy", ["auto", "lstm"])
+def test_the_update_sees_the_rollouts_masks_and_states(policy):
+    """Every stored action is legal under its stored mask, and the update's forward over the
+    batch (whole sequences from the stored initial state for the LSTM) gives back the rollout's
+    log-probs and values: masks and recurrent states are the same in the rollout and the update."""
+    trainer = MARLTrainer(_cfg(policy=policy, num_steps=16), env_fn=lambda: MaskedEnv(die_at=5, scout=True))
+    try:
+        ro = trainer.collect()
+        walkers = trainer.groups[0]
+        obs, act, alive = ro.obs.numpy(), ro.act.numpy(), ro.alive.numpy()
+        masks = walkers.plan.layout.masks(obs[..., :2, : walkers.size])  # [T, E, 2, 7]
+        a0, a1 = act[..., :2, 0].astype(int), act[..., :2, 1].astype(int)
+        legal = np.take_along_axis(masks[..., :3], a0[..., None], -1)[..., 0] & \
+            np.take_along_axis(masks[..., 3:], a1[..., None], -1)[..., 0]
+        assert legal[alive[..., :2]].all()
+        T, E, A = ro.logp.shape
+        batch = {"obs": ro.obs.reshape(T * E, A, -1), "act": ro.act.reshape(T * E, A, -1)}
+        if policy == "lstm":
+            batch = trainer.sequence_batch(batch, ro)
+        with torch.no_grad():
+            logp, _, value = trainer.agent.evaluate(batch)
+        if policy == "lstm":
+            logp, value = logp.transpose(0, 1), value.transpose(0, 1)
+        live = ro.alive.reshape(T, E, A)
+        assert torch.allclose(logp.reshape(T, E, A)[live], ro.logp[live], atol=1e-5)
+        assert torch.allclose(value.reshape(T, E, A)[live], ro.value_norm[live], atol=1e-5)
     finally:
         trainer.close()
 
