@@ -6,8 +6,10 @@
 
 Pieces: :mod:`~ppobr.marl.config` (the dataclass and CLI flags), :mod:`~ppobr.marl.envs`
 (finding an env by import path, describing its spaces), :mod:`~ppobr.marl.vecenv` (env copies
-with alive masks), :mod:`~ppobr.marl.networks` (shared or per-agent actors and critics),
-:mod:`~ppobr.marl.trainer` (the PPO loop), :mod:`~ppobr.marl.evaluate` (``ppobr evaluate``).
+with alive masks), :mod:`~ppobr.marl.networks` (the fast path's shared or per-agent actors and
+critics), :mod:`~ppobr.marl.spaces` and :mod:`~ppobr.marl.groups` (any other spaces: space
+groups, masks, ``--policy lstm``), :mod:`~ppobr.marl.trainer` (the PPO loop),
+:mod:`~ppobr.marl.evaluate` (``ppobr evaluate``).
 """
 
 from ppobr.marl.config import MARLConfig
