@@ -44,14 +44,14 @@ ID_KEY = "agent_id"
 
 
 def flat_spaces(env: Any) -> bool:
-    """Whether every agent has a rank-1 Box observation and the actions are all Discrete or all
-    1-D Box: the spaces of the fast path (:mod:`ppobr.marl.networks`)."""
+    """Whether every agent has a rank-1 Box observation and the actions are all Discrete (from 0)
+    or all 1-D Box: the spaces of the fast path (:mod:`ppobr.marl.networks`)."""
     kinds = set()
     for a in env.possible_agents:
         osp, asp = env.observation_space(a), env.action_space(a)
         if not (type(osp) is spaces.Box and len(osp.shape) == 1):
             return False
-        if type(asp) is spaces.Discrete:
+        if type(asp) is spaces.Discrete and int(asp.start) == 0:  # other starts: the distribution shifts them
             kinds.add("discrete")
         elif type(asp) is spaces.Box and len(asp.shape) == 1:
             kinds.add("box")
