@@ -230,3 +230,21 @@ def test_run_names(tmp_path):
     assert run_name(pop / "seed-2", {"run_name": "x"}) == "x__CartPole-v1__ppobr__1-2__20260101__seed-2"
     assert run_name(tmp_path / "mine", {}) == "mine"
     assert run_name(tmp_path / "mine", {"run_name": "x"}) == "x"
+
+
+@pytest.mark.slow  # a TRL example end to end: about a minute (three on a loaded 2-core machine)
+def test_trl_example_honours_report_to(tmp_path):
+    import os
+    import subprocess
+
+    pytest.importorskip("trl")
+    root = Path(__file__).resolve().parents[1]
+    env = {**os.environ, "WANDB_MODE": "offline", "WANDB_DIR": str(tmp_path), "WANDB_SILENT": "true"}
+    res = subprocess.run([sys.executable, str(root / "examples" / "grpo_addition.py"), "--steps", "4",
+                          "--warmup-steps", "5", "--report-to", "wandb"], capture_output=True, text=True,
+                         timeout=900, cwd=root, env=env)
+    assert res.returncode == 0, res.stderr[-3000:]
+    (run_dir,) = (tmp_path / "wandb").glob("offline-run-*")
+    (run,) = read_offline_runs(tmp_path, run_dir.name.rsplit("-", 1)[1])
+    logged = set().union(*run["history"])
+    assert "train/epsilon" in logged and "train/reward" in logged  # ours beside TRL's own
