@@ -140,3 +140,34 @@ def test_no_trainer_module_tests_for_a_family():
                     and i > 1 and toks[i - 2].string == "family":
                 found.append(f"{f.name}:{t.start[0]}: family.name")
     assert not found, found
+
+
+def test_an_atari_run_evaluates_through_its_family(tmp_path):
+    """The family reaches evaluation too: load_policy rebuilds the Nature CNN from the family
+    and predict takes the raw uint8 frames of the family's preprocessing."""
+    pytest.importorskip("ale_py")
+    from ppobr.ppo import PPOConfig, PPOTrainer, load_policy
+    from ppobr.ppo.networks import NatureCNNActorCritic
+
+    cfg = PPOConfig(env="ALE/Pong-v5", num_envs=2, num_steps=16, update_epochs=1, num_minibatches=2,
+                    total_timesteps=32, run_dir=str(tmp_path / "pong"), progress=False, tensorboard=False,
+                    vector_env="sync", device="cpu")
+    trainer = PPOTrainer(cfg)
+    try:
+        assert trainer.family.name == "atari" and isinstance(trainer.net, NatureCNNActorCritic)
+        assert trainer.cfg.update_path == "autograd"
+        trainer.train()
+    finally:
+        trainer.close()
+    policy = load_policy(tmp_path / "pong")
+    assert policy.family is find_family("ALE/Pong-v5") and isinstance(policy.net, NatureCNNActorCritic)
+    frames = np.zeros((4, 84, 84), np.uint8)
+    action = policy.predict(frames)
+    assert policy.action_space.contains(int(action))
+    assert policy.predict(np.stack([frames, frames])).shape == (2,)
+    # a whole Pong episode is too long for a test; the env evaluation builds is the family's
+    env = policy.env_source.factory()()
+    try:
+        assert env.observation_space.dtype == np.uint8 and env.observation_space.shape == (4, 84, 84)
+    finally:
+        env.close()
