@@ -230,6 +230,46 @@ def test_obs_keys_pick_each_agents_dict_entries():
         MARLTrainer(_cfg(obs_keys="nope"), env_fn=MaskedEnv)
 
 
+class UserNet(torch.nn.Module):
+    """A user's own module (docs/spaces.md's protocol): the walkers' Dict entries or the scout's
+    tensor in, (head, value) out."""
+
+    def __init__(self, observation_space, action_space):
+        super().__init__()
+        from ppobr.spaces import build_encoder, head_size
+
+        self.encoder = build_encoder(observation_space)  # drops the action mask: never an input
+        self.body = torch.nn.Linear(self.encoder.out_dim, 16)
+        self.head = torch.nn.Linear(16, head_size(action_space))
+        self.value = torch.nn.Linear(16, 1)
+
+    def forward(self, x):
+        f = torch.tanh(self.body(self.encoder(x if isinstance(x, dict) else {"obs": x})))
+        return self.head(f), self.value(f)
+
+
+def test_a_users_policy_module_per_space_group_trains_resumes_and_evaluates(tmp_path):
+    kw = dict(num_envs=2, num_steps=16, total_timesteps=2 * 16 * 4, checkpoint_every=2)
+    trainer, straight = _train(_cfg(tmp_path / "a", **kw), env_fn=lambda: MaskedEnv(scout=True), policy=UserNet)
+    assert [type(a.module).__name__ for a in trainer.agent.actors] == ["UserNet", "UserNet"]
+    assert [g.with_id for g in trainer.groups] == [False, False]  # the module reads its own space
+    assert json.loads((tmp_path / "a" / "config.json").read_text())["policy_fn"] == "test_marl_spaces:UserNet"
+    half = MARLTrainer(_cfg(tmp_path / "b", **kw), env_fn=lambda: MaskedEnv(scout=True), policy=UserNet)
+    try:
+        half.train(max_iterations=2)
+    finally:
+        half.close()
+    _train(_cfg(tmp_path / "b", resume=True, **kw), env_fn=lambda: MaskedEnv(scout=True))  # the recorded factory
+    lines = (tmp_path / "b" / "metrics.jsonl").read_text().splitlines()
+    assert [{k: v for k, v in json.loads(x).items() if k not in TIME_KEYS} for x in lines] == straight
+    from ppobr.marl.evaluate import evaluate_run
+
+    result = evaluate_run(str(tmp_path / "a"), episodes=2, env_fn=lambda: MaskedEnv(scout=True))
+    assert math.isfinite(result["mean_return"])
+    with pytest.raises(ValueError, match="cannot apply to it"):
+        MARLTrainer(_cfg(policy="lstm"), env_fn=MaskedEnv, policy=UserNet)
+
+
 def test_mappo_needs_a_state_on_these_spaces():
     with pytest.raises(ValueError, match="needs the env's global state"):
         MARLTrainer(_cfg(algo="mappo"), env_fn=MaskedEnv)

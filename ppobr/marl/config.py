@@ -112,4 +112,5 @@ class MARLConfig(TrainConfig):
     def from_dict(cls, data: dict[str, Any]) -> MARLConfig:
         data = dict(data)
         data.pop("agents", None)  # recorded next to the config, not a setting
+        data.pop("policy_fn", None)  # the path of a policy= factory, also recorded next to it
         return super().from_dict(data)

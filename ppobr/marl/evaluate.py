@@ -21,7 +21,7 @@ from ppobr.marl.config import MARLConfig
 from ppobr.marl.envs import factory_env, load_env_factory
 from ppobr.marl.groups import GroupedActorCritic
 from ppobr.marl.networks import ActorCritic
-from ppobr.marl.rollout import describe_for
+from ppobr.marl.rollout import describe_for, load_policy_fn
 from ppobr.marl.spaces import state_space
 from ppobr.runlog import RunDir
 
@@ -92,10 +92,11 @@ def _env_builder(cfg: MARLConfig, kwargs: dict[str, Any], env_fn: Callable[..., 
     return factory_env(env_fn, kwargs)[1] if env_fn is not None else load_env_factory(cfg.env, kwargs)
 
 
-def load_policy(run_dir: str | Path, device: str = "auto",
-                env_fn: Callable[..., Any] | None = None) -> tuple[MARLPolicy | SpacesMARLPolicy, MARLConfig]:
+def load_policy(run_dir: str | Path, device: str = "auto", env_fn: Callable[..., Any] | None = None,
+                policy: Callable[..., Any] | None = None) -> tuple[MARLPolicy | SpacesMARLPolicy, MARLConfig]:
     """The actor of the run's latest checkpoint (on ``device``; ``auto``: the CPU), and the run's
-    config; ``env_fn``: the factory the run was trained with, where its path does not import."""
+    config; ``env_fn``: the factory the run was trained with, where its path does not import;
+    ``policy``: the same for a run trained with a ``policy=`` factory (config.json's ``policy_fn``)."""
     rd = RunDir(run_dir)
     data = rd.read_config()
     if data.get("kind") != "marl":
@@ -104,9 +105,10 @@ def load_policy(run_dir: str | Path, device: str = "auto",
     ck = upgrade_checkpoint(load_checkpoint(rd.latest_checkpoint))
     if ck.get("kind") != "marl":
         raise CheckpointError(f"{rd.latest_checkpoint} is not a multi-agent checkpoint")
+    factory = policy or (load_policy_fn(data["policy_fn"]) if data.get("policy_fn") else None)
     env = _env_builder(cfg, cfg.env_kwargs_dict(), env_fn)()
     try:
-        spec, groups = describe_for(env, cfg)
+        spec, groups = describe_for(env, cfg, factory is not None)
         states = state_space(env, spec.state_dim)
     finally:
         env.close()
@@ -114,7 +116,8 @@ def load_policy(run_dir: str | Path, device: str = "auto",
         raise ValueError(f"the env's agents {list(spec.agents)} differ from the run's {data.get('agents')}")
     if groups is not None:
         agent = GroupedActorCritic(groups, spec.num_agents, centralized=cfg.algo == "mappo", state_space=states,
-                                   hidden=cfg.hidden_size, recurrent=cfg.policy == "lstm", lstm_hidden=cfg.lstm_hidden)
+                                   hidden=cfg.hidden_size, recurrent=cfg.policy == "lstm", lstm_hidden=cfg.lstm_hidden,
+                                   factory=factory)
     else:
         agent = ActorCritic(spec, centralized=cfg.algo == "mappo", share=cfg.share_parameters,
                             hidden=cfg.hidden_size)
@@ -184,10 +187,10 @@ def _write_video(frames: list[np.ndarray], directory: Path) -> None:
 
 def evaluate_run(run_dir: str, episodes: int = 10, video: str | None = None, seed: int = 10_000,
                  deterministic: bool = True, device: str = "auto",
-                 env_fn: Callable[..., Any] | None = None) -> dict[str, Any]:
-    """``ppobr evaluate`` for runs whose config.json has ``"kind": "marl"`` (``env_fn``: see
-    :func:`load_policy`)."""
-    policy, cfg = load_policy(run_dir, device, env_fn)
+                 env_fn: Callable[..., Any] | None = None, policy: Callable[..., Any] | None = None) -> dict[str, Any]:
+    """``ppobr evaluate`` for runs whose config.json has ``"kind": "marl"`` (``env_fn``,
+    ``policy``: see :func:`load_policy`)."""
+    policy, cfg = load_policy(run_dir, device, env_fn, policy)
     kwargs = cfg.env_kwargs_dict()
     if video is not None:
         kwargs["render_mode"] = "rgb_array"

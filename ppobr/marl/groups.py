@@ -19,7 +19,7 @@ Stored observations are padded per agent to the largest size; each group reads i
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 import torch
@@ -28,7 +28,7 @@ from torch import nn
 
 from ppobr.marl.spaces import ID_KEY, SpaceGroup
 from ppobr.spaces.encoders import observation_layout
-from ppobr.spaces.policy import SpacesActorCritic
+from ppobr.spaces.policy import ModulePolicy, SpacesActorCritic
 from ppobr.spaces.recurrent import RecurrentActorCritic
 
 __all__ = ["GroupedActorCritic"]
@@ -45,7 +45,7 @@ class GroupedActorCritic(nn.Module):
 
     def __init__(self, groups: Sequence[SpaceGroup], num_agents: int, *, centralized: bool,
                  state_space: spaces.Box | None, hidden: int = 64, recurrent: bool = False,
-                 lstm_hidden: int = 64) -> None:
+                 lstm_hidden: int = 64, factory: Callable[..., nn.Module] | None = None) -> None:
         super().__init__()
         self.groups = list(groups)
         self.num_agents = num_agents
@@ -63,6 +63,11 @@ class GroupedActorCritic(nn.Module):
             if recurrent:
                 self.actors.append(RecurrentActorCritic(layout, dist, lstm_hidden))
                 self.critics.append(RecurrentActorCritic(clay, dist, lstm_hidden))
+            elif factory is not None:  # a user's module for the group's spaces (docs/spaces.md's protocol)
+                self.actors.append(ModulePolicy(factory(g.observation_space, g.action_space), layout, dist,
+                                                name=f"policy (for {', '.join(g.agents)})"))
+                if centralized:
+                    self.critics.append(SpacesActorCritic(clay, dist, (hidden, hidden), (hidden, hidden)))
             else:
                 self.actors.append(SpacesActorCritic(layout, dist, (hidden, hidden), (hidden, hidden)))
                 if centralized:

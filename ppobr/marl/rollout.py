@@ -16,6 +16,7 @@ import numpy as np
 import torch
 
 from ppobr.checkpoint import CheckpointError
+from ppobr.env_sources import EnvSourceError, load_callable
 from ppobr.marl.envs import EnvSpec, _state_dim, describe_env
 from ppobr.marl.groups import GroupedActorCritic
 from ppobr.marl.spaces import (
@@ -28,8 +29,11 @@ from ppobr.marl.spaces import (
     state_space,
 )
 from ppobr.marl.vecenv import VecStep
+from ppobr.runlog import RunDir
+from ppobr.spaces import PolicyProtocolError
 
-__all__ = ["Rollout", "SpacesMixin", "POLICIES"]
+__all__ = ["Rollout", "SpacesMixin", "POLICIES", "describe_for", "recorded_policy", "load_policy_fn",
+           "lstm_refusals"]
 
 POLICIES = ("auto", "mlp", "cnn", "lstm")
 """``ppobr train-marl --policy``: auto picks from the spaces; mlp and cnn assert which; lstm."""
@@ -66,14 +70,18 @@ class Rollout:
     """Space path: per agent, (sum over its alive states of its largest entropy, how many)."""
 
 
-def describe_for(probe: Any, cfg: Any) -> tuple[EnvSpec, list | None]:
+def describe_for(probe: Any, cfg: Any, user_policy: bool = False) -> tuple[EnvSpec, list | None]:
     """The spec of the env as the trainer steps it, and its space groups (None: the fast path,
-    flat Box observations with Discrete or Box actions and a built-in MLP)."""
+    flat Box observations with Discrete or Box actions and a built-in MLP). ``user_policy``: a
+    ``policy=`` factory builds each group's network (always the space path, no agent id)."""
     if cfg.policy not in POLICIES:
         raise ValueError(f"policy={cfg.policy!r} is invalid: choose one of {', '.join(POLICIES)}")
-    if flat_spaces(probe) and cfg.policy in ("auto", "mlp") and cfg.obs_keys is None:
+    if user_policy and cfg.policy != "auto":
+        raise ValueError(f"a policy= factory builds the networks itself; --policy {cfg.policy} cannot apply to it "
+                         "(a recurrent module is not part of the protocol): leave --policy at auto")
+    if flat_spaces(probe) and cfg.policy in ("auto", "mlp") and cfg.obs_keys is None and not user_policy:
         return describe_env(probe), None
-    groups = space_groups(probe, cfg.share_parameters, cfg.obs_keys)
+    groups = space_groups(probe, cfg.share_parameters, cfg.obs_keys, agent_id=not user_policy)
     images = [g for g in groups if is_image_group(g)]
     if cfg.policy == "mlp" and images:
         raise ValueError(f"--policy mlp: agent {images[0].agents[0]!r} observes an image, which the CNN encodes; "
@@ -88,6 +96,7 @@ class SpacesMixin:
 
     groups: list | None
     recurrent: bool = False
+    policy_factory: Any = None
 
     def _spaces_setup(self, probe: Any) -> None:
         """After :func:`describe_for`: the packed env factory and the network's settings."""
@@ -101,7 +110,7 @@ class SpacesMixin:
         cfg = self.cfg
         net = GroupedActorCritic(self.groups, self.spec.num_agents, centralized=self.centralized,
                                  state_space=self._state_space, hidden=cfg.hidden_size, recurrent=self.recurrent,
-                                 lstm_hidden=cfg.lstm_hidden)
+                                 lstm_hidden=cfg.lstm_hidden, factory=self.policy_factory)
         if self.recurrent:
             self.rstate = net.initial_state(cfg.num_envs)
             self.starts = np.ones((cfg.num_envs, self.spec.num_agents), bool)
@@ -220,6 +229,29 @@ class SpacesMixin:
             raise CheckpointError("the checkpoint has no LSTM state, but this run uses --policy lstm")
         self.rstate = extra["rstate"].clone()
         self.starts = extra["starts"].numpy().astype(bool)
+
+
+def load_policy_fn(path: str) -> Any:
+    """The ``policy=`` factory a run's config.json records by its ``module:function`` path."""
+    try:
+        return load_callable(path)
+    except EnvSourceError:
+        raise PolicyProtocolError(f"the run was trained with the policy= factory {path}, which does not import "
+                                  "here; pass the same factory again from Python (policy=...)") from None
+
+
+def recorded_policy(cfg: Any, policy: Any) -> Any:
+    """This run's ``policy=`` factory: the one given, or on resume the one its config.json records."""
+    if policy is not None:
+        if not callable(policy):
+            raise PolicyProtocolError(f"policy= must be a factory (observation_space, action_space) -> "
+                                      f"torch.nn.Module; got a {type(policy).__name__}")
+        return policy
+    if cfg.resume and cfg.run_dir and RunDir(cfg.run_dir).config_path.is_file():
+        path = RunDir(cfg.run_dir).read_config().get("policy_fn")
+        if path:
+            return load_policy_fn(path)
+    return None
 
 
 def lstm_refusals(cfg: Any) -> None:

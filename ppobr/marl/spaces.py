@@ -94,10 +94,11 @@ class SpaceGroup:
     plan: SpacePlan
     """The layout of what the network reads (with ``agent_id`` when the group shares) and the
     action distribution."""
+    agent_id: bool = True
 
     @property
     def with_id(self) -> bool:
-        return len(self.agents) > 1
+        return self.agent_id and len(self.agents) > 1
 
     @property
     def size(self) -> int:
@@ -126,14 +127,17 @@ class SpaceGroup:
         return int(out) if dist.store_shape == () else out
 
     def describe(self) -> list[str]:
-        share = f"shared by {len(self.agents)} agents (one-hot {ID_KEY} input)" if self.with_id else "its own"
+        share = f"shared by {len(self.agents)} agents (one-hot {ID_KEY} input)" if self.with_id else \
+            f"shared by {len(self.agents)} agents" if len(self.agents) > 1 else "its own"
         lines = [f"group {self.index}: {', '.join(self.agents)} - one network, {share}"]
         return lines + [f"  {s}" for s in self.plan.describe() if not s.startswith(f"observation: {ID_KEY}:")]
 
 
-def space_groups(env: Any, share: bool, obs_keys: str | None = None) -> list[SpaceGroup]:
+def space_groups(env: Any, share: bool, obs_keys: str | None = None, agent_id: bool = True) -> list[SpaceGroup]:
     """The agents of ``env`` in groups of equal spaces (each agent its own without ``share``);
-    a space or key the trainer cannot take fails here, in one line naming the agent."""
+    ``agent_id``: a shared group's network reads the agent's id (not for a user's ``policy=``
+    module, which reads its own observation space as the protocol says); a space or key the
+    trainer cannot take fails here, in one line naming the agent."""
     found: list[list[int]] = []
     agents = list(env.possible_agents)
     for i, a in enumerate(agents):
@@ -149,11 +153,12 @@ def space_groups(env: Any, share: bool, obs_keys: str | None = None) -> list[Spa
     for g, cols in enumerate(found):
         a = agents[cols[0]]
         osp, asp = env.observation_space(a), env.action_space(a)
+        n = len(cols) if agent_id else 1
         try:
-            plan = space_plan(_input_space(osp, len(cols)), asp, _input_keys(osp, len(cols), obs_keys))
+            plan = space_plan(_input_space(osp, n), asp, _input_keys(osp, n, obs_keys))
         except (UnsupportedSpaceError, ValueError) as exc:
             raise type(exc)(f"agent {a!r}: {exc}") from None
-        groups.append(SpaceGroup(g, tuple(agents[c] for c in cols), tuple(cols), osp, asp, plan))
+        groups.append(SpaceGroup(g, tuple(agents[c] for c in cols), tuple(cols), osp, asp, plan, agent_id))
     return groups
 
 

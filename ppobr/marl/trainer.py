@@ -30,6 +30,7 @@ import torch
 from ppobr.base import BaseTrainer
 from ppobr.devices import resolve_device
 from ppobr.engine import LossSettings, explained_variance, update_epochs
+from ppobr.env_sources import callable_path
 from ppobr.functional import upper_threshold
 from ppobr.gae import compute_gae
 from ppobr.learners import compiled
@@ -41,7 +42,7 @@ from ppobr.marl.envs import (
     run_env,
 )
 from ppobr.marl.networks import ActorCritic, NumpyActorCritic, ValueNorm
-from ppobr.marl.rollout import Rollout, SpacesMixin, describe_for, lstm_refusals
+from ppobr.marl.rollout import Rollout, SpacesMixin, describe_for, lstm_refusals, recorded_policy
 from ppobr.marl.thresholds import SchedulesArg, build_schedules
 from ppobr.marl.vecenv import VecStep
 from ppobr.marl.vecenv_async import make_vectoriser
@@ -91,7 +92,8 @@ class MARLTrainer(SpacesMixin, BaseTrainer):
     resume_ignored = RESUME_IGNORED + ("vector_env",)  # sync and async restore the same snapshots
 
     def __init__(self, config: MARLConfig, make_env: Callable[[], Any] | None = None,
-                 schedule: SchedulesArg = None, *, env_fn: Callable[..., Any] | None = None) -> None:
+                 schedule: SchedulesArg = None, *, env_fn: Callable[..., Any] | None = None,
+                 policy: Callable[..., Any] | None = None) -> None:
         env, factory = run_env(config, env_fn, make_env)  # env_fn (make_env: its older name): a ParallelEnv's
         self.cfg = self._resumed_defaults(replace(config, env=env)).resolved()
         self.open_run()
@@ -101,7 +103,8 @@ class MARLTrainer(SpacesMixin, BaseTrainer):
         probe = self.make_env()
         try:
             self.spec: EnvSpec
-            self.spec, self.groups = describe_for(probe, cfg)  # groups: None on the fast path
+            self.policy_factory = recorded_policy(cfg, policy)  # a user's (obs_space, action_space) -> Module
+            self.spec, self.groups = describe_for(probe, cfg, self.policy_factory is not None)  # None: fast path
             if cfg.check_env:
                 check_parallel_api(self.make_env)
             self.centralized = cfg.algo == "mappo"
@@ -151,6 +154,8 @@ class MARLTrainer(SpacesMixin, BaseTrainer):
     def config_record(self) -> dict[str, Any]:
         rec = self.cfg.to_dict()
         rec["agents"] = list(self.spec.agents)
+        if self.policy_factory is not None:
+            rec["policy_fn"] = callable_path(self.policy_factory)
         return rec
 
     def epsilons(self) -> torch.Tensor:
