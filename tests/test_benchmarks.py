@@ -542,7 +542,7 @@ def test_the_report_lists_every_later_invocation_once_in_its_own_section(tmp_pat
     text = build_report(tmp_path).read_text()
     header = next(line for line in text.splitlines() if line.startswith("- commit:"))
     assert "3 later `run` invocations" in header and "3" * 40 in header and "`resume" not in header
-    section = text.split("## Invocations", 1)[1].splitlines()
+    section = text.split("## Invocations", 1)[1].split("## Runs behind the rows")[0].splitlines()
     rows = [line for line in section if line.startswith("| ") and not line.startswith("| #")]
     assert [r.split(" | ")[0] for r in rows] == ["| 1", "| 2", "| 3", "| 4"]
     assert f"`{manifest['command']}`" in rows[0] and "`resume 1`" in rows[1] and "`resume 3`" in rows[3]
@@ -809,12 +809,13 @@ def test_dual_clip_floor_share_reaches_the_summary_and_the_report(tmp_path):
     floor = summary["clip_fraction"]["dual_clip_fraction"]
     assert 0 < floor["mean"] < 1 and len(summary["clip_fraction_curve"]["dual_clip_fraction"]) == 2
     lines = _clip_binding({"CartPole-v1": [{**summary, "status": "ok", "method": "dual-clip"}]}, ["dual-clip"])
-    assert "| method | n | all | dual-clip floor |" in lines and "*dual-clip floor*" in lines[2]
+    assert "| method | n | all | dual-clip floor | runs |" in lines and "*dual-clip floor*" in lines[2]
     assert lines[-2].startswith("| dual-clip | 1 | ") and f"{floor['mean']:.3f} / " in lines[-2]
     # a floor that bounded a handful of samples is not shown as one that never acted
     rare = {**summary, "status": "ok", "method": "dual-clip",
             "clip_fraction": {**summary["clip_fraction"], "dual_clip_fraction": {"mean": 7.7e-7, "final": 0.0}}}
-    assert _clip_binding({"Hopper-v5": [rare]}, ["dual-clip"])[-2].endswith("| <0.001 / 0.000 |")
+    assert _clip_binding({"Hopper-v5": [rare]}, ["dual-clip"])[-2].endswith(
+        "| <0.001 / 0.000 | [dual-clip](#runs-hopper-v5-dual-clip) |")
 
 
 def _benchmark_imports() -> dict[str, set[str]]:
