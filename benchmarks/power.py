@@ -8,7 +8,7 @@ pools tasks with a Wilcoxon signed-rank test over (task, seed) pairs. This scrip
 returns from normal distributions whose means differ by ``d`` seed standard deviations (the
 effect size; the seed std of a task is what its runs measure) and counts how often each test
 rejects at ``alpha`` (the power functions are ``ppobr.experiments.stats``'s). At alpha = 0.05
-and 4,000 draws (the table in docs/results.md), 10 seeds find a difference of 1.45 seed stds on
+and 4,000 draws (the table in benchmarks/results/paper-scale.md), 10 seeds find a difference of 1.45 seed stds on
 one task 80% of the time, or 0.7 pooled over 4 tasks; 5 seeds need 2.35 on one task; 3 seeds
 never reject (the smallest p of 3 vs 3 is 0.1).
 
