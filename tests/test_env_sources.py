@@ -132,7 +132,8 @@ def test_a_module_whose_own_dependency_is_missing_names_that_package(monkeypatch
 
 
 def test_a_missing_pettingzoo_package_names_its_pip_package(monkeypatch, capsys):
-    monkeypatch.setitem(sys.modules, "mpe2", None)
+    for name in [m for m in sys.modules if m == "mpe2" or m.startswith("mpe2.")] + ["mpe2"]:
+        monkeypatch.setitem(sys.modules, name, None)  # as if never installed, whatever ran before
     assert ppobr_main(["train-marl", "--env", "mpe2.simple_spread", "--run-dir", "unused"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("error: cannot import env module 'mpe2.simple_spread' ("), err
