@@ -2,8 +2,10 @@
 
 The check builds the trainer itself, with one env copy and no files (the same code path as
 ``ppobr train`` / ``ppobr train-marl``), so what it prints is what a run gets: where the env
-comes from, its preset, the encoder of each observation entry, the action distribution, the
-mask, the network and the update path. Then it runs the API checker of the env's own library
+comes from, the env family the trainer picks and its preset row (``ppobr.families`` for
+single-agent envs, ``ppobr.marl.families`` for multi-agent ones), the encoder of each
+observation entry, the action distribution, the mask, the network and the update path
+(``--json`` gives the family as ``{"name", "preset"}`` too). Then it runs the API checker of the env's own library
 (Gymnasium's ``check_env``, PettingZoo's ``parallel_api_test``) and lists what that says. A
 space or key the trainer cannot take is the trainer's own one-line error, which names the fix.
 
@@ -14,7 +16,9 @@ the trainer builds but the API check fails, 2 when the trainer cannot be built.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib.util
+import io
 import json
 import re
 import warnings
@@ -50,7 +54,7 @@ def is_multi_agent(env: str) -> bool:
         return False
 
 
-def _gym_lines(args: argparse.Namespace) -> tuple[list[str], Any]:
+def _gym_lines(args: argparse.Namespace) -> tuple[list[str], Any, dict[str, str]]:
     from ppobr.ppo.config import PPOConfig
     from ppobr.ppo.trainer import PPOTrainer
 
@@ -65,12 +69,13 @@ def _gym_lines(args: argparse.Namespace) -> tuple[list[str], Any]:
         c = trainer.cfg
         lines = [f"env: {c.env}" + (f" (factory {c.env_fn})" if getattr(c, "env_fn", None) else "")
                  + " - config.json records it, so evaluate and --resume rebuild it",
-                 f"preset: {c.preset}"]
+                 f"family: {trainer.family.name}; preset: {c.preset}"]
+        family = {"name": trainer.family.name, "preset": c.preset}
         lines += trainer.plan.describe()
         lines += [f"network: {type(trainer.net).__name__}; update path: {c.update_path}"]
     finally:
         trainer.close()
-    return lines, cfg
+    return lines, cfg, family
 
 
 def _gym_api(cfg: Any) -> list[str]:
@@ -91,8 +96,9 @@ def _gym_api(cfg: Any) -> list[str]:
     return [f"gymnasium check_env: passed{', with warnings:' if said else ''}"] + [f"  - {s}" for s in said[:6]]
 
 
-def _marl_lines(args: argparse.Namespace) -> tuple[list[str], Any]:
+def _marl_lines(args: argparse.Namespace) -> tuple[list[str], Any, dict[str, str]]:
     from ppobr.marl.config import MARLConfig
+    from ppobr.marl.families import find_marl_family
     from ppobr.marl.trainer import MARLTrainer
 
     extra = {k: getattr(args, k) for k in ("obs_keys", "policy") if getattr(args, k, None) is not None}
@@ -102,10 +108,12 @@ def _marl_lines(args: argparse.Namespace) -> tuple[list[str], Any]:
     try:
         spec, c = trainer.spec, trainer.cfg
         kind = "Discrete" if spec.discrete else "Box"
+        family = {"name": find_marl_family(c.env).name, "preset": c.preset}  # what resolved() matched
         lines = [f"env: {c.env} (a PettingZoo Parallel env) - config.json records it",
-                 f"preset: {c.preset}; algo {c.algo}; "
+                 f"family: {family['name']}; preset: {c.preset}; algo {c.algo}; "
                  f"{'one network shared by all agents' if c.share_parameters else 'one network per agent'}"
-                 if trainer.groups is None else f"preset: {c.preset}; algo {c.algo}; policy {c.policy}"]
+                 if trainer.groups is None else
+                 f"family: {family['name']}; preset: {c.preset}; algo {c.algo}; policy {c.policy}"]
         if trainer.groups is None:
             lines.append(f"agents ({spec.num_agents}): " + ", ".join(
                 f"{a} obs {d} / {kind}({n})" for a, d, n in zip(spec.agents, spec.obs_dims, spec.action_dims)))
@@ -121,7 +129,7 @@ def _marl_lines(args: argparse.Namespace) -> tuple[list[str], Any]:
         make_env = trainer.raw_make_env if trainer.groups is not None else trainer.make_env
     finally:
         trainer.close()
-    return lines, make_env
+    return lines, make_env, family
 
 
 def check_env_main(argv: Sequence[str]) -> int:
@@ -138,14 +146,15 @@ def check_env_main(argv: Sequence[str]) -> int:
     p.add_argument("--json", action="store_true", help="print one JSON object instead of lines")
     args = p.parse_args(list(argv))
     marl = is_multi_agent(args.env) if args.marl is None else args.marl
-    lines, handle = _marl_lines(args) if marl else _gym_lines(args)
+    lines, handle, family = _marl_lines(args) if marl else _gym_lines(args)
     rc = 0
     if args.api_test:
         try:
             if marl:
                 from ppobr.marl.envs import check_parallel_api
 
-                check_parallel_api(handle)
+                with contextlib.redirect_stdout(io.StringIO()):  # its own "Passed" line: ours says it
+                    check_parallel_api(handle)
                 lines.append("pettingzoo parallel_api_test: passed")
             else:
                 lines += _gym_api(handle)
@@ -154,7 +163,7 @@ def check_env_main(argv: Sequence[str]) -> int:
             rc = 1
     lines.append("ok: the trainer builds this env" + ("" if rc == 0 else "; fix what the API check says"))
     if args.json:
-        print(json.dumps({"env": args.env, "multi_agent": marl, "lines": lines, "ok": rc == 0}))
+        print(json.dumps({"env": args.env, "multi_agent": marl, "family": family, "lines": lines, "ok": rc == 0}))
     else:
         print("\n".join(lines))
     return rc

@@ -3,8 +3,9 @@
 A trainer fills every config field left at ``None`` from its family's row (CleanRL's defaults for
 the single-agent families), then applies the rules of :data:`ENV_RULES` whose prefix matches the
 env; the resolved config, with ``schedule_defaults``, is what ``config.json`` records. Adding a
-family is one row here and, for single-agent envs, one ``EnvFamily`` in ``ppobr.families`` (which
-envs, which row, its preprocessing and network).
+family is one row here and one family object: an ``EnvFamily`` in ``ppobr.families`` for
+single-agent envs (which envs, which row, its preprocessing and network), a ``MARLFamily`` in
+``ppobr.marl.families`` for multi-agent ones (which env modules, which row).
 """
 
 from __future__ import annotations
@@ -13,7 +14,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 __all__ = ["PRESETS", "FAMILIES", "MARL_PRESETS", "MARL_FAMILIES", "EnvRule", "ENV_RULES",
-           "env_rules", "marl_family"]
+           "env_rules"]
 
 PRESETS: dict[str, dict[str, Any]] = {
     # CleanRL ppo.py
@@ -62,12 +63,13 @@ def env_rules(env: str) -> list[EnvRule]:
     return [r for r in ENV_RULES if env.startswith(r.prefix)]
 
 
-# multi-agent families, by the package an env comes from. The shared settings are MAPPO-style
-# (8 envs x 128 steps, lr 7e-4, 4 epochs x 4 minibatches, entropy 0.01); MPE's 25-step episodes
-# use gamma 0.95, the setting of every committed simple_spread run. An MPE env's reset(seed)
-# rebuilds its whole world from the seed, so an episode replays exactly without a new env
-# instance per episode (which costs MPE ~1 ms, 13% of a simple_spread training step); other
-# families keep the safe default (KAZ keeps its zombie spawn timer across resets).
+# the rows of the multi-agent families (ppobr.marl.families: one per package an env comes from).
+# The shared settings are MAPPO-style (8 envs x 128 steps, lr 7e-4, 4 epochs x 4 minibatches,
+# entropy 0.01); MPE's 25-step episodes use gamma 0.95, the setting of every committed
+# simple_spread run. An MPE env's reset(seed) rebuilds its whole world from the seed, so an
+# episode replays exactly without a new env instance per episode (which costs MPE ~1 ms, 13% of
+# a simple_spread training step); other families keep the safe default (KAZ keeps its zombie
+# spawn timer across resets).
 _MARL_BASE = dict(num_envs=8, num_steps=128, learning_rate=7e-4, update_epochs=4,
                   num_minibatches=4, ent_coef=0.01, gamma=0.99, gae_lambda=0.95, clip_coef=0.2,
                   fresh_env_per_episode=True)
@@ -78,14 +80,3 @@ MARL_PRESETS: dict[str, dict[str, Any]] = {
     "default": dict(_MARL_BASE),
 }
 MARL_FAMILIES = tuple(MARL_PRESETS)
-
-
-def marl_family(env_path: str) -> str:
-    """mpe (mpe2), sisl, butterfly, or default, from the env's import path."""
-    mod = env_path.partition(":")[0]
-    if mod.startswith("mpe2.") or mod.startswith("pettingzoo.mpe."):
-        return "mpe"
-    for fam in ("sisl", "butterfly"):
-        if mod.startswith(f"pettingzoo.{fam}."):
-            return fam
-    return "default"

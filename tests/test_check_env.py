@@ -23,6 +23,26 @@ def test_a_gymnasium_env_shows_its_spaces_network_and_update_path(capsys):
     assert "gymnasium check_env: passed" in out and "\x1b[" not in out
 
 
+def test_the_family_the_trainer_picks_and_its_preset_row_are_shown(capsys):
+    """Pendulum is a classic env whose Box actions take the mujoco row: both are printed, and
+    --json gives them as one object."""
+    rc, out, _ = _run(capsys, "Pendulum-v1", "--no-api-test")
+    assert rc == 0 and "family: classic; preset: mujoco" in out.splitlines()
+    rc, out, _ = _run(capsys, "CartPole-v1", "--no-api-test", "--json")
+    assert rc == 0 and json.loads(out)["family"] == {"name": "classic", "preset": "classic"}
+
+
+def test_a_multi_agent_env_shows_its_marl_family(capsys):
+    """The MARL side's pick (ppobr.marl.families): mpe for mpe2, default for any other module."""
+    pytest.importorskip("mpe2")
+    rc, out, _ = _run(capsys, "mpe2:simple_spread", "--env-kwargs", '{"N": 2, "max_cycles": 5}', "--json")
+    got = json.loads(out)  # one JSON object: the API test's own "Passed" line stays off stdout
+    assert rc == 0 and got["multi_agent"] and got["family"] == {"name": "mpe", "preset": "mpe"}
+    assert any(line.startswith("family: mpe; preset: mpe; algo ippo") for line in got["lines"])
+    rc, out, _ = _run(capsys, "ppobr.marl.toy", "--no-api-test")
+    assert rc == 0 and "family: default; preset: default; algo ippo" in out
+
+
 def test_a_dict_env_shows_one_encoder_per_key(capsys):
     pytest.importorskip("minigrid")
     rc, out, _ = _run(capsys, "minigrid:MiniGrid-Empty-5x5-v0", "--obs-keys", "image,direction", "--json")

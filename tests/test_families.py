@@ -171,3 +171,71 @@ def test_an_atari_run_evaluates_through_its_family(tmp_path):
         assert env.observation_space.dtype == np.uint8 and env.observation_space.shape == (4, 84, 84)
     finally:
         env.close()
+
+
+# ---------------------------------------------------------------------------- multi-agent families
+@pytest.mark.parametrize("env_path, family", [
+    ("mpe2.simple_spread_v4", "mpe"),
+    ("mpe2.simple_adversary_v3", "mpe"),
+    ("pettingzoo.mpe.simple_v3", "mpe"),
+    ("pettingzoo.sisl.multiwalker_v9", "sisl"),
+    ("pettingzoo.butterfly.knights_archers_zombies_v10", "butterfly"),
+    ("pettingzoo.butterfly.pistonball_v6:parallel_env", "butterfly"),
+    ("ppobr.marl.toy", "default"),
+    ("mymod.sisl.walker:make", "default"),  # the package, not a word in the path
+    ("mpe2extra.foo", "default"),  # a prefix ends at a dot
+])
+def test_each_multi_agent_env_is_found_in_its_family_by_its_module(env_path, family):
+    from ppobr.marl.families import find_marl_family
+
+    assert find_marl_family(env_path).name == family
+    assert find_marl_family(env_path).preset == family  # today each family has the row of its name
+
+
+def test_the_multi_agent_rows_are_the_ones_of_before():
+    """The refactor moved no number: MPE's gamma and fresh-env rule, the shared settings elsewhere,
+    filled into a config whose fields are left unset, and an explicit --preset still wins."""
+    from ppobr.marl.config import MARLConfig
+
+    base = dict(num_envs=8, num_steps=128, learning_rate=7e-4, update_epochs=4, num_minibatches=4,
+                ent_coef=0.01, gamma=0.99, gae_lambda=0.95, clip_coef=0.2, fresh_env_per_episode=True)
+    want = {"mpe": {**base, "gamma": 0.95, "fresh_env_per_episode": False}, "sisl": base, "butterfly": base,
+            "default": base}
+    for env, row in [("mpe2.simple_spread_v4", "mpe"), ("pettingzoo.sisl.multiwalker_v9", "sisl"),
+                     ("pettingzoo.butterfly.pistonball_v6", "butterfly"), ("ppobr.marl.toy", "default")]:
+        cfg = MARLConfig(env=env).resolved()
+        assert cfg.preset == row and {k: getattr(cfg, k) for k in base} == want[row], env
+    cfg = MARLConfig(env="mpe2.simple_spread_v4", preset="sisl").resolved()
+    assert (cfg.preset, cfg.gamma, cfg.fresh_env_per_episode) == ("sisl", 0.99, True)
+
+
+def test_a_multi_agent_family_naming_a_missing_row_is_refused_in_one_line():
+    from ppobr.marl.families import MARLFamily
+
+    with pytest.raises(ValueError, match=r"family 'toy': preset 'nope' is no row of ppobr.presets.MARL_PRESETS"):
+        MARLFamily("toy", "", ("toy",), preset="nope")
+    with pytest.raises(ValueError, match=r"packages is a tuple"):
+        MARLFamily("toy", "", "toy", preset="default")
+
+
+def test_a_new_multi_agent_family_is_one_object_and_one_preset_row(monkeypatch):
+    """A family for ppobr.marl.toy with its own row: the trainer resolves to the row and trains
+    on it, with no change anywhere else (the --preset choices are the rows, read at import)."""
+    from ppobr import presets
+    from ppobr.marl import MARLConfig, MARLTrainer
+    from ppobr.marl import families as marl_families
+    from ppobr.marl.families import MARL_ENV_FAMILIES, MARLFamily
+
+    monkeypatch.setitem(presets.MARL_PRESETS, "cue", {**presets.MARL_PRESETS["default"], "num_envs": 3,
+                                                      "num_steps": 16, "learning_rate": 1e-3, "gamma": 0.9})
+    cue = MARLFamily("cue", "the toy cue env", ("ppobr.marl",), preset="cue")
+    monkeypatch.setattr(marl_families, "MARL_ENV_FAMILIES", (cue, *MARL_ENV_FAMILIES))
+    trainer = MARLTrainer(MARLConfig(env="ppobr.marl.toy", total_timesteps=2 * 48, num_minibatches=2,
+                                     run_dir=None, progress=False, tensorboard=False))
+    try:
+        c = trainer.cfg
+        assert (c.preset, c.num_envs, c.num_steps, c.learning_rate, c.gamma) == ("cue", 3, 16, 1e-3, 0.9)
+        assert len(trainer.train()) == 2
+    finally:
+        trainer.close()
+    assert marl_families.find_marl_family("mpe2.simple_spread_v4").name == "mpe"

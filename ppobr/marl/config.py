@@ -13,7 +13,8 @@ from dataclasses import dataclass
 from typing import Any, ClassVar, Literal
 
 from ppobr.config import RESUME_IGNORED, TrainConfig
-from ppobr.presets import MARL_FAMILIES, MARL_PRESETS, marl_family
+from ppobr.marl.families import find_marl_family
+from ppobr.presets import MARL_FAMILIES, MARL_PRESETS
 
 __all__ = ["MARLConfig", "RESUME_IGNORED", "VECTOR_ENVS"]
 
@@ -34,7 +35,7 @@ class MARLConfig(TrainConfig):
         "here by its module:function path.")}
     field_presets: ClassVar[dict[str, dict[str, Any]]] = MARL_PRESETS
 
-    preset: Literal["auto", "mpe", "sisl", "butterfly", "default"] = "auto"
+    preset: Literal[("auto", *MARL_FAMILIES)] = "auto"  # type: ignore[valid-type]  # the rows of MARL_PRESETS
     """Which family defaults fill the fields left unset; auto picks from the env's package."""
     algo: Literal["ippo", "mappo"] = "ippo"
     """ippo: each critic sees its agent's observation; mappo: a centralised critic on
@@ -83,7 +84,7 @@ class MARLConfig(TrainConfig):
 
     def resolved(self) -> MARLConfig:
         """A copy with every None filled from the env family's preset, validated completely."""
-        family = marl_family(self.env) if self.preset == "auto" else self.preset
+        family = find_marl_family(self.env).preset if self.preset == "auto" else self.preset  # ppobr.marl.families
         if family not in MARL_PRESETS:
             raise self._bad("preset", f"choose auto or one of {MARL_FAMILIES}")
         values = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
