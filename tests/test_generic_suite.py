@@ -74,3 +74,17 @@ def test_ppobr_trains_on_it_masked_and_unmasked():
             assert len(tr.train()) == 2
         finally:
             tr.close()
+
+
+def test_generic_speed_times_each_method_against_its_tasks_peer_at_the_same_steps():
+    from benchmarks.generic_speed import DEFAULT_METHODS, STEPS, pairs
+
+    found = {(t, m): (peer, a, b) for t, m, peer, a, b in pairs()}
+    for task, methods in DEFAULT_METHODS.items():
+        for m in methods:
+            peer, ours, theirs = found[(task, m)]
+            assert peer.startswith("sb3-") and ours[0] == "ppobr" and theirs[:3] == ["python", "-m", "benchmarks.peers"]
+            for cmd in (ours, theirs):
+                assert cmd[cmd.index("--total-timesteps") + 1] == str(STEPS[task])
+    assert found[("PositionOnlyCartPole", "ppo-lstm")][0] == "sb3-recurrent-ppo"
+    assert found[("MaskedChoice", "ppo")][0] == "sb3-maskable-ppo"
