@@ -1,5 +1,5 @@
 """The critic PPOBRTrainer's pretrained-model callers build (``value_model_for``): its value head
-can start at 0 (issue 50 item 2: a random head's noise steered PPO's first update into a
+starts at 0 by default (issue 50 item 2: a random head's noise steered PPO's first update into a
 collapse at seed 3 of lm-pretrained), and the random init draws the same random numbers."""
 
 from __future__ import annotations
@@ -33,9 +33,9 @@ def _values(critic, ids):
     return critic.score(hidden).squeeze(-1)
 
 
-def test_a_zero_head_critic_starts_at_zero_and_its_head_learns():
+def test_the_default_critic_starts_at_zero_and_its_head_learns():
     policy, tok = _policy()
-    critic = value_model_for(policy, head="zero")
+    critic = value_model_for(policy)
     ids = torch.tensor([tok.encode("12+7=19")])
     values = _values(critic, ids)
     assert torch.count_nonzero(values) == 0

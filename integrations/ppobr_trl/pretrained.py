@@ -179,16 +179,18 @@ VALUE_HEADS = ("zero", "random")
 """How :func:`value_model_for` starts the critic's value head."""
 
 
-def value_model_for(policy: Any, lora_config: Any = None, head: str = "random") -> Any:
+def value_model_for(policy: Any, lora_config: Any = None, head: str = "zero") -> Any:
     """A critic for TRL's PPO: a sequence-classification model (one label) of the policy's
     architecture whose backbone starts as a copy of the policy's, with a new value head.
 
-    ``head``: ``"zero"`` starts the head's weights at 0, so the critic's first values are all 0
-    and the first advantages are the rewards' own (GAE over the scores and the KL penalty).
-    ``"random"`` (the default) keeps transformers' random init (normal, std
-    ``initializer_range``), which on SmolLM2-135M gives values of std about 1 per token, four
-    times the reward's own advantage spread: whitened, that noise steered the first update and
-    PPO collapsed at seed 3 of lm-pretrained (benchmarks/results/lm-pretrained/collapse.md).
+    ``head``: ``"zero"`` (the default) starts the head's weights at 0, so the critic's first
+    values are all 0 and the first advantages are the rewards' own (GAE over the scores and the
+    KL penalty). ``"random"`` keeps transformers' random init (normal, std
+    ``initializer_range``; the default before issue 50), which on SmolLM2-135M gives values of
+    std about 1 per token, four times the reward's own advantage spread: whitened, that noise
+    steered the first updates and PPO collapsed at seed 3 of lm-pretrained (0.391 -> 0.000
+    held-out; with the head at 0, 0.703 after 4 iterations:
+    benchmarks/results/lm-pretrained/collapse.md).
     The random init is drawn either way, so the order of random draws is the same.
 
     ``lora_config`` (a ``peft.LoraConfig`` without a task type): LoRA adapters on the copied
