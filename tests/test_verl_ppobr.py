@@ -13,12 +13,12 @@ import torch
 
 pytest.importorskip("verl")
 
-import ppobr_verl  # noqa: E402
-from ppobr_verl import PPOBRHook, Thresholds  # noqa: E402
 from verl.trainer.ppo.core_algos import compute_policy_loss_vanilla, get_policy_loss_fn  # noqa: E402
 from verl.workers.config.actor import ActorConfig  # noqa: E402
 
+import ppobr_verl  # noqa: E402
 from ppobr.schedules import ClipHigherSchedule, PPOBRSchedule, TokenProbabilitySchedule  # noqa: E402
+from ppobr_verl import PPOBRHook, Thresholds  # noqa: E402
 
 
 def _batch(seed=0, b=4, t=6):
@@ -126,8 +126,9 @@ def test_the_hook_carries_an_asymmetric_rule_to_the_loss():
 
 # ---------------------------------------------------------------------------- same-step delivery
 def _dataproto(thresholds):
-    from ppobr_verl.worker import attach
     from verl import DataProto
+
+    from ppobr_verl.worker import attach
 
     b, t, p = 4, 3, 2
     batch = DataProto.from_dict(tensors={
@@ -142,9 +143,10 @@ def test_each_steps_thresholds_reach_every_worker_mini_batch_with_the_batch():
     left_right_2_no_padding, make_iterator, as RayPPOTrainer._update_actor and the worker use
     them): every mini-batch's loss call installs that step's thresholds."""
     pytest.importorskip("uvicorn")  # verl.workers imports its rollout server
-    from ppobr_verl.worker import with_thresholds
     from verl.utils import tensordict_utils as tu
     from verl.workers.utils.padding import left_right_2_no_padding
+
+    from ppobr_verl.worker import with_thresholds
 
     seen = []
     loss = with_thresholds(lambda config, model_output, data, dp_group=None: seen.append(ppobr_verl.installed()))
@@ -161,8 +163,9 @@ def test_each_steps_thresholds_reach_every_worker_mini_batch_with_the_batch():
 
 def test_importing_the_worker_module_wraps_verls_ppo_loss_once():
     pytest.importorskip("uvicorn")
-    import ppobr_verl.worker as worker
     import verl.workers.engine_workers as workers
+
+    import ppobr_verl.worker as worker
 
     assert getattr(workers.ppo_loss, "_ppobr_thresholds", False)
     before = workers.ppo_loss
