@@ -28,7 +28,7 @@ from benchmarks import records
 from benchmarks.suites import expand
 
 ROOT = Path(__file__).resolve().parent.parent
-GENERIC = ("generic-dict", "generic-memory", "generic-masked", "generic-pixels")
+GENERIC = ("generic-masked", "generic-memory", "generic-dict", "generic-pixels")  # quickest first
 # env steps per timed run: long enough that training dominates, short enough for 2 cores
 # (sb3-contrib's RecurrentPPO runs about 60 steps/s here, CarRacing's CNN a few hundred)
 STEPS = {"DoorKey-5x5": 20_480, "PointMaze-UMaze-dense": 20_480, "PositionOnlyCartPole": 4_096,
@@ -36,8 +36,8 @@ STEPS = {"DoorKey-5x5": 20_480, "PointMaze-UMaze-dense": 20_480, "PositionOnlyCa
 # the ppobr methods timed by default: the suites' PPO at ppobr's preset and at SB3's
 # hyperparameters (the same rollout and update sizes as the peer), and the LSTM against
 # RecurrentPPO (a schedule other than the constant changes the update, not the work per step)
-DEFAULT_METHODS = {"DoorKey-5x5": ("ppo", "ppo-sb3hp"), "PointMaze-UMaze-dense": ("ppo", "ppo-sb3hp"),
-                   "PositionOnlyCartPole": ("ppo-lstm",), "MaskedChoice": ("ppo", "ppo-sb3hp"),
+DEFAULT_METHODS = {"MaskedChoice": ("ppo", "ppo-sb3hp"), "DoorKey-5x5": ("ppo", "ppo-sb3hp"),
+                   "PositionOnlyCartPole": ("ppo-lstm",), "PointMaze-UMaze-dense": ("ppo", "ppo-sb3hp"),
                    "CarRacing": ("ppo",)}
 
 
@@ -109,16 +109,23 @@ def main(argv: list[str] | None = None) -> int:
         rows.append(row)
         print(f"{task} {method}: {row['ppobr_s']} s, {peer}: {row['peer_s']} s, "
               f"ratio {row['peer_over_ppobr']}", file=sys.stderr, flush=True)
+        if args.out:  # after every pair: a run cut short keeps the pairs it finished
+            _write(args.out, rows, args.repeats)
+    print(_table(rows))
+    return 0
+
+
+def _table(rows: list[dict]) -> str:
     lines = ["| task | steps | ppobr method | median (s) | peer | median (s) | peer / ppobr |",
              "|---|---|---|---|---|---|---|"]
     lines += [f"| {r['task']} | {r['steps']:,} | {r['method']} | {r['ppobr_s']} | {r['peer']} | {r['peer_s']} | "
               f"{r['peer_over_ppobr']}x |" for r in rows]
-    table = "\n".join(lines)
-    print(table)
-    if args.out:
-        records.write_record(args.out, records.make_record("generic_speed", rows, command=sys.argv,
-                                                           repeats=args.repeats), table)
-    return 0
+    return "\n".join(lines)
+
+
+def _write(out: str, rows: list[dict], repeats: int) -> None:
+    records.write_record(out, records.make_record("generic_speed", rows, command=sys.argv, repeats=repeats),
+                         _table(rows))
 
 
 if __name__ == "__main__":
