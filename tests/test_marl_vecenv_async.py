@@ -309,7 +309,9 @@ def test_an_exception_in_training_leaves_no_worker(tmp_path, monkeypatch, async_
 
 _SCRIPT = textwrap.dedent("""
     import faulthandler, sys, numpy as np
-    faulthandler.dump_traceback_later(30, exit=True)  # a hang shows where it is, then ends
+    # a hang shows where it is, then ends; counted from the start, so it leaves room for a slow
+    # start on a loaded machine (CI at load 15 spent most of 30 s importing and spawning)
+    faulthandler.dump_traceback_later(150, exit=True)
 
     from ppobr.marl.envs import describe_env, load_env_factory
     from ppobr.marl.vecenv_async import AsyncMultiAgentVecEnv
@@ -336,8 +338,8 @@ def test_ctrl_c_leaves_no_worker_behind():
     assert len(pids) == 2
     time.sleep(0.3)
     os.killpg(proc.pid, signal.SIGINT)  # what a terminal's Ctrl-C does: the whole group
-    _, err = proc.communicate(timeout=60)
-    assert "KeyboardInterrupt" in err
+    _, err = proc.communicate(timeout=180)
+    assert "KeyboardInterrupt" in err, err[-2000:]
     assert err.count("Traceback") == 1, err  # the parent's only: the workers ignore SIGINT
     assert wait_gone(pids) == []
 

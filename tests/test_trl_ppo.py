@@ -226,7 +226,9 @@ def test_checkpoint_then_resume_restores_the_schedule(parts, tmp_path):
 
 def test_bad_inputs_fail_at_construction(parts, tmp_path):
     with pytest.raises(TypeError, match="EpsilonSchedule"):
-        make(PPOBRTrainer, parts, tmp_path / "x", epsilon="ppobr")
+        make(PPOBRTrainer, parts, tmp_path / "x", epsilon=object())
+    with pytest.raises(ValueError, match="unknown schedule 'nonsense'"):  # a spec string is parsed
+        make(PPOBRTrainer, parts, tmp_path / "x", epsilon="nonsense")
     with pytest.raises(TypeError, match="ElementwiseSchedule"):
         make(PPOBRTrainer, parts, tmp_path / "x", epsilon=ScalarOnlySchedule(), token_level=True)
 
