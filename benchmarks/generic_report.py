@@ -20,7 +20,6 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent / "results" / "generic"
 SUITES = ("generic-dict", "generic-memory", "generic-masked", "generic-pixels")
-PEERS = {"sb3-ppo", "sb3-recurrent-ppo", "sb3-maskable-ppo"}
 
 
 def _summaries(suite: str) -> list[dict]:
@@ -33,6 +32,26 @@ def _fmt(xs: list[float]) -> str:
     return f"{statistics.fmean(xs):.3g} ± {statistics.stdev(xs):.2g}"
 
 
+def _speed() -> list[str]:
+    """The side-by-side speed record (``python -m benchmarks.generic_speed --out .../speed``)."""
+    path = ROOT / "speed.json"
+    if not path.is_file():
+        return ["Speed against the peers: not measured yet (`python -m benchmarks.generic_speed`).", ""]
+    rec = json.loads(path.read_text())
+    head = (f"**Speed against the peers** ([record](speed.json), `python -m benchmarks.generic_speed`): whole "
+            f"process, same env steps, each side's median of {rec.get('repeats', '?')} runs, the two sides "
+            f"alternating (1-minute load {float(rec.get('load', 'nan')):.1f} when it ended). "
+            "*peer / ppobr* > 1: ppobr is faster.")
+    lines = [head, "", "| task | steps | ppobr method | ppobr (s) | peer | peer (s) | peer / ppobr |",
+             "|---|---|---|---|---|---|---|"]
+    lines += [f"| {r['task']} | {r['steps']:,} | {r['method']} | {r['ppobr_s']} | {r['peer']} | {r['peer_s']} | "
+              f"{r['peer_over_ppobr']}x |" for r in rec["rows"]]
+    notes = ["", "PositionOnlyCartPole's `ppo` is the MLP, which cannot remember (its return is below): it prices "
+             "the LSTM, it is not a like-for-like pair. On CarRacing's CNN and on PointMaze ppobr is not faster "
+             "than SB3 (0.86x, 0.99x); why is not measured here."]
+    return [*lines, *notes, ""]
+
+
 def page() -> str:
     cov = json.loads((ROOT / "coverage.json").read_text())
     n = cov["built_by_gym_make"]
@@ -42,9 +61,10 @@ def page() -> str:
              f"**Registry coverage** ([table](coverage.md), `python -m benchmarks.coverage`): of {n} envs `gym.make` "
              f"builds, ppobr builds a trainer for {cov['ppobr']}, SB3 for {cov['sb3']}.", "",
              "Final return: mean ± std over seeds of the last 100 training episodes' mean. Wall: the median "
-             "whole-process time of a run (start to exit, same env steps), measured by the runner on the same "
-             "2-core machine while other runs and tests shared it, so a ratio is indicative, not a benchmark; "
-             "*vs peer* is the peer's median wall over this method's.", ""]
+             "time of a run as the runner recorded it, on a 2-core machine that other runs and tests shared at "
+             "loads that differed from run to run: it says how long a run took, not which library is faster. "
+             "The speed against each peer is measured side by side below.", ""]
+    lines += _speed()
     for suite in SUITES:
         rows = [s for s in _summaries(suite) if s.get("status") == "ok"]
         if not rows:
@@ -54,15 +74,11 @@ def page() -> str:
             mine = [r for r in rows if r["task"] == task]
             steps = sorted({r["global_step"] for r in mine})
             lines += [f"### {task} (`{mine[0]['env']}`, {steps[-1]:,} steps)", "",
-                      "| method | seeds | final return | wall (s, median) | vs peer |", "|---|---|---|---|---|"]
-            methods = list(dict.fromkeys(r["method"] for r in mine))
-            walls = {m: statistics.median(r["wall_s"] for r in mine if r["method"] == m) for m in methods}
-            peer = next((m for m in methods if m in PEERS), None)
-            for m in methods:
+                      "| method | seeds | final return | wall (s, median) |", "|---|---|---|---|"]
+            for m in dict.fromkeys(r["method"] for r in mine):
                 rs = [r for r in mine if r["method"] == m]
-                vs = "" if peer is None or m == peer else f"{walls[peer] / walls[m]:.2f}x faster" \
-                    if walls[peer] >= walls[m] else f"{walls[m] / walls[peer]:.2f}x slower"
-                lines.append(f"| {m} | {len(rs)} | {_fmt([r['final_return'] for r in rs])} | {walls[m]:.0f} | {vs} |")
+                wall = statistics.median(r["wall_s"] for r in rs)
+                lines.append(f"| {m} | {len(rs)} | {_fmt([r['final_return'] for r in rs])} | {wall:.0f} |")
             lines.append("")
     return "\n".join(lines)
 
