@@ -308,7 +308,10 @@ def test_an_exception_in_training_leaves_no_worker(tmp_path, monkeypatch, async_
 
 
 _SCRIPT = textwrap.dedent("""
-    import faulthandler, sys, numpy as np
+    import faulthandler, signal, sys, numpy as np
+    # Ctrl-C as a terminal delivers it, even when this test runs under a shell that started it in
+    # the background (such a shell ignores SIGINT, and Python then keeps it ignored)
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     # a hang shows where it is, then ends; counted from the start, so it leaves room for a slow
     # start on a loaded machine (CI at load 15 spent most of 30 s importing and spawning)
     faulthandler.dump_traceback_later(150, exit=True)

@@ -13,6 +13,7 @@ import builtins
 import json
 import struct
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -129,7 +130,9 @@ def test_train_tracks_config_and_every_scalar_and_resumes_the_same_run(offline):
     assert "train/epsilon" in first["history"][0] and "charts/episode_return_mean" in set().union(*first["history"])
     _assert_holds_every_row(first["history"], run_dir)
 
-    # --resume with a larger budget continues the same W&B run
+    # --resume with a larger budget continues the same W&B run (wandb names an offline run's
+    # directory by the second it starts: a resume within the same second would share it)
+    time.sleep(1.1)
     assert main(["train", *common, "--total-timesteps", "512", "--resume", "--run-name", "cartpole-a"]) == 0
     assert json.loads((run_dir / WANDB_FILE).read_text())["id"] == run_id
     runs = read_offline_runs(wb, run_id)
