@@ -43,6 +43,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
+from ppobr.experiments.compare import _is_number
 from ppobr.schedules import ParamRange, ScheduleSpec, declared_ranges
 
 __all__ = ["PPO_SPACE", "REPORT_POINTS", "SearchSpace", "tune_main", "run_worker", "make_pruner",
@@ -434,11 +435,3 @@ def tune_main(argv: Sequence[str]) -> int:
     print(f"best trial {record['trial']}: final return {record['value']:.2f} ({record['trials']})\n"
           f"  {record['command']}\nwritten to {out / 'best.json'}")
     return 0
-
-
-def _is_number(text: str) -> bool:
-    try:
-        float(text)
-    except ValueError:
-        return False
-    return True
