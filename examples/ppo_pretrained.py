@@ -11,7 +11,9 @@ The task and its held-out metric are those of examples/grpo_pretrained.py
 (``ppobr_trl.chat_arith``); PPO has one reward model, so the reward is correctness plus 0.2 x
 the format reward. The critic is a ``LlamaForSequenceClassification`` whose backbone starts as
 a copy of the policy's (with ``--lora``, that backbone gets LoRA adapters of its own and the
-value head trains in full). The reference policy is the starting one (with ``--lora``: the
+value head trains in full). Its value head starts at 0 (``value_model_for(head="zero")``): a
+random head's values swamp the reward's share of the first advantages and collapsed PPO at
+seed 3 (benchmarks/results/lm-pretrained/collapse.md). The reference policy is the starting one (with ``--lora``: the
 policy with its adapters switched off, no copy). On TRL 1.12 PPOBRTrainer subclasses TRL's
 PPOTrainer; on later TRLs (TRL removed PPO in 1.13) it stands on transformers + accelerate, with
 the same loop and the same ``PPOBRConfig``.
