@@ -110,6 +110,7 @@ TINY = ["--total-timesteps", "512", "--num-envs", "1", "--num-steps", "128", "--
     (["--schedules", "ppo", "ppo"], "schedule 'ppo' is given twice"),
     (["--schedules", "ppo"], "name at least two schedules"),
     (["--seeds", "1"], "--seeds 1: a comparison needs at least 2 seeds"),
+    (["--seed-start", "-1"], "--seed-start -1 must be 0 or more"),
     (["--env", "NoSuchEnv-v0"], "unknown Gymnasium env 'NoSuchEnv-v0'"),
     (["--env", "no_such_module:Foo-v0"], "no_such_module"),
     (["--frobnicate", "3"], "ppobr train does not take these flags: Unrecognized options: --frobnicate"),
@@ -160,6 +161,16 @@ def test_a_tiny_comparison_runs_reports_and_resumes_to_the_same_report(tmp_path,
     assert _compare(out, 2) == 0  # again: nothing to run, the same report
     assert "4 runs already finished, 0 to run" in capsys.readouterr().out
     assert (out / "report.md").read_text() == report
+
+
+def test_seed_start_runs_fresh_seeds(tmp_path, capsys):
+    out = tmp_path / "cmp"
+    assert _compare(out, 2, "--seed-start", "1001") == 0
+    names = sorted(p.name for p in (out / "summaries").glob("*.json"))
+    assert names == [f"CartPole-v1__{m}__seed{s}.json" for m in ("ppo", "ppobr_lambda1_0.7") for s in (1001, 1002)]
+    summaries = [json.loads((out / "summaries" / n).read_text()) for n in names]
+    assert all(s["status"] == "ok" and f"--seed {s['seed']} " in s["command"] for s in summaries)
+    assert "seeds 1001-1002" in (out / "report.md").read_text()
 
 
 @pytest.mark.slow

@@ -10,6 +10,9 @@ with ``--marl``), through the same fan-out as the benchmark suite
 every core, or on a Ray cluster). ``DIR/report.md`` then compares each schedule with the first
 (:mod:`ppobr.experiments.compare_report`).
 
+Seeds are 1 ... N (``--seeds N``), or N fresh ones from ``--seed-start S`` on (S ... S + N - 1),
+for re-running tuned configs on seeds their trials never saw (``benchmarks/tuning.py``).
+
 Run again, it resumes: finished runs are skipped, a checkpointed one continues. Run again with
 more seeds, envs or schedules, it trains only what is new. The settings every run shares (the
 trainer, the budget, the passed-through flags) are recorded in ``DIR/compare.json``, and a
@@ -112,6 +115,9 @@ def _fill_parser(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
                    help="what ppobr train --schedule takes (ppobr:lambda1=0.7, kl-target, 0.3, ...), plus ppo "
                         "(the constant 0.2); the first is the baseline (default: ppo ppobr)")
     p.add_argument("--seeds", type=int, default=5, help="seeds per (env, schedule): 1 ... N (default 5)")
+    p.add_argument("--seed-start", type=int, default=1, metavar="S",
+                   help="the first seed: --seeds N runs seeds S ... S + N - 1 (default 1); fresh seeds, e.g. for "
+                        "re-running a tuned config on seeds its trials did not use")
     p.add_argument("--total-timesteps", type=int, default=None,
                    help="env steps per run (default: the env family's preset)")
     p.add_argument("--out", required=True, metavar="DIR", help="results directory: runs, summaries, report.md")
@@ -183,6 +189,8 @@ def _check_numbers(args: argparse.Namespace) -> None:
     if args.seeds < 2:
         raise ValueError(f"--seeds {args.seeds}: a comparison needs at least 2 seeds per schedule (and 4 for a "
                          "Mann-Whitney test to reach p < 0.05 at all); use --seeds 5 or more")
+    if getattr(args, "seed_start", 1) < 0:
+        raise ValueError(f"--seed-start {args.seed_start} must be 0 or more")
     for flag, v in (("--jobs", args.jobs), ("--population", args.population), ("--total-timesteps",
                                                                                args.total_timesteps)):
         if v is not None and v < 1:
@@ -320,8 +328,10 @@ def run_compare(args: argparse.Namespace, passthrough: Sequence[str]) -> int:
     out = Path(args.out)
     settings = _check_settings(out, _settings(args, passthrough))
     check_inputs(tasks, methods, args.total_timesteps, passthrough)
+    first = getattr(args, "seed_start", 1)  # a Namespace of an older parser has no --seed-start
+    seeds = list(range(first, first + args.seeds))
     runs = [CompareRun(t, m, seed, args.total_timesteps, tuple(passthrough), tracking)
-            for t in tasks for m in methods for seed in range(1, args.seeds + 1)]
+            for t in tasks for m in methods for seed in seeds]
     out.mkdir(parents=True, exist_ok=True)
     settings["envs"] = list(dict.fromkeys([*settings["envs"], *args.env]))
     settings["schedules"] = list(dict.fromkeys([*settings["schedules"], *args.schedules]))
@@ -334,8 +344,7 @@ def run_compare(args: argparse.Namespace, passthrough: Sequence[str]) -> int:
         print(f"interrupted; run the same command again to go on: finished runs are skipped, the others "
               f"continue from their last checkpoint ({out})", file=sys.stderr)
         return 130
-    report = build_compare_report(out, [t.name for t in tasks], [(m.name, m.spec) for m in methods],
-                                  list(range(1, args.seeds + 1)))
+    report = build_compare_report(out, [t.name for t in tasks], [(m.name, m.spec) for m in methods], seeds)
     wanted = {r.run_id for r in runs}
     crashed = [s for s in summaries if f"{s['task']}/{s['method']}/seed{s['seed']}" in wanted
                and s["status"] != "ok"]
