@@ -172,6 +172,11 @@ def run(method: str, iterations: int, seed: int, run_dir: str, torch_threads: in
         with open(out / "optimizer_steps.jsonl", "w") as fh:
             for s in steps:
                 fh.write(json.dumps(s) + "\n")
+    # which bound clipped, at every optimizer step (both trainers keep them: ClipSteps)
+    clip_steps = list(getattr(getattr(trainer, "clip_steps", None), "steps", []))
+    with open(out / "clip_steps.jsonl", "w") as fh:
+        for s in clip_steps:
+            fh.write(json.dumps(s) + "\n")
     off = [r["clip_fraction_off_policy"] for r in rows if r.get("clip_fraction_off_policy") is not None]
     eps_lo = [r["epsilon_min"] if r.get("epsilon_min") is not None else r["epsilon"] for r in rows
               if r.get("epsilon") is not None]
@@ -186,9 +191,25 @@ def run(method: str, iterations: int, seed: int, run_dir: str, torch_threads: in
               "clip_fraction_off_policy": statistics.fmean(off) if off else None,
               "epsilon_range": [min(eps_lo), max(eps_hi)] if eps_lo else None,
               "epsilon_high_range": [min(high), max(high_max)] if high else None,
-              "ppobr_seconds": float(getattr(trainer, "ppobr_seconds", 0.0))}
+              "ppobr_seconds": float(getattr(trainer, "ppobr_seconds", 0.0)),
+              "clip_sides": clip_side_means(clip_steps)}
     (out / "result.json").write_text(json.dumps(result, indent=2) + "\n")
     return result
+
+
+def clip_side_means(steps: list[dict[str, Any]]) -> dict[str, dict[str, float | None]]:
+    """The mean of each of ``clip_fraction_low``, ``clip_fraction_high`` and (where logged)
+    ``dual_clip_fraction`` over a run's optimizer steps, the on-policy steps (ratio 1: nothing can
+    clip) apart from the off-policy ones."""
+    out: dict[str, dict[str, float | None]] = {}
+    for name in ("clip_fraction", "clip_fraction_low", "clip_fraction_high", "dual_clip_fraction"):
+        if not any(name in s for s in steps):
+            continue
+        out[name] = {}
+        for where, on in (("on_policy", True), ("off_policy", False)):
+            vals = [s[name] for s in steps if s.get("on_policy") is on and s.get(name) is not None]
+            out[name][where] = statistics.fmean(vals) if vals else None
+    return out
 
 
 # ------------------------------------------------------------------------------ collect / report
