@@ -214,18 +214,29 @@ def clip_side_means(steps: list[dict[str, Any]]) -> dict[str, dict[str, float | 
 
 # ------------------------------------------------------------------------------ collect / report
 def collect(results: Path) -> dict[str, Any]:
-    """Every finished run's ``result.json`` (+ config), by method and seed -> ``pretrained.json``."""
+    """Every finished run's ``result.json`` (+ config), by method and seed -> ``pretrained.json``.
+
+    Run directories are gitignored, so a clone holds only the runs made in it: a run with no
+    directory here is kept as an existing ``pretrained.json`` has it, and a run directory here
+    (finished or not) decides its own entry."""
     root = results / "runs" / "lm-pretrained"
     if not root.is_dir():
         raise SystemExit(f"{root} does not exist: run the suite first")
-    out: dict[str, Any] = {"task": "lm-pretrained", "methods": {}}
+    old_file = results / "pretrained.json"
+    kept = json.loads(old_file.read_text())["methods"] if old_file.is_file() else {}
+    here = {(m.name, d.name) for m in root.iterdir() if m.is_dir() for d in m.glob("seed*")}
+    found: dict[str, dict[str, Any]] = {}
+    for method, runs in kept.items():
+        for seed, r in runs.items():
+            if (method, seed) not in here:
+                found.setdefault(method, {})[seed] = r
     for method_dir in sorted(root.iterdir()):
-        runs = {}
         for seed_dir in sorted(method_dir.glob("seed*")):
             if (seed_dir / "result.json").is_file():
-                runs[seed_dir.name] = json.loads((seed_dir / "result.json").read_text())
-        if runs:
-            out["methods"][method_dir.name] = runs
+                result = json.loads((seed_dir / "result.json").read_text())
+                found.setdefault(method_dir.name, {})[seed_dir.name] = result
+    out: dict[str, Any] = {"task": "lm-pretrained", "methods": {
+        m: dict(sorted(found[m].items(), key=lambda kv: int(kv[0].removeprefix("seed")))) for m in sorted(found)}}
     (results / "pretrained.json").write_text(json.dumps(out, indent=1) + "\n")
     return out
 
@@ -242,6 +253,25 @@ def _cpu(runs: list[dict[str, Any]]) -> str:
     if not cpu:
         return "–"
     return f"{statistics.fmean(cpu):.0f}" + ("" if len(cpu) == len(runs) else f" ({len(cpu)} of {len(runs)})")
+
+
+def _sides(runs: list[dict[str, Any]]) -> str:
+    """The off-policy shares clipped at the low and at the high bound (mean over the runs that
+    recorded them: runs from before ``clip_sides`` existed did not), with the dual-clip floor's
+    where it ever acted, and how many runs recorded them when not all did."""
+    got = [r["clip_sides"] for r in runs if r.get("clip_sides")]
+    if not got:
+        return "–"
+
+    def mean(name: str) -> float | None:
+        vals = [g[name]["off_policy"] for g in got if g.get(name, {}).get("off_policy") is not None]
+        return statistics.fmean(vals) if vals else None
+
+    low, high, floor = mean("clip_fraction_low"), mean("clip_fraction_high"), mean("dual_clip_fraction")
+    cell = " / ".join("–" if v is None else f"{v:.3f}" for v in (low, high))
+    if floor:
+        cell += f" (dual-clip floor {floor:.3f})"
+    return cell + ("" if len(got) == len(runs) else f" ({len(got)} of {len(runs)})")
 
 
 def _forms(runs: list[dict[str, Any]]) -> str:
@@ -285,13 +315,16 @@ def report(results: Path) -> str:
     lines = ["# lm-pretrained: SmolLM2-135M-Instruct, chat arithmetic (operands 10-30)", "",
              "Held-out exact accuracy on 64 prompts never trained on (greedy; sampled: T = 0.7, 2 per "
              "prompt), mean ± std over seeds; the clip fraction of the off-policy optimizer steps "
-             "(where the clip can act); the threshold's range over the run (per token: min-max); "
+             "(where the clip can act), and its shares at the low bound (ratio below 1 - eps on a "
+             "negative advantage) and the high (above 1 + eps_high on a positive one); "
+             "the threshold's range over the run (per token: min-max); "
              "time and tokens generated per run. Regenerate: "
              "`python -m benchmarks.lm_pretrained collect|report benchmarks/results/lm-pretrained`.", "",
              "| method | seeds | greedy before → after | sampled before → after | gain > 0 (greedy) | "
-             "off-policy clip fraction | threshold range | run time (s): wall / CPU | tokens | "
+             "off-policy clip fraction | off-policy: low / high bound clipped | threshold range | "
+             "run time (s): wall / CPU | tokens | "
              "greedy answer forms after: number alone / a + b = c / other |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for m in METHODS:
         runs = list(data["methods"].get(m, {}).values())
         if not runs:
@@ -310,7 +343,8 @@ def report(results: Path) -> str:
         elif "epsilon_high" in GRPO_SETTINGS.get(m, {}):  # runs from before the trainer logged it
             span += f" (upper {GRPO_SETTINGS[m]['epsilon_high']:.3f}, as configured)"
         lines.append(f"| {m} | {len(runs)} | {_ms(g0)} → {_ms(g1)} | {_ms(s0)} → {_ms(s1)} | {up}/{len(runs)} | "
-                     f"{_ms(clip)} | {span} | {statistics.fmean(r['wall_s'] for r in runs):.0f} / {_cpu(runs)} | "
+                     f"{_ms(clip)} | {_sides(runs)} | {span} | "
+                     f"{statistics.fmean(r['wall_s'] for r in runs):.0f} / {_cpu(runs)} | "
                      f"{statistics.fmean(r['tokens'] for r in runs):.0f} | {_forms(runs)} |")
     paired = []
     for m, base in BASELINES.items():

@@ -280,6 +280,20 @@ def test_lm_pretrained_report_reads_every_finished_run(tmp_path):
     write("dapo", 3, 0.3, 0.4, 0.01)
     lm_pretrained.collect(tmp_path)
     assert "| 0.200–0.276 (upper 0.280, as configured) |" in lm_pretrained.report(tmp_path)
+    # which bound clipped, off-policy, over the runs that recorded it
+    sides = lm_pretrained.clip_side_means([
+        {"on_policy": True, "clip_fraction_low": 0.0, "clip_fraction_high": 0.0, "dual_clip_fraction": 0.0},
+        {"on_policy": False, "clip_fraction_low": 0.02, "clip_fraction_high": 0.01, "dual_clip_fraction": 0.0},
+        {"on_policy": False, "clip_fraction_low": 0.04, "clip_fraction_high": 0.03, "dual_clip_fraction": 0.0}])
+    assert sides["clip_fraction_low"] == {"on_policy": 0.0, "off_policy": pytest.approx(0.03)}
+    write("dapo", 4, 0.3, 0.4, 0.01, clip_sides=sides)
+    lm_pretrained.collect(tmp_path)
+    assert "| 0.030 / 0.020 (1 of 2) |" in lm_pretrained.report(tmp_path)
+    # a clone has no run directories of other machines: their runs are kept from pretrained.json
+    import shutil
+
+    shutil.rmtree(tmp_path / "runs" / "lm-pretrained" / "grpo")
+    assert set(lm_pretrained.collect(tmp_path)["methods"]["grpo"]) == {"seed1", "seed2", "seed3"}
 
 
 # ------------------------------------------------------------------------------ the examples, end to end
