@@ -30,20 +30,9 @@ from ppobr_trl.chat_arith import (  # noqa: E402
     question,
 )
 from ppobr_trl.pretrained import PACKAGED, load_pretrained  # noqa: E402
-from ppobr_trl.toy import char_tokenizer  # noqa: E402
+from ppobr_trl.toy import char_tokenizer, save_chat_llama, tiny_llama  # noqa: E402
 
 torch.set_num_threads(1)
-
-
-def tiny_llama(tok, seed=0):
-    from transformers import LlamaConfig, LlamaForCausalLM
-
-    torch.manual_seed(seed)
-    cfg = LlamaConfig(vocab_size=len(tok), hidden_size=32, intermediate_size=64, num_hidden_layers=2,
-                      num_attention_heads=2, num_key_value_heads=2, max_position_embeddings=64,
-                      pad_token_id=tok.pad_token_id, eos_token_id=tok.eos_token_id,
-                      bos_token_id=tok.bos_token_id, tie_word_embeddings=True)
-    return LlamaForCausalLM(cfg)
 
 
 @pytest.fixture(scope="module")
@@ -300,24 +289,7 @@ def test_lm_pretrained_report_reads_every_finished_run(tmp_path):
 @pytest.fixture(scope="module")
 def chat_llama(tmp_path_factory):
     """A tiny Llama with a printable-ASCII tokenizer and a chat template, saved as a folder."""
-    import string
-
-    from tokenizers import Regex, Tokenizer, decoders, models, pre_tokenizers
-    from transformers import PreTrainedTokenizerFast
-
-    specials = ["<pad>", "<eos>", "<bos>"]
-    vocab = {t: i for i, t in enumerate(specials + sorted(set(string.printable)))}
-    core = Tokenizer(models.WordLevel(vocab=vocab, unk_token="<pad>"))
-    core.pre_tokenizer = pre_tokenizers.Split(Regex("."), behavior="isolated")
-    core.decoder = decoders.Fuse()
-    tok = PreTrainedTokenizerFast(tokenizer_object=core, pad_token="<pad>", eos_token="<eos>",
-                                  bos_token="<bos>", unk_token="<pad>")
-    tok.chat_template = ("{% for m in messages %}{{ m['role'] }}: {{ m['content'] }}\n{% endfor %}"
-                         "{% if add_generation_prompt %}assistant: {% endif %}")
-    folder = tmp_path_factory.mktemp("chat-llama")
-    tiny_llama(tok).save_pretrained(folder)
-    tok.save_pretrained(folder)
-    return folder
+    return save_chat_llama(tmp_path_factory.mktemp("chat-llama"))
 
 
 def _example(name):

@@ -24,7 +24,7 @@ import torch
 
 __all__ = ["char_tokenizer", "tiny_gpt2", "tiny_value_model", "addition_prompts",
            "addition_reward", "sum_prompts", "sum_reward", "warm_up", "prompt_dataset", "accuracy",
-           "score", "TASKS"]
+           "score", "TASKS", "tiny_llama", "chat_char_tokenizer", "save_chat_llama"]
 
 TASKS = ("add1", "add2")
 
@@ -52,6 +52,46 @@ def char_tokenizer(pad_vocab: int = 0) -> Any:
                                   bos_token=BOS, unk_token=PAD)
     tok.padding_side = "left"  # generation needs the prompt flush against the response
     return tok
+
+
+def chat_char_tokenizer() -> Any:
+    """A character-level tokenizer over printable ASCII with a chat template, for code that
+    formats prompts as chat messages (``ppobr_trl.chat_arith``, verl's RL dataset)."""
+    import string
+
+    from tokenizers import Regex, Tokenizer, decoders, models, pre_tokenizers
+    from transformers import PreTrainedTokenizerFast
+
+    vocab = {t: i for i, t in enumerate([PAD, EOS, BOS, *sorted(set(string.printable))])}
+    core = Tokenizer(models.WordLevel(vocab=vocab, unk_token=PAD))
+    core.pre_tokenizer = pre_tokenizers.Split(Regex("."), behavior="isolated")
+    core.decoder = decoders.Fuse()
+    tok = PreTrainedTokenizerFast(tokenizer_object=core, pad_token=PAD, eos_token=EOS,
+                                  bos_token=BOS, unk_token=PAD)
+    tok.chat_template = ("{% for m in messages %}{{ m['role'] }}: {{ m['content'] }}\n{% endfor %}"
+                         "{% if add_generation_prompt %}assistant: {% endif %}")
+    return tok
+
+
+def tiny_llama(tokenizer: Any, seed: int = 0) -> Any:
+    """A 2-layer, 32-wide Llama built from a config over ``tokenizer``'s vocabulary."""
+    from transformers import LlamaConfig, LlamaForCausalLM
+
+    torch.manual_seed(seed)
+    cfg = LlamaConfig(vocab_size=len(tokenizer), hidden_size=32, intermediate_size=64, num_hidden_layers=2,
+                      num_attention_heads=2, num_key_value_heads=2, max_position_embeddings=64,
+                      pad_token_id=tokenizer.pad_token_id, eos_token_id=tokenizer.eos_token_id,
+                      bos_token_id=tokenizer.bos_token_id, tie_word_embeddings=True)
+    return LlamaForCausalLM(cfg)
+
+
+def save_chat_llama(folder: Any, seed: int = 0) -> Any:
+    """:func:`tiny_llama` on :func:`chat_char_tokenizer`, saved as a Hugging Face folder (a
+    stand-in for a local instruct checkpoint); returns the folder."""
+    tok = chat_char_tokenizer()
+    tiny_llama(tok, seed).save_pretrained(folder)
+    tok.save_pretrained(folder)
+    return folder
 
 
 def _config(tokenizer: Any, n_layer: int, n_embd: int) -> Any:
