@@ -299,12 +299,23 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
+def stoppable_by_sigint() -> None:
+    """Make SIGINT stop a chunk (KeyboardInterrupt: the trial in flight is left to resume) even
+    where the launcher ignored it: a shell starts a background job (``cmd &``, ``nohup``) with
+    SIGINT ignored, and Python then never installs its handler, so ``kill -INT`` did nothing."""
+    import signal
+
+    if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     from ppobr.cli import user_errors
 
     args, extra = _parser().parse_known_args(list(sys.argv[1:] if argv is None else argv))
     try:
         if args.cmd == "run":
+            stoppable_by_sigint()
             return run_main(args, list(extra))
         if extra:
             raise ValueError(f"unknown arguments: {' '.join(extra)}")
