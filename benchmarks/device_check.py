@@ -16,7 +16,14 @@ Measured, each in the process that runs this script (steps/s are aggregate over 
   repaid;
 * results on DEV against the CPU: the first iterations of a fixed-seed CartPole run and a Hopper
   run on both, which must agree to float rounding (the update's arithmetic is the same; the
-  order of reductions differs between devices).
+  order of reductions differs between devices);
+* verl, where it is installed (``bash .ci/verl`` builds its environment; run there with
+  ``--only verl``): one actor update of verl's, measured in response tokens/s, with the registered
+  ``ppobr`` policy loss against verl's ``vanilla`` on the same batch, on a model of
+  SmolLM2-135M's shape built from its config (``--quick``: a tiny one). What is measured is the
+  update the actor workers run (log-probs, entropy, the policy loss through verl's own
+  aggregation, backward, AdamW) and the hook's step; verl's Ray driver and its vLLM rollouts are
+  not part of it.
 
 It prints a table; with ``--out PATH`` (``--out auto``: ``benchmarks/results/device/<device-name>``)
 it writes the record too (``benchmarks.records``: PATH.json, one row per figure of the table, every
@@ -208,10 +215,81 @@ def compile_gain(device: str, members: int, iterations: int) -> dict[str, Any]:
     return out
 
 
+def verl_step(device: str, quick: bool, repeats: int = 5) -> dict[str, Any]:
+    """Response tokens/s of one actor update through verl's policy-loss registry: ``ppobr``
+    (PPO-BR's thresholds, from :class:`ppobr_verl.PPOBRHook`) against ``vanilla`` at 0.2."""
+    try:
+        import ppobr_verl
+        from verl.trainer.ppo.core_algos import get_policy_loss_fn
+        from verl.workers.config.actor import ActorConfig
+    except ImportError as err:  # the main environment: verl pins an older transformers
+        return {"skipped": f"verl is not installed here ({err.name or err}); `bash .ci/verl` builds its environment"}
+    import torch
+    from transformers import LlamaConfig, LlamaForCausalLM
+
+    from ppobr.schedules import PPOBRSchedule
+
+    shape = dict(hidden_size=64, intermediate_size=128, num_hidden_layers=2, num_attention_heads=4,
+                 num_key_value_heads=2, vocab_size=512) if quick else \
+        dict(hidden_size=576, intermediate_size=1536, num_hidden_layers=30, num_attention_heads=9,
+             num_key_value_heads=3, vocab_size=49_152)  # SmolLM2-135M's shape, random weights
+    batch, prompt, response = (4, 8, 16) if quick else (16, 64, 256)
+    torch.manual_seed(0)
+    model = LlamaForCausalLM(LlamaConfig(**shape, tie_word_embeddings=True)).to(device)
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-6)
+    ids = torch.randint(0, shape["vocab_size"], (batch, prompt + response), device=device)
+    mask = torch.ones(batch, response, device=device)
+    advantages = torch.randn(batch, response, device=device)
+    config = ActorConfig(strategy="fsdp", rollout_n=1, ppo_micro_batch_size=batch, clip_ratio=0.2)
+    hook = ppobr_verl.PPOBRHook(PPOBRSchedule())
+
+    def response_logp() -> tuple[torch.Tensor, torch.Tensor]:
+        logits = model(input_ids=ids).logits[:, prompt - 1:-1].float()
+        logp = torch.log_softmax(logits, -1)
+        return logp.gather(-1, ids[:, prompt:, None]).squeeze(-1), -(logp.exp() * logp).sum(-1)
+
+    with torch.no_grad():
+        old, entropy = response_logp()
+    sync = torch.cuda.synchronize if device.startswith("cuda") else (lambda: None)
+
+    def update(mode: str) -> float:
+        sync()
+        t0 = time.perf_counter()
+        if mode == "ppobr":  # the driver's part: the hook's step, the thresholds installed
+            ppobr_verl.install(hook.step(entropy=float(entropy.mean()), rewards=advantages.mean(1).tolist(),
+                                         step=hook.iteration, total_steps=100))
+        logp, _ = response_logp()
+        loss, _ = get_policy_loss_fn(mode)(old, logp, advantages, mask, "token-mean", config)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        sync()
+        return time.perf_counter() - t0
+
+    out: dict[str, Any] = {"model": "tiny Llama" if quick else "SmolLM2-135M's shape (random weights)",
+                           "batch": batch, "response_tokens": batch * response, "repeats": repeats}
+    for mode in ("vanilla", "ppobr"):
+        update(mode)  # warm-up (kernels, allocator)
+    seconds: dict[str, list[float]] = {"vanilla": [], "ppobr": []}
+    for _ in range(repeats):  # interleaved, so a drift in the machine's speed hits both alike
+        for mode in ("vanilla", "ppobr"):
+            seconds[mode].append(update(mode))
+    for mode, s in seconds.items():
+        med = float(np.median(s))
+        out[mode] = {"median_s": med, "tokens_per_s": batch * response / med}
+    out["ppobr_overhead"] = out["ppobr"]["median_s"] / out["vanilla"]["median_s"] - 1
+    return out
+
+
+FIGURES = ("hopper", "pong", "cartpole", "agreement", "compile", "verl")
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m benchmarks.device_check", description=__doc__.split("\n\n")[0])
     p.add_argument("--device", default="auto", help="auto, cpu, cuda, cuda:N or mps")
     p.add_argument("--quick", action="store_true", help="a few minutes on a CPU: smaller runs")
+    p.add_argument("--only", nargs="+", choices=FIGURES, metavar="FIGURE",
+                   help=f"measure only these ({', '.join(FIGURES)}); e.g. `--only verl` in verl's environment")
     add_out_argument(p)  # auto: benchmarks/results/device/<name>
     args = p.parse_args(argv)
     device = resolve_device(args.device, wants_accelerator=True)
@@ -223,33 +301,42 @@ def main(argv: list[str] | None = None) -> int:
     res: dict[str, Any] = {"device": device, "device_name": name, "quick": q, "packages": package_versions(),
                            "date": time.strftime("%Y-%m-%d")}
     t_all = time.perf_counter()
-    res["hopper"] = {str(k): hopper(device, k, 4096 if q else (32_768 if k < 32 else 16_384))
-                     for k in ((1, 4) if q else (1, 8, 32))}
-    res["pong"] = {"sync": pong(device, 4096 if q else 100_000, "sync")}
-    if not q:
-        res["pong"]["envpool"] = pong(device, 100_000, "envpool")
-    res["cartpole"] = cartpole_to_500(device, 50_000 if q else 500_000)
-    res["agreement_with_cpu"] = agreement(device, 1 if q else 3)
-    res["compile"] = {str(k): compile_gain(device, k, 5 if q else 8) for k in ((1, 4) if q else (1, 8))}
+    want = set(args.only or FIGURES)
+    if "hopper" in want:
+        res["hopper"] = {str(k): hopper(device, k, 4096 if q else (32_768 if k < 32 else 16_384))
+                         for k in ((1, 4) if q else (1, 8, 32))}
+    if "pong" in want:
+        res["pong"] = {"sync": pong(device, 4096 if q else 100_000, "sync")}
+        if not q:
+            res["pong"]["envpool"] = pong(device, 100_000, "envpool")
+    if "cartpole" in want:
+        res["cartpole"] = cartpole_to_500(device, 50_000 if q else 500_000)
+    if "agreement" in want:
+        res["agreement_with_cpu"] = agreement(device, 1 if q else 3)
+    if "compile" in want:
+        res["compile"] = {str(k): compile_gain(device, k, 5 if q else 8) for k in ((1, 4) if q else (1, 8))}
+    if "verl" in want:
+        res["verl"] = verl_step(device, q)
     res["seconds"] = time.perf_counter() - t_all
     lines = [f"device check: {device} ({name}), {'quick' if q else 'full'}, {res['seconds']:.0f} s", "",
              "| figure | value |", "|---|---|"]
-    for k, v in res["hopper"].items():
+    for k, v in res.get("hopper", {}).items():
         lines.append(f"| Hopper-v5, {k} run(s), aggregate steps/s | {v['steps_per_s']:,.0f} |")
-    for k, v in res["pong"].items():
+    for k, v in res.get("pong", {}).items():
         cell = f"{v['steps_per_s']:,.0f} (10M: {v['hours_for_10M']:.1f} h)" if "steps_per_s" in v \
             else f"skipped: {v['skipped']}"
         lines.append(f"| ALE/Pong-v5 ({k}), agent steps/s | {cell} |")
-    c = res["cartpole"]
-    reached = c["reached_475_at"] or f"not within {c['budget']}"
-    lines.append(f"| CartPole-v1, steps to a last-100 mean of 475 | {reached} (best {c['best_last100']:.1f}, "
-                 f"{c['seconds']:.0f} s) |")
-    for k, v in res["agreement_with_cpu"].items():
+    if "cartpole" in res:
+        c = res["cartpole"]
+        reached = c["reached_475_at"] or f"not within {c['budget']}"
+        lines.append(f"| CartPole-v1, steps to a last-100 mean of 475 | {reached} (best {c['best_last100']:.1f}, "
+                     f"{c['seconds']:.0f} s) |")
+    for k, v in res.get("agreement_with_cpu", {}).items():
         if isinstance(v, dict):
             verdict = "agree" if v["agree"] else "DIFFER"
             lines.append(f"| {k}: first {v['iterations']} iterations vs the CPU | max rel. diff "
                          f"{v['max_relative_difference']:.1e} ({verdict}) |")
-    for k, v in res["compile"].items():
+    for k, v in res.get("compile", {}).items():
         be = v["break_even_iterations"]
         lines.append(f"| Hopper-v5, {k} run(s), --compile vs eager, s per iteration once compiled | "
                      f"{v['compiled']['steady_s_per_iteration']:.2f} vs {v['eager']['steady_s_per_iteration']:.2f} "
@@ -259,6 +346,14 @@ def main(argv: list[str] | None = None) -> int:
         u = v["update_alone_s"]
         lines.append(f"| Hopper-v5, {k} run(s), --compile vs eager, the update alone (s) | {u['compiled']:.2f} vs "
                      f"{u['eager']:.2f} ({v['update_alone_speedup']:.2f}x) |")
+    if "verl" in res:
+        v = res["verl"]
+        if "skipped" in v:
+            lines.append(f"| verl actor update, response tokens/s | skipped: {v['skipped']} |")
+        else:
+            lines.append(f"| verl actor update ({v['model']}, {v['response_tokens']} response tokens), tokens/s: "
+                         f"ppobr vs vanilla | {v['ppobr']['tokens_per_s']:,.0f} vs {v['vanilla']['tokens_per_s']:,.0f} "
+                         f"(PPO-BR's overhead {100 * v['ppobr_overhead']:+.1f}%, median of {v['repeats']}) |")
     table = "\n".join(lines)
     print(table)
     if args.out:
@@ -266,7 +361,7 @@ def main(argv: list[str] | None = None) -> int:
         rows = [dict(zip(("figure", "value"), (c.strip() for c in ln.strip("|").split(" | ", 1)))) for ln in lines[4:]]
         for path in write_record(out, make_record("device_check", rows, results=res), table):
             print(f"wrote {path}", file=sys.stderr)
-    bad = [k for k, v in res["agreement_with_cpu"].items() if isinstance(v, dict) and not v["agree"]]
+    bad = [k for k, v in res.get("agreement_with_cpu", {}).items() if isinstance(v, dict) and not v["agree"]]
     return 1 if bad else 0
 
 

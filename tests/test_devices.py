@@ -187,3 +187,16 @@ def test_compile_in_train_marl_gives_the_eager_update_up_to_float_rounding(tmp_p
         assert (counters["frames"]["ok"] > 0) is mode
     for k in ("policy_loss", "value_loss", "approx_kl", "entropy_loss"):
         assert rows[True][k] == pytest.approx(rows[False][k], rel=1e-4, abs=1e-7), k
+
+
+def test_the_device_checks_verl_step_says_why_it_is_skipped_without_verl():
+    pytest.importorskip("benchmarks.device_check")
+    try:
+        import verl  # noqa: F401
+        pytest.skip("verl is installed: tests/test_verl_example.py measures the step")
+    except ImportError:
+        pass
+    from benchmarks.device_check import main, verl_step
+
+    assert "bash .ci/verl" in verl_step("cpu", quick=True)["skipped"]
+    assert main(["--device", "cpu", "--quick", "--only", "verl"]) == 0

@@ -153,3 +153,18 @@ def test_the_command_line_refuses_before_ray_starts(tmp_path):
     assert done.returncode == 1, done.stderr[-2000:]
     assert done.stderr.strip().splitlines()[-1] == ("ppobr_verl: PPO-BR hooks verl's RayPPOTrainer loop: set "
                                                     "trainer.use_v1=False")
+
+
+def test_the_device_checks_verl_step_times_both_losses_on_one_batch():
+    """``python -m benchmarks.device_check --only verl``: verl's ``vanilla`` and our ``ppobr`` loss
+    each run the same actor update; the hook's thresholds are what the ppobr updates clipped with."""
+    import ppobr_verl
+    from benchmarks.device_check import verl_step
+
+    out = verl_step("cpu", quick=True, repeats=2)
+    assert out["response_tokens"] == 64 and out["repeats"] == 2
+    for mode in ("vanilla", "ppobr"):
+        assert out[mode]["tokens_per_s"] > 0 and out[mode]["median_s"] > 0
+    assert out["ppobr_overhead"] == out["ppobr"]["median_s"] / out["vanilla"]["median_s"] - 1
+    low = ppobr_verl.installed().low
+    assert 0 < low < 1 and low != 0.2  # PPO-BR's threshold after its steps, not the constant
