@@ -219,9 +219,10 @@ def verl_step(device: str, quick: bool, repeats: int = 5) -> dict[str, Any]:
     """Response tokens/s of one actor update through verl's policy-loss registry: ``ppobr``
     (PPO-BR's thresholds, from :class:`ppobr_verl.PPOBRHook`) against ``vanilla`` at 0.2."""
     try:
-        import ppobr_verl
         from verl.trainer.ppo.core_algos import get_policy_loss_fn
         from verl.workers.config.actor import ActorConfig
+
+        import ppobr_verl
     except ImportError as err:  # the main environment: verl pins an older transformers
         return {"skipped": f"verl is not installed here ({err.name or err}); `bash .ci/verl` builds its environment"}
     import torch
