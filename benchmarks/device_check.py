@@ -228,6 +228,7 @@ def verl_step(device: str, quick: bool, repeats: int = 5) -> dict[str, Any]:
     import torch
     from transformers import LlamaConfig, LlamaForCausalLM
 
+    from ppobr.functional import categorical_log_prob_entropy
     from ppobr.schedules import PPOBRSchedule
 
     shape = dict(hidden_size=64, intermediate_size=128, num_hidden_layers=2, num_attention_heads=4,
@@ -246,8 +247,7 @@ def verl_step(device: str, quick: bool, repeats: int = 5) -> dict[str, Any]:
 
     def response_logp() -> tuple[torch.Tensor, torch.Tensor]:
         logits = model(input_ids=ids).logits[:, prompt - 1:-1].float()
-        logp = torch.log_softmax(logits, -1)
-        return logp.gather(-1, ids[:, prompt:, None]).squeeze(-1), -(logp.exp() * logp).sum(-1)
+        return categorical_log_prob_entropy(logits, ids[:, prompt:])
 
     with torch.no_grad():
         old, entropy = response_logp()
