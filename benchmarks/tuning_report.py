@@ -71,7 +71,10 @@ def _arm_rows(state: dict[str, Any], out: Path) -> list[str]:
         cfg = state.get("arms", {}).get(arm)
         best = read_best(out, STUDY_OF[arm])
         if cfg is None:
-            lines.append(f"| `{arm}` | not yet chosen (tune-{STUDY_OF[arm]} unfinished) | – | – | – | – |")
+            counts = (best or {}).get("trials", {})
+            done = counts.get("complete", 0) + counts.get("pruned", 0) >= state["settings"]["trials"]
+            why = f"tune-{STUDY_OF[arm]} " + ("done, its re-runs not started" if done else "unfinished")
+            lines.append(f"| `{arm}` | not yet chosen ({why}) | – | – | – | – |")
             continue
         counts = (best or {}).get("trials", {})
         trials = (f"{counts.get('complete', 0)} / {counts.get('pruned', 0)} / {counts.get('fail', 0)}"
@@ -80,6 +83,15 @@ def _arm_rows(state: dict[str, Any], out: Path) -> list[str]:
         lines.append(f"| `{arm}` | `{cfg['schedule']}` | `{' '.join(cfg['passthrough']) or '(defaults)'}` | "
                      f"tune-{cfg['study']} trial {cfg['trial']} | {trials} | {value} |")
     return lines
+
+
+def _shown(out: Path) -> str:
+    """DIR as the report names it: relative to the working directory where it lies inside it, so
+    that a committed report does not carry the machine's absolute path."""
+    try:
+        return out.resolve().relative_to(Path.cwd().resolve()).as_posix()
+    except ValueError:
+        return str(out)
 
 
 def _commands(state: dict[str, Any]) -> list[str]:
@@ -150,7 +162,7 @@ def build_tuning_report(out: str | Path) -> Path:
         lines += ["", f"![{task}]({figure})"]
     lines += ["", *_commands(state)]
     lines += ["Made by `python -m benchmarks.tuning run` (each stage: `--stage S`); this page by "
-              f"`python -m benchmarks.tuning report {out}`."]
+              f"`python -m benchmarks.tuning report {_shown(out)}`."]
     (out / "report.md").write_text("\n".join(lines) + "\n")
     record = {"env": s["env"], "settings": s, "seeds": seeds,
               "arms": {a: {**state["arms"].get(a, {}), "seeds": [r["seed"] for r in ok[a]],
